@@ -1,0 +1,272 @@
+"""``ems_corridor_v0``: CAVs clearing a corridor for an EMS vehicle through fixed-time signals.
+
+## Description
+
+A PettingZoo ``ParallelEnv`` over a real SUMO simulation of the paper's 1x1 or 1x2 grid
+(Suo, Jayawardana, Wu, "Model-free Learning of Corridor Clearance", IEEE T-ITS). At t0 the
+corridor signal of intersection 1 turns green; standing queues fill both corridor lanes before
+it (and, in 1x2, before intersection 2). The EMS vehicle stands in the right lane at distance d
+from stop line 1, the CAV(s) in the left lane at x_a. Humans (and uncommanded CAVs) drive by
+SUMO's IDM; the EMS vehicle (vClass emergency, desired speed 35 m/s) obeys the signals and
+changes lanes by SUMO's own lane-change model when a gap opens. The CAV learns to hold back the
+traffic behind it so that the EMS vehicle can move into its lane and pass.
+
+Agents are ``cav_0 .. cav_{n-1}`` (``agents.num_cavs``); each agent's SUMO id is its name and
+the EMS vehicle's is ``ems``. Every slot stays in ``agents`` for the whole episode: a CAV that
+has left the network is inactive (zero observation, zero reward, ``infos[a]["active"] = False``).
+
+## Action space
+
+``Box(-1, 1, (1,), float32)`` per agent: the CAV's acceleration as a fraction of
+``agents.max_accel`` (3 m/s^2). It is applied as a target speed ``v + a dt`` that SUMO still
+caps by its safe speed, the vType's accel/decel limits and red lights, so actions cannot cause
+collisions. An agent left out of ``actions`` (or given ``None``) drives by SUMO's IDM that step.
+
+## Observation space
+
+``Box(OBS_LOW, OBS_HIGH, (10,), float32)`` per agent; x is the corridor coordinate in m upstream
+of stop line 1 (negative: downstream of it), the same coordinate as x_a and d.
+
+| idx | name         | meaning                                         | scale            | range  |
+|-----|--------------|-------------------------------------------------|------------------|--------|
+| 0   | v_lead       | speed of the leader (m/s)                       | / ems_speed      | [0, 1] |
+| 1   | h_lead       | gap to the leader (m)                           | / sensor_range   | [0, 1] |
+| 2   | v_follower   | speed of the follower (m/s)                     | / ems_speed      | [0, 1] |
+| 3   | h_follower   | gap to the follower (m)                         | / sensor_range   | [0, 1] |
+| 4   | v_ev         | EMS speed (m/s), 0 out of V2V range             | / ems_speed      | [0, 1] |
+| 5   | l_ev         | EMS lane index (0 right), 0 out of range        | / (lanes - 1)    | [0, 1] |
+| 6   | p_ev         | EMS x (m), 0 out of range                       | / 200 m          | [-3, 3]|
+| 7   | v_cav        | CAV speed (m/s)                                 | / ems_speed      | [0, 1] |
+| 8   | p_cav        | CAV x (m)                                       | / 200 m          | [-3, 3]|
+| 9   | ems_in_range | 1 if abs(p_cav - p_ev) < v2v_range, else 0      |                  | {0, 1} |
+
+No leader within sensor range reads as (v_lead, h_lead) = (1, 1); no follower as (0, 1).
+
+## Rewards
+
+The paper's Eq. 7 with p = p_cav - p_ev (m) and speeds in m/s (``marl_ems.rewards``):
+``nu3 v_ev + nu4 v_cav`` if p > 0 (EMS vehicle ahead); ``nu1 v_ev + nu2 v_cav`` if p <= 0 and
+the lanes differ; ``v_cav`` if p <= 0 in the same lane or the EMS vehicle has left the network.
+nu comes from the scenario (1x1: 0.1, 0.9, 0, 1; 1x2: 1, 0.6, 1, 1).
+
+## Starting state
+
+``reset(seed=s, options={"x_a": .., "d": ..})`` places the start state described above; without
+options (x_a, d) come from the scenario's ``start`` section (fixed, or sampled uniformly per
+episode from a [low, high] range with the env's seeded RNG). Requested distances snap to the
+nearest queue slot (1 + 7.5 k m); ``infos[a]["x_a"]`` and ``["d"]`` hold the actual ones. Each
+episode runs SUMO with its own explicit ``--seed`` drawn from the env RNG (``infos[a]["sumo_seed"]``).
+
+## Episode end
+
+Termination (all agents) when the EMS vehicle and every CAV have entered the road after the
+corridor's last intersection (``sim.end_on_clear``); truncation at ``sim.horizon`` steps (600 of
+0.5 s). A SUMO failure raises ``SimulationError``; the next ``reset()`` starts a clean SUMO.
+
+## Arguments
+
+``parallel_env(scenario="paper_1x2", backend="libsumo", cache_dir=None, render_mode=None,
+**overrides)``: a scenario name or YAML path, and overrides by dotted (``"sim.horizon"``) or
+unique bare key (``horizon=100``). ``backend="traci"`` allows several envs in one process;
+``render_mode="human"`` opens sumo-gui (traci).
+
+## Version history
+
+* v0: initial release.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+import numpy as np
+from pettingzoo import ParallelEnv
+
+from marl_ems.config import ScenarioConfig, load_scenario
+from marl_ems.network import ScenarioFiles, build_scenario
+from marl_ems.observations import OBS_HIGH, OBS_LOW, observe
+from marl_ems.rewards import cav_reward
+from marl_ems.sim import Snapshot, SumoSimulation
+from marl_ems.start_state import EMS_ID, StartPlan, cav_id, plan_start
+
+__all__ = ["EmsCorridorEnv", "env", "parallel_env"]
+
+# pettingzoo.test.parallel_api_test probes reset() with options={"options": 1}; any other
+# unknown option is a typo and raises.
+_PROBE_OPTIONS = {"options"}
+
+
+def parallel_env(scenario: str | ScenarioConfig = "paper_1x2", **kwargs: Any) -> EmsCorridorEnv:
+    return EmsCorridorEnv(scenario, **kwargs)
+
+
+def env(scenario: str | ScenarioConfig = "paper_1x2", **kwargs: Any):
+    """The AEC version (PettingZoo's parallel_to_aec)."""
+    from pettingzoo.utils.conversions import parallel_to_aec
+
+    return parallel_to_aec(parallel_env(scenario, **kwargs))
+
+
+class EmsCorridorEnv(ParallelEnv):
+    metadata = {"name": "ems_corridor_v0", "render_modes": ["human"], "is_parallelizable": True}
+
+    def __init__(
+        self,
+        scenario: str | ScenarioConfig = "paper_1x2",
+        backend: str = "libsumo",
+        cache_dir: str | None = None,
+        render_mode: str | None = None,
+        record: bool = False,
+        **overrides: Any,
+    ) -> None:
+        if render_mode not in (None, "human"):
+            raise ValueError(f"render_mode must be None or 'human', got {render_mode!r}")
+        self.cfg: ScenarioConfig = load_scenario(scenario, overrides or None)
+        self.render_mode = render_mode
+        self.backend = "traci" if render_mode == "human" else backend
+        self._cache_dir = cache_dir
+        self.record = record
+        n = self.cfg.agents.num_cavs
+        self.possible_agents = [cav_id(i) for i in range(n)]
+        self.agents = self.possible_agents[:]
+        self._obs_space = gymnasium.spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
+        self._act_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.observation_spaces = dict.fromkeys(self.possible_agents, self._obs_space)
+        self.action_spaces = dict.fromkeys(self.possible_agents, self._act_space)
+        # SUMO starts at the first reset, never here: SuperSuit builds an env in the parent
+        # process just to read its spaces.
+        self._files: ScenarioFiles | None = None
+        self._sim: SumoSimulation | None = None
+        self._rng: np.random.Generator | None = None
+        self._snapshot: Snapshot | None = None
+        self._plan: StartPlan | None = None
+        self._steps = 0
+        self._collisions = 0
+        self._sumo_seed = -1
+        self.episode_snapshots: list[Snapshot] = []
+
+    # --- PettingZoo API ---------------------------------------------------------------------
+    def observation_space(self, agent: str) -> gymnasium.spaces.Box:
+        return self._obs_space
+
+    def action_space(self, agent: str) -> gymnasium.spaces.Box:
+        return self._act_space
+
+    @property
+    def files(self) -> ScenarioFiles:
+        if self._files is None:
+            self._files = build_scenario(self.cfg, self._cache_dir)
+        return self._files
+
+    @property
+    def snapshot(self) -> Snapshot | None:
+        """The latest snapshot (read-only facts of the current step)."""
+        return self._snapshot
+
+    @property
+    def start_plan(self) -> StartPlan | None:
+        return self._plan
+
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
+        if seed is not None or self._rng is None:
+            self._rng = np.random.default_rng(seed)
+        options = dict(options or {})
+        unknown = set(options) - {"x_a", "d", "sumo_seed"} - _PROBE_OPTIONS
+        if unknown:
+            raise ValueError(
+                f"unknown reset option(s) {sorted(unknown)}; allowed: x_a, d, sumo_seed"
+            )
+        x_a = float(options["x_a"]) if "x_a" in options else self._sample(self.cfg.start.x_a)
+        d = float(options["d"]) if "d" in options else self._sample(self.cfg.start.d)
+        self._sumo_seed = int(options.get("sumo_seed", self._rng.integers(0, 2**31 - 1)))
+        self._plan = plan_start(self.cfg, x_a, d)
+        if self._sim is None:
+            self._sim = SumoSimulation(
+                self.cfg, self.files, backend=self.backend, gui=self.render_mode == "human"
+            )
+        self.agents = self.possible_agents[:]
+        self._steps = 0
+        self._collisions = 0
+        self._snapshot = self._sim.reset(self._sumo_seed, self._plan)
+        self.episode_snapshots = [self._snapshot] if self.record else []
+        obs = {a: observe(self._snapshot, a, self.cfg) for a in self.agents}
+        return obs, self._infos(self._snapshot)
+
+    def _sample(self, v: float | tuple[float, float]) -> float:
+        if isinstance(v, tuple):
+            return float(self._rng.uniform(v[0], v[1]))
+        return float(v)
+
+    def step(self, actions: dict[str, Any]):
+        if self._snapshot is None or not self.agents:
+            raise RuntimeError("call reset() before step() (the episode has ended)")
+        limit = self.cfg.agents.max_accel
+        accel: dict[str, float | None] = {}
+        for a in self.agents:
+            act = actions.get(a)
+            if act is None:
+                accel[a] = None
+            else:
+                accel[a] = (
+                    float(np.clip(np.asarray(act, dtype=np.float64).reshape(-1)[0], -1, 1)) * limit
+                )
+        snap = self._sim.step(accel)
+        self._snapshot = snap
+        self._steps += 1
+        self._collisions += len(snap.collisions)
+        if self.record:
+            self.episode_snapshots.append(snap)
+        agents = self.agents
+        obs = {a: observe(snap, a, self.cfg) for a in agents}
+        rewards = {a: cav_reward(snap, a, self.cfg.reward) for a in agents}
+        cleared = self.cfg.sim.end_on_clear and self._all_passed(snap)
+        truncated = self._steps >= self.cfg.sim.horizon and not cleared
+        terminations = dict.fromkeys(agents, cleared)
+        truncations = dict.fromkeys(agents, truncated)
+        infos = self._infos(snap)
+        if cleared or truncated:
+            self.agents = []
+        return obs, rewards, terminations, truncations, infos
+
+    def _passed_last(self, snap: Snapshot, vid: str) -> bool:
+        state = snap.vehicles.get(vid)
+        if state is None:  # left the network: only possible past the last intersection
+            return True
+        return state.x <= self._exit_x
+
+    @property
+    def _exit_x(self) -> float:
+        g = self.files.geometry
+        return g.lane_x0[f"{g.last_exit_edge}_0"]
+
+    def _all_passed(self, snap: Snapshot) -> bool:
+        return self._passed_last(snap, EMS_ID) and all(
+            self._passed_last(snap, a) for a in self.possible_agents
+        )
+
+    def _infos(self, snap: Snapshot) -> dict[str, dict[str, Any]]:
+        plan = self._plan
+        ems_passed = self._passed_last(snap, EMS_ID)
+        return {
+            a: {
+                "active": a in snap.vehicles,
+                "x_a": plan.x_a[i],
+                "d": plan.d,
+                "t": snap.time,
+                "ems_passed": ems_passed,
+                "collisions": self._collisions,
+                "sumo_seed": self._sumo_seed,
+            }
+            for i, a in enumerate(self.possible_agents)
+            if a in self.agents
+        }
+
+    def render(self) -> None:
+        """With render_mode="human" the sumo-gui window shows the simulation as it steps."""
+        return None
+
+    def close(self) -> None:
+        if self._sim is not None:
+            self._sim.close()
+            self._sim = None

@@ -1,0 +1,51 @@
+"""The paper's piecewise CAV reward (Eq. 7), a pure function.
+
+Positions are the corridor coordinate x (m upstream of stop line 1), the same coordinate as
+x_a and d, so p = p_cav - p_ev > 0 means the CAV is farther upstream: the EMS vehicle is ahead
+of it. This is the reading under which the paper's explanation of each case holds (case 1, "the
+CAV is ahead of the EMS vehicle but in a different lane"; the nu3 term guarding against the CAV
+rear-ending the EMS vehicle that has just changed into its lane); the paper's sentence on the sign
+of p_cav - p_ev says the opposite and contradicts those explanations.
+"""
+
+from __future__ import annotations
+
+from marl_ems.config import RewardConfig
+from marl_ems.sim import Snapshot
+from marl_ems.start_state import EMS_ID
+
+
+def paper_reward(
+    v_cav: float,
+    p_cav: float,
+    lane_cav: int,
+    v_ev: float | None,
+    p_ev: float | None,
+    lane_ev: int | None,
+    nu: RewardConfig,
+) -> float:
+    """r = nu1 v_ev + nu2 v_cav   if p <= 0 and the lanes differ (CAV ahead, other lane)
+         nu3 v_ev + nu4 v_cav   if p > 0 (EMS vehicle ahead, either lane)
+         v_cav                  if same lane and p <= 0, or no EMS vehicle (v_ev is None).
+    Speeds in m/s, so the reward is in m/s."""
+    if v_ev is None or p_ev is None:
+        return v_cav
+    p = p_cav - p_ev
+    if p > 0:
+        return nu.nu3 * v_ev + nu.nu4 * v_cav
+    if lane_ev != lane_cav:
+        return nu.nu1 * v_ev + nu.nu2 * v_cav
+    return v_cav
+
+
+def cav_reward(snapshot: Snapshot, agent: str, nu: RewardConfig) -> float:
+    """Reward of CAV ``agent`` in ``snapshot``: 0 when the CAV is not in the network. The EMS
+    vehicle counts while it is in the network (the reward is the trainer's, not the CAV's
+    sensor, so it is not cut at the V2V range)."""
+    me = snapshot.vehicles.get(agent)
+    if me is None:
+        return 0.0
+    ems = snapshot.vehicles.get(EMS_ID)
+    if ems is None:
+        return paper_reward(me.speed, me.x, me.lane, None, None, None, nu)
+    return paper_reward(me.speed, me.x, me.lane, ems.speed, ems.x, ems.lane, nu)

@@ -1,0 +1,397 @@
+"""The simulation adapter: the only module that imports libsumo or traci.
+
+It starts SUMO (explicit ``--seed``, collision checks on, no teleports), inserts the start state,
+applies CAV commands and, once per step, reads the subscribed values into a plain
+:class:`Snapshot` that the rest of the code reads. SUMO ids and sentinels stay in here.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import tempfile
+import weakref
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from marl_ems.config import ScenarioConfig
+from marl_ems.network import CorridorGeometry, ScenarioFiles
+from marl_ems.start_state import StartPlan
+
+Backend = Literal["libsumo", "traci"]
+
+# traci.constants values (stable TraCI protocol ids), so the constants module need not be imported
+# at module load. Checked against traci.constants in the tests.
+VAR_SPEED = 0x40
+VAR_LANE_ID = 0x51
+VAR_LANE_INDEX = 0x52
+VAR_LANEPOSITION = 0x56
+VAR_LEADER = 0x68
+VAR_FOLLOWER = 0x78
+VAR_ACCELERATION = 0x72
+VAR_TELEPORT_STARTING_VEHICLES_NUMBER = 0x75
+VAR_ARRIVED_VEHICLES_IDS = 0x7A
+VAR_DEPARTED_VEHICLES_NUMBER = 0x73
+TL_RED_YELLOW_GREEN_STATE = 0x20
+
+
+class SimulationError(RuntimeError):
+    """SUMO failed to start or failed mid-episode; the message carries SUMO's own words."""
+
+
+class BackendInUseError(SimulationError):
+    """A second libsumo simulation was opened in a process that already runs one."""
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleState:
+    """One tracked vehicle (EMS or CAV) in one step. Distances in m, speeds in m/s."""
+
+    x: float  # corridor coordinate: m upstream of stop line 1 (negative: downstream of it)
+    speed: float
+    lane: int  # lane index, 0 = right
+    lane_id: str
+    accel: float  # m/s^2, SUMO's acceleration in the last step
+    leader_gap: float | None = None  # bumper-to-bumper gap minus minGap, None: no leader in range
+    leader_speed: float | None = None
+    follower_gap: float | None = None
+    follower_speed: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Crossing:
+    intersection: int  # 0-based index along the corridor
+    lane: int
+    veh_id: str
+    time: float  # s, interpolated moment the front bumper reached the stop-line detector
+
+
+@dataclass(frozen=True, slots=True)
+class Collision:
+    collider: str
+    victim: str
+    kind: str
+    time: float
+
+
+@dataclass(frozen=True, slots=True)
+class Snapshot:
+    """Everything the env, observations, rewards and metrics read about one step."""
+
+    time: float  # s since t0 (the corridor green onset at intersection 1)
+    vehicles: Mapping[str, VehicleState]  # tracked vehicles still in the network
+    signals: tuple[str, ...]  # corridor through-movement state per intersection: 'G', 'y' or 'r'
+    crossings: tuple[Crossing, ...]  # stop-line crossings during this step
+    collisions: tuple[Collision, ...]  # collisions SUMO detected during this step
+    teleports: int  # teleports started this step (should stay 0: teleporting is off)
+    arrived: tuple[str, ...]  # tracked vehicles that left the network this step
+    departed: int  # vehicles inserted this step
+
+
+_LIBSUMO_OWNER: weakref.ref | None = None
+_SIGNAL = {"G": "G", "g": "G", "y": "y", "Y": "y"}  # anything else stops the corridor: 'r'
+
+
+def _sumo_binary(gui: bool) -> str:
+    import sumo
+
+    name = "sumo-gui" if gui else "sumo"
+    path = Path(sumo.SUMO_HOME) / "bin" / name
+    return str(path) if path.exists() else name
+
+
+class SumoSimulation:
+    """One SUMO simulation of a scenario's files.
+
+    ``backend="libsumo"`` (default, in-process, fast; one per process) or ``"traci"`` (a SUMO
+    subprocess per simulation; also what ``gui=True`` needs).
+    """
+
+    def __init__(
+        self,
+        cfg: ScenarioConfig,
+        files: ScenarioFiles,
+        backend: Backend = "libsumo",
+        gui: bool = False,
+        record_corridor: bool = False,
+    ) -> None:
+        if backend not in ("libsumo", "traci"):
+            raise ValueError(f"backend must be 'libsumo' or 'traci', got {backend!r}")
+        if gui and backend == "libsumo":
+            raise ValueError("gui=True needs backend='traci'")
+        self.cfg = cfg
+        self.files = files
+        self.geometry: CorridorGeometry = files.geometry
+        self.backend = backend
+        self.gui = gui
+        self.record_corridor = record_corridor
+        self._conn: Any = None
+        self._label = f"marl_ems_{id(self)}"
+        self._tracked: tuple[str, ...] = ()
+        self._commanded: set[str] = set()
+        self._t0 = 0.0
+        self._dt = cfg.sim.step_length
+        self._prev_time = 0.0
+        self._needs_restart = False
+        fd, log = tempfile.mkstemp(prefix="marl_ems_sumo_", suffix=".log")
+        os.close(fd)
+        self._log = Path(log)
+        self._det_ids = tuple(files.geometry.detectors)
+        self._det_meta = tuple(files.geometry.detectors[d] for d in self._det_ids)
+        self._tls = tuple(it.tls_id for it in files.geometry.intersections)
+        self._tls_link = tuple(it.link_indices[0] for it in files.geometry.intersections)
+        self._lane_x0 = files.geometry.lane_x0
+
+    # --- lifecycle ----------------------------------------------------------------------
+    def _args(self, seed: int) -> list[str]:
+        return [
+            _sumo_binary(self.gui),
+            "-n", str(self.files.net),
+            "-r", str(self.files.routes),
+            "-a", str(self.files.additional),
+            "--step-length", f"{self._dt}",
+            "--seed", str(int(seed)),  # never --random: it seeds from the clock
+            "--collision.action", "warn",  # never 'none': that hides collisions
+            "--collision.check-junctions", "true",
+            "--time-to-teleport", "-1",  # a jam stays a jam
+            "--default.action-step-length", f"{self._dt}",
+            "--no-step-log", "true",
+            "--no-warnings", "true",
+            "--error-log", str(self._log),
+        ]  # fmt: skip
+
+    def _start(self, seed: int) -> None:
+        global _LIBSUMO_OWNER
+        args = self._args(seed)
+        if self.backend == "libsumo":
+            owner = _LIBSUMO_OWNER() if _LIBSUMO_OWNER else None
+            if owner is not None and owner is not self and owner._conn is not None:
+                raise BackendInUseError(
+                    "libsumo runs one simulation per process and this process already has one "
+                    "open (a second start would silently restart the first). Close the other env, "
+                    "use one process per env (e.g. SuperSuit concat_vec_envs_v1 with "
+                    "num_cpus == num_envs), or pass backend='traci'."
+                )
+            import libsumo
+
+            self._exc_types: tuple[type[BaseException], ...] = (
+                libsumo.TraCIException,
+                libsumo.FatalTraCIError,
+            )
+            try:
+                if self._conn is None:
+                    libsumo.start(args)
+                else:
+                    libsumo.simulation.load(args[1:])
+            except self._exc_types as e:
+                self._conn = None
+                raise SimulationError(self._explain("SUMO failed to start", e)) from None
+            self._conn = libsumo
+            _LIBSUMO_OWNER = weakref.ref(self)
+        else:
+            import traci
+
+            self._exc_types = (traci.TraCIException, traci.FatalTraCIError)
+            if self._conn is not None:
+                self._close_conn()
+            try:
+                traci.start(args, label=self._label)
+            except self._exc_types + (OSError,) as e:
+                raise SimulationError(self._explain("SUMO failed to start", e)) from None
+            self._conn = traci.getConnection(self._label)
+
+    def _explain(self, what: str, e: BaseException) -> str:
+        try:
+            log = self._log.read_text(errors="replace").strip()
+        except OSError:
+            log = ""
+        return f"{what}: {log or e}"
+
+    def reset(self, seed: int, plan: StartPlan, extra_tracked: tuple[str, ...] = ()) -> Snapshot:
+        """Start a fresh simulation with ``--seed seed`` and the start state ``plan``."""
+        self._log.write_text("")
+        if self._needs_restart:
+            self._close_conn()
+            self._needs_restart = False
+        self._start(seed)
+        c = self._conn
+        try:
+            self._set_signals_at_t0()
+            for s in plan.spawns:
+                c.vehicle.add(
+                    s.veh_id, s.route, typeID=s.vtype, depart="now", departLane=str(s.lane),
+                    departPos=f"{s.depart_pos:.3f}", departSpeed="0",
+                )  # fmt: skip
+            self._tracked = tuple(s.veh_id for s in plan.spawns if s.vtype != "human")
+            self._tracked += tuple(v for v in extra_tracked if v not in self._tracked)
+            self._commanded = set()
+            self._t0 = c.simulation.getTime()
+            self._prev_time = self._t0
+            c.simulationStep()  # inserts the standing queues; they move from the next step on
+            self._subscribe(plan)
+            return self._read()
+        except self._exc_types as e:
+            self._needs_restart = True
+            raise SimulationError(
+                self._explain("SUMO failed while placing the start state", e)
+            ) from None
+
+    def _set_signals_at_t0(self) -> None:
+        """Corridor green at intersection 1 starts now (t0); intersection 2 after offset_2."""
+        c = self._conn
+        for k, it in enumerate(self.geometry.intersections):
+            offset = self.cfg.signals.offset_2 if k == 1 else 0.0
+            phases = c.trafficlight.getAllProgramLogics(it.tls_id)[0].phases
+            durations = [p.duration for p in phases]
+            cycle = sum(durations)
+            # Time into the cycle (counted from the corridor green onset) at t0.
+            into = (-offset) % cycle
+            p = it.green_phase
+            while into >= durations[p] - 1e-9:
+                into -= durations[p]
+                p = (p + 1) % len(durations)
+            c.trafficlight.setPhase(it.tls_id, p)
+            c.trafficlight.setPhaseDuration(it.tls_id, durations[p] - into)
+
+    def _subscribe(self, plan: StartPlan) -> None:
+        c = self._conn
+        r = self.cfg.agents.sensor_range
+        cav_vars = [VAR_SPEED, VAR_LANE_ID, VAR_LANE_INDEX, VAR_LANEPOSITION, VAR_ACCELERATION,
+                    VAR_LEADER, VAR_FOLLOWER]  # fmt: skip
+        other_vars = [VAR_SPEED, VAR_LANE_ID, VAR_LANE_INDEX, VAR_LANEPOSITION, VAR_ACCELERATION]
+        # libsumo takes the look-ahead distance as a plain float, traci as a packed ("d", value).
+        dist: Any = r if self.backend == "libsumo" else ("d", r)
+        for vid in self._tracked:
+            if vid.startswith("cav_"):
+                c.vehicle.subscribe(
+                    vid, cav_vars, parameters={VAR_LEADER: dist, VAR_FOLLOWER: dist}
+                )
+                # The CAV has longitudinal control only (as in the paper): it keeps its lane.
+                c.vehicle.setLaneChangeMode(vid, 0)
+            else:
+                c.vehicle.subscribe(vid, other_vars)
+        for tls in self._tls:
+            c.trafficlight.subscribe(tls, [TL_RED_YELLOW_GREEN_STATE])
+        c.simulation.subscribe(
+            [
+                VAR_TELEPORT_STARTING_VEHICLES_NUMBER,
+                VAR_ARRIVED_VEHICLES_IDS,
+                VAR_DEPARTED_VEHICLES_NUMBER,
+            ]
+        )
+
+    def step(self, accelerations: Mapping[str, float | None]) -> Snapshot:
+        """Apply CAV accelerations (m/s^2; None or absent: SUMO's own IDM) and advance one step.
+
+        A command becomes a target speed v + a*dt that SUMO still caps by its safe speed,
+        the vType's accel/decel limits and red lights (speed mode 31), so commands cannot make
+        a CAV hit its leader or run a red light.
+        """
+        if self._conn is None or self._needs_restart:
+            raise SimulationError("the simulation is not running: call reset() first")
+        c = self._conn
+        try:
+            for vid, a in accelerations.items():
+                state = self._last.vehicles.get(vid)
+                if state is None:
+                    continue
+                if a is None:
+                    if vid in self._commanded:
+                        c.vehicle.setSpeed(vid, -1.0)  # hand control back to SUMO's model
+                        self._commanded.discard(vid)
+                    continue
+                c.vehicle.setSpeed(vid, max(0.0, state.speed + a * self._dt))
+                self._commanded.add(vid)
+            c.simulationStep()
+            return self._read()
+        except self._exc_types as e:
+            self._needs_restart = True
+            raise SimulationError(
+                self._explain(f"SUMO failed at t = {self._prev_time - self._t0:.1f} s", e)
+            ) from None
+
+    def _read(self) -> Snapshot:
+        c = self._conn
+        now = c.simulation.getTime() - self._t0
+        subs = c.vehicle.getAllSubscriptionResults()
+        lane_x0 = self._lane_x0
+        vehicles: dict[str, VehicleState] = {}
+        for vid in self._tracked:
+            r = subs.get(vid)
+            if r is None:
+                continue
+            lane_id = r[VAR_LANE_ID]
+            x0 = lane_x0.get(lane_id)
+            x = (x0 - r[VAR_LANEPOSITION]) if x0 is not None else math.nan
+            lg = ls = fg = fs = None
+            lead = r.get(VAR_LEADER)
+            if lead:  # libsumo: None or ('', -1) when there is no leader
+                lid, gap = lead
+                if lid:
+                    lg, ls = gap, c.vehicle.getSpeed(lid)
+            fol = r.get(VAR_FOLLOWER)
+            if fol:  # ('', -1.0) when there is no follower
+                fid, gap = fol
+                if fid:
+                    fg, fs = gap, c.vehicle.getSpeed(fid)
+            vehicles[vid] = VehicleState(
+                x, r[VAR_SPEED], r[VAR_LANE_INDEX], lane_id, r[VAR_ACCELERATION], lg, ls, fg, fs
+            )
+        crossings: list[Crossing] = []
+        prev = self._prev_time
+        # Read directly: libsumo returns vehicle data subscriptions as an opaque TraCIResult.
+        for det_id, (k, lane) in zip(self._det_ids, self._det_meta, strict=True):
+            for data in c.inductionloop.getVehicleData(det_id):
+                entry = data[2]
+                if entry > prev + 1e-9:
+                    crossings.append(Crossing(k, lane, data[0], entry - self._t0))
+        tls = c.trafficlight.getAllSubscriptionResults()
+        signals = tuple(
+            _SIGNAL.get(tls[t][TL_RED_YELLOW_GREEN_STATE][i], "r")
+            for t, i in zip(self._tls, self._tls_link, strict=True)
+        )
+        sim = c.simulation.getSubscriptionResults()
+        collisions = tuple(
+            Collision(col.collider, col.victim, col.type, now)
+            for col in c.simulation.getCollisions()
+        )
+        tracked_arrived = tuple(v for v in sim[VAR_ARRIVED_VEHICLES_IDS] if v in self._tracked)
+        snap = Snapshot(
+            time=now,
+            vehicles=vehicles,
+            signals=signals,
+            crossings=tuple(crossings),
+            collisions=collisions,
+            teleports=sim[VAR_TELEPORT_STARTING_VEHICLES_NUMBER],
+            arrived=tracked_arrived,
+            departed=sim[VAR_DEPARTED_VEHICLES_NUMBER],
+        )
+        self._prev_time = now + self._t0
+        self._last = snap
+        return snap
+
+    def raw_step(self) -> None:
+        """Advance SUMO one step without reading anything (for benchmarks of raw stepping)."""
+        self._conn.simulationStep()
+
+    # --- close --------------------------------------------------------------------------
+    def _close_conn(self) -> None:
+        global _LIBSUMO_OWNER
+        if self._conn is None:
+            return
+        with contextlib.suppress(Exception):  # closing a broken SUMO must not raise
+            self._conn.close()
+        self._conn = None
+        if self.backend == "libsumo" and _LIBSUMO_OWNER is not None and _LIBSUMO_OWNER() is self:
+            _LIBSUMO_OWNER = None
+
+    def close(self) -> None:
+        self._close_conn()
+        self._log.unlink(missing_ok=True)
+
+    def __del__(self) -> None:
+        with contextlib.suppress(Exception):
+            self.close()

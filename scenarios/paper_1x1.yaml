@@ -1,0 +1,45 @@
+# The paper's single-intersection setup (Suo, Jayawardana, Wu, IEEE T-ITS): a 1x1 grid, one CAV.
+name: paper_1x1
+description: "1x1 grid, one fixed-time signal, one CAV next to the EMS vehicle (paper, Sec. VI)"
+network:
+  intersections: 1        # one corridor signal (1x1 grid)
+  lanes: 2                # lanes per approach
+  approach_length: 175.0  # m, lane length from the upstream junction to the stop line
+  speed_limit: 15.0       # m/s, non-EMS vehicles
+signals:
+  green: 31.0             # s, each direction
+  yellow: 6.0             # s, then red (a direction is red for green + yellow = 37 s)
+  offset_2: 0.0           # s, (1x2 only)
+vehicles:
+  car_follow_model: IDM   # humans (and an uncommanded CAV): SUMO's native IDM, as Flow used
+  accel: 3.0              # m/s^2, every vehicle
+  decel: 3.0              # m/s^2, every vehicle
+  tau: 1.0                # s, desired time headway (Flow's default)
+  length: 5.0             # m
+  min_gap: 2.5            # m; jam spacing = length + min_gap = 7.5 m
+  speed_dev: 0.1          # spread of humans' desired speed (what makes seeds differ)
+  ems_speed: 35.0         # m/s, EMS desired speed
+  ems_mode: plain         # plain: obeys signals (paper); bluelight: SUMO's bluelight device
+demand:
+  corridor_inflow: 1000.0 # veh/h entering the corridor, both lanes together
+  cross_inflow: 0.0       # veh/h per cross-street direction (0 as in the authors' code)
+  queue_slots: 12         # standing vehicles per lane before intersection 1 at t0 (7.5 m apart)
+  downstream_queue_slots: 0  # no second intersection
+sim:
+  step_length: 0.5        # s
+  horizon: 600            # steps (300 s)
+  end_on_clear: true      # end once the EMS vehicle and the CAV have passed the last signal
+agents:
+  num_cavs: 1             # CAVs in the left lane (agents cav_0 ..)
+  cav_spacing_slots: 3    # extra CAVs stand this many slots behind the previous one
+  v2v_range: 300.0        # m, r: EMS data reach the CAV only within this distance
+  sensor_range: 100.0     # m, leader/follower sensing
+  max_accel: 3.0          # m/s^2, action 1.0 = this acceleration
+reward:                   # paper Table I (single intersection)
+  nu1: 0.1
+  nu2: 0.9
+  nu3: 0.0
+  nu4: 1.0
+start:                    # the (x_a, d) setting at t0, m from stop line 1; a [low, high] pair samples
+  x_a: 40.0               # CAV, left lane (no negative x_a in 1x1)
+  d: 60.0                 # EMS vehicle, right lane
