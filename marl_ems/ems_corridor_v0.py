@@ -168,6 +168,11 @@ class EmsCorridorEnv(ParallelEnv):
     def start_plan(self) -> StartPlan | None:
         return self._plan
 
+    @property
+    def sumo_seed(self) -> int:
+        """The explicit --seed of the current episode's SUMO run."""
+        return self._sumo_seed
+
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
         if seed is not None or self._rng is None:
             self._rng = np.random.default_rng(seed)
@@ -182,12 +187,15 @@ class EmsCorridorEnv(ParallelEnv):
         self._sumo_seed = int(options.get("sumo_seed", self._rng.integers(0, 2**31 - 1)))
         self._plan = plan_start(self.cfg, x_a, d)
         if self._sim is None:
+            g = self.files.geometry
+            self._exit_x = g.lane_x0[f"{g.last_exit_edge}_0"]
             self._sim = SumoSimulation(
                 self.cfg, self.files, backend=self.backend, gui=self.render_mode == "human"
             )
         self.agents = self.possible_agents[:]
         self._steps = 0
         self._collisions = 0
+        self._x_a_of = dict(zip(self.possible_agents, self._plan.x_a, strict=True))
         self._snapshot = self._sim.reset(self._sumo_seed, self._plan)
         self.episode_snapshots = [self._snapshot] if self.record else []
         obs = {a: observe(self._snapshot, a, self.cfg) for a in self.agents}
@@ -201,27 +209,32 @@ class EmsCorridorEnv(ParallelEnv):
     def step(self, actions: dict[str, Any]):
         if self._snapshot is None or not self.agents:
             raise RuntimeError("call reset() before step() (the episode has ended)")
+        # Hot path: plain-float clipping, one pass over the agents.
         limit = self.cfg.agents.max_accel
         accel: dict[str, float | None] = {}
         for a in self.agents:
             act = actions.get(a)
             if act is None:
                 accel[a] = None
-            else:
-                accel[a] = (
-                    float(np.clip(np.asarray(act, dtype=np.float64).reshape(-1)[0], -1, 1)) * limit
-                )
+                continue
+            u = float(act[0] if hasattr(act, "__len__") else act)
+            accel[a] = (1.0 if u > 1.0 else (u if u >= -1.0 else -1.0)) * limit
         snap = self._sim.step(accel)
         self._snapshot = snap
         self._steps += 1
-        self._collisions += len(snap.collisions)
+        if snap.collisions:
+            self._collisions += len(snap.collisions)
         if self.record:
             self.episode_snapshots.append(snap)
         agents = self.agents
-        obs = {a: observe(snap, a, self.cfg) for a in agents}
-        rewards = {a: cav_reward(snap, a, self.cfg.reward) for a in agents}
-        cleared = self.cfg.sim.end_on_clear and self._all_passed(snap)
-        truncated = self._steps >= self.cfg.sim.horizon and not cleared
+        cfg = self.cfg
+        obs = {}
+        rewards = {}
+        for a in agents:
+            obs[a] = observe(snap, a, cfg)
+            rewards[a] = cav_reward(snap, a, cfg.reward)
+        cleared = cfg.sim.end_on_clear and self._all_passed(snap)
+        truncated = self._steps >= cfg.sim.horizon and not cleared
         terminations = dict.fromkeys(agents, cleared)
         truncations = dict.fromkeys(agents, truncated)
         infos = self._infos(snap)
@@ -235,32 +248,22 @@ class EmsCorridorEnv(ParallelEnv):
             return True
         return state.x <= self._exit_x
 
-    @property
-    def _exit_x(self) -> float:
-        g = self.files.geometry
-        return g.lane_x0[f"{g.last_exit_edge}_0"]
-
     def _all_passed(self, snap: Snapshot) -> bool:
         return self._passed_last(snap, EMS_ID) and all(
             self._passed_last(snap, a) for a in self.possible_agents
         )
 
     def _infos(self, snap: Snapshot) -> dict[str, dict[str, Any]]:
-        plan = self._plan
-        ems_passed = self._passed_last(snap, EMS_ID)
-        return {
-            a: {
-                "active": a in snap.vehicles,
-                "x_a": plan.x_a[i],
-                "d": plan.d,
-                "t": snap.time,
-                "ems_passed": ems_passed,
-                "collisions": self._collisions,
-                "sumo_seed": self._sumo_seed,
-            }
-            for i, a in enumerate(self.possible_agents)
-            if a in self.agents
+        base = {
+            "d": self._plan.d,
+            "t": snap.time,
+            "ems_passed": self._passed_last(snap, EMS_ID),
+            "collisions": self._collisions,
+            "sumo_seed": self._sumo_seed,
         }
+        x_a = self._x_a_of
+        present = snap.vehicles
+        return {a: {"active": a in present, "x_a": x_a[a], **base} for a in self.agents}
 
     def render(self) -> None:
         """With render_mode="human" the sumo-gui window shows the simulation as it steps."""

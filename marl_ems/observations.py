@@ -37,30 +37,36 @@ NO_LEADER = (1.0, 1.0)  # (v_lead, h_lead), scaled
 NO_FOLLOWER = (0.0, 1.0)  # (v_follower, h_follower), scaled
 
 
+def _clip(v: float, lo: float, hi: float) -> float:
+    # Also maps nan (a vehicle on a lane outside the corridor map) to lo.
+    return hi if v > hi else (v if v >= lo else lo)
+
+
 def observe(snapshot: Snapshot, agent: str, cfg: ScenarioConfig) -> np.ndarray:
     """Observation of CAV ``agent``; all zeros when it is not in the network."""
-    obs = np.zeros(len(OBS_FEATURES), dtype=np.float32)
     me = snapshot.vehicles.get(agent)
     if me is None:
-        return obs
+        return np.zeros(len(OBS_FEATURES), dtype=np.float32)
+    # Plain floats, one array at the end: ~4x cheaper than numpy ops on a 10-vector.
     vs = cfg.vehicles.ems_speed
     rng = cfg.agents.sensor_range
     if me.leader_gap is None:
-        obs[0], obs[1] = NO_LEADER
+        v_lead, h_lead = NO_LEADER
     else:
-        obs[0], obs[1] = me.leader_speed / vs, me.leader_gap / rng
+        v_lead, h_lead = _clip(me.leader_speed / vs, 0, 1), _clip(me.leader_gap / rng, 0, 1)
     if me.follower_gap is None:
-        obs[2], obs[3] = NO_FOLLOWER
+        v_fol, h_fol = NO_FOLLOWER
     else:
-        obs[2], obs[3] = me.follower_speed / vs, me.follower_gap / rng
+        v_fol, h_fol = _clip(me.follower_speed / vs, 0, 1), _clip(me.follower_gap / rng, 0, 1)
+    v_ev = l_ev = p_ev = in_range = 0.0
     ems = snapshot.vehicles.get(EMS_ID)
     if ems is not None and abs(ems.x - me.x) < cfg.agents.v2v_range:
-        obs[4] = ems.speed / vs
-        obs[5] = ems.lane / max(cfg.network.lanes - 1, 1)
-        obs[6] = ems.x / POSITION_SCALE_M
-        obs[9] = 1.0
-    obs[7] = me.speed / vs
-    obs[8] = me.x / POSITION_SCALE_M
-    np.clip(obs, OBS_LOW, OBS_HIGH, out=obs)
-    # A vehicle on a lane outside the corridor map has x = nan; clip keeps nan, so zero it.
-    return np.nan_to_num(obs, copy=False, nan=0.0)
+        v_ev = _clip(ems.speed / vs, 0, 1)
+        l_ev = _clip(ems.lane / max(cfg.network.lanes - 1, 1), 0, 1)
+        p_ev = _clip(ems.x / POSITION_SCALE_M, -3, 3)
+        in_range = 1.0
+    return np.array(
+        [v_lead, h_lead, v_fol, h_fol, v_ev, l_ev, p_ev, _clip(me.speed / vs, 0, 1),
+         _clip(me.x / POSITION_SCALE_M, -3, 3), in_range],
+        dtype=np.float32,
+    )  # fmt: skip

@@ -13,9 +13,8 @@ import os
 import tempfile
 import weakref
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 from marl_ems.config import ScenarioConfig
 from marl_ems.network import CorridorGeometry, ScenarioFiles
@@ -32,10 +31,6 @@ VAR_LANEPOSITION = 0x56
 VAR_LEADER = 0x68
 VAR_FOLLOWER = 0x78
 VAR_ACCELERATION = 0x72
-VAR_TELEPORT_STARTING_VEHICLES_NUMBER = 0x75
-VAR_ARRIVED_VEHICLES_IDS = 0x7A
-VAR_DEPARTED_VEHICLES_NUMBER = 0x73
-TL_RED_YELLOW_GREEN_STATE = 0x20
 
 
 class SimulationError(RuntimeError):
@@ -46,8 +41,7 @@ class BackendInUseError(SimulationError):
     """A second libsumo simulation was opened in a process that already runs one."""
 
 
-@dataclass(frozen=True, slots=True)
-class VehicleState:
+class VehicleState(NamedTuple):
     """One tracked vehicle (EMS or CAV) in one step. Distances in m, speeds in m/s."""
 
     x: float  # corridor coordinate: m upstream of stop line 1 (negative: downstream of it)
@@ -61,24 +55,21 @@ class VehicleState:
     follower_speed: float | None = None
 
 
-@dataclass(frozen=True, slots=True)
-class Crossing:
+class Crossing(NamedTuple):
     intersection: int  # 0-based index along the corridor
     lane: int
     veh_id: str
     time: float  # s, interpolated moment the front bumper reached the stop-line detector
 
 
-@dataclass(frozen=True, slots=True)
-class Collision:
+class Collision(NamedTuple):
     collider: str
     victim: str
     kind: str
     time: float
 
 
-@dataclass(frozen=True, slots=True)
-class Snapshot:
+class Snapshot(NamedTuple):
     """Everything the env, observations, rewards and metrics read about one step."""
 
     time: float  # s since t0 (the corridor green onset at intersection 1)
@@ -135,6 +126,7 @@ class SumoSimulation:
         self._t0 = 0.0
         self._dt = cfg.sim.step_length
         self._prev_time = 0.0
+        self._steps = 0
         self._needs_restart = False
         fd, log = tempfile.mkstemp(prefix="marl_ems_sumo_", suffix=".log")
         os.close(fd)
@@ -190,6 +182,8 @@ class SumoSimulation:
                 self._conn = None
                 raise SimulationError(self._explain("SUMO failed to start", e)) from None
             self._conn = libsumo
+            # libsumo.simulationStep also manages traci-style step listeners; skip that layer.
+            self._advance = libsumo.simulation.step
             _LIBSUMO_OWNER = weakref.ref(self)
         else:
             import traci
@@ -202,6 +196,7 @@ class SumoSimulation:
             except self._exc_types + (OSError,) as e:
                 raise SimulationError(self._explain("SUMO failed to start", e)) from None
             self._conn = traci.getConnection(self._label)
+            self._advance = self._conn.simulationStep
 
     def _explain(self, what: str, e: BaseException) -> str:
         try:
@@ -230,8 +225,10 @@ class SumoSimulation:
             self._commanded = set()
             self._t0 = c.simulation.getTime()
             self._prev_time = self._t0
+            self._steps = 0
             c.simulationStep()  # inserts the standing queues; they move from the next step on
             self._subscribe(plan)
+            self._bind()
             return self._read()
         except self._exc_types as e:
             self._needs_restart = True
@@ -273,15 +270,6 @@ class SumoSimulation:
                 c.vehicle.setLaneChangeMode(vid, 0)
             else:
                 c.vehicle.subscribe(vid, other_vars)
-        for tls in self._tls:
-            c.trafficlight.subscribe(tls, [TL_RED_YELLOW_GREEN_STATE])
-        c.simulation.subscribe(
-            [
-                VAR_TELEPORT_STARTING_VEHICLES_NUMBER,
-                VAR_ARRIVED_VEHICLES_IDS,
-                VAR_DEPARTED_VEHICLES_NUMBER,
-            ]
-        )
 
     def step(self, accelerations: Mapping[str, float | None]) -> Snapshot:
         """Apply CAV accelerations (m/s^2; None or absent: SUMO's own IDM) and advance one step.
@@ -305,7 +293,7 @@ class SumoSimulation:
                     continue
                 c.vehicle.setSpeed(vid, max(0.0, state.speed + a * self._dt))
                 self._commanded.add(vid)
-            c.simulationStep()
+            self._advance()
             return self._read()
         except self._exc_types as e:
             self._needs_restart = True
@@ -313,11 +301,41 @@ class SumoSimulation:
                 self._explain(f"SUMO failed at t = {self._prev_time - self._t0:.1f} s", e)
             ) from None
 
-    def _read(self) -> Snapshot:
+    def _bind(self) -> None:
+        """Bound SUMO getters, looked up once per episode rather than per step."""
         c = self._conn
-        now = c.simulation.getTime() - self._t0
-        subs = c.vehicle.getAllSubscriptionResults()
+        self._get_vehicles = c.vehicle.getAllSubscriptionResults
+        self._get_speed = c.vehicle.getSpeed
+        self._get_loop = c.inductionloop.getVehicleData
+        self._get_tls = c.trafficlight.getRedYellowGreenState
+        self._get_next_switch = c.trafficlight.getNextSwitch
+        self._signal_cache: list[str] = [""] * len(self._tls)
+        self._signal_valid_until = [-1.0] * len(self._tls)
+        self._get_teleports = c.simulation.getStartingTeleportNumber
+        self._get_arrived = c.simulation.getArrivedIDList
+        self._get_departed = c.simulation.getDepartedNumber
+        self._get_colliding = c.simulation.getCollidingVehiclesNumber
+        self._loops = tuple(
+            (d, k, lane) for d, (k, lane) in zip(self._det_ids, self._det_meta, strict=True)
+        )
+        self._tls_pairs = tuple(zip(self._tls, self._tls_link, strict=True))
+
+    def _signals(self, sim_time: float) -> list[str]:
+        # A fixed-time plan changes state only at its switch times: re-read only then.
+        cache, until = self._signal_cache, self._signal_valid_until
+        for k, (tls, link) in enumerate(self._tls_pairs):
+            if sim_time >= until[k] - 1e-9:
+                cache[k] = _SIGNAL.get(self._get_tls(tls)[link], "r")
+                until[k] = self._get_next_switch(tls)
+        return cache
+
+    def _read(self) -> Snapshot:
+        # Per-step hot path (the env's cost next to SUMO's): keep it to plain loops.
+        self._steps += 1
+        now = self._steps * self._dt  # s since t0; exact, and saves a call per step
+        subs = self._get_vehicles()
         lane_x0 = self._lane_x0
+        get_speed = self._get_speed
         vehicles: dict[str, VehicleState] = {}
         for vid in self._tracked:
             r = subs.get(vid)
@@ -328,54 +346,52 @@ class SumoSimulation:
             x = (x0 - r[VAR_LANEPOSITION]) if x0 is not None else math.nan
             lg = ls = fg = fs = None
             lead = r.get(VAR_LEADER)
-            if lead:  # libsumo: None or ('', -1) when there is no leader
-                lid, gap = lead
-                if lid:
-                    lg, ls = gap, c.vehicle.getSpeed(lid)
+            if lead and lead[0]:  # libsumo: None or ('', -1) when there is no leader
+                lg, ls = lead[1], get_speed(lead[0])
             fol = r.get(VAR_FOLLOWER)
-            if fol:  # ('', -1.0) when there is no follower
-                fid, gap = fol
-                if fid:
-                    fg, fs = gap, c.vehicle.getSpeed(fid)
+            if fol and fol[0]:  # ('', -1.0) when there is no follower
+                fg, fs = fol[1], get_speed(fol[0])
             vehicles[vid] = VehicleState(
                 x, r[VAR_SPEED], r[VAR_LANE_INDEX], lane_id, r[VAR_ACCELERATION], lg, ls, fg, fs
             )
         crossings: list[Crossing] = []
-        prev = self._prev_time
-        # Read directly: libsumo returns vehicle data subscriptions as an opaque TraCIResult.
-        for det_id, (k, lane) in zip(self._det_ids, self._det_meta, strict=True):
-            for data in c.inductionloop.getVehicleData(det_id):
-                entry = data[2]
-                if entry > prev + 1e-9:
-                    crossings.append(Crossing(k, lane, data[0], entry - self._t0))
-        tls = c.trafficlight.getAllSubscriptionResults()
-        signals = tuple(
-            _SIGNAL.get(tls[t][TL_RED_YELLOW_GREEN_STATE][i], "r")
-            for t, i in zip(self._tls, self._tls_link, strict=True)
-        )
-        sim = c.simulation.getSubscriptionResults()
-        collisions = tuple(
-            Collision(col.collider, col.victim, col.type, now)
-            for col in c.simulation.getCollisions()
-        )
-        tracked_arrived = tuple(v for v in sim[VAR_ARRIVED_VEHICLES_IDS] if v in self._tracked)
+        prev = self._prev_time + 1e-9
+        t0 = self._t0
+        # Loops, signals and counters are read by direct getters: in libsumo a getter costs
+        # ~0.1-0.2 us, a fifth of reading a subscription result (and loop data subscriptions
+        # come back as an opaque TraCIResult). Vehicles, the bulk, come by subscription.
+        get_loop = self._get_loop
+        for det_id, k, lane in self._loops:
+            for data in get_loop(det_id):
+                if data[2] > prev:  # entry time within this step: a new crossing
+                    crossings.append(Crossing(k, lane, data[0], data[2] - t0))
+        signals = tuple(self._signals(t0 + now))
+        collisions: tuple[Collision, ...] = ()
+        if self._get_colliding():
+            collisions = tuple(
+                Collision(col.collider, col.victim, col.type, now)
+                for col in self._conn.simulation.getCollisions()
+            )
+        arrived = self._get_arrived()
+        if arrived:
+            arrived = tuple([v for v in arrived if v in self._tracked])
         snap = Snapshot(
-            time=now,
-            vehicles=vehicles,
-            signals=signals,
-            crossings=tuple(crossings),
-            collisions=collisions,
-            teleports=sim[VAR_TELEPORT_STARTING_VEHICLES_NUMBER],
-            arrived=tracked_arrived,
-            departed=sim[VAR_DEPARTED_VEHICLES_NUMBER],
+            now,
+            vehicles,
+            signals,
+            tuple(crossings),
+            collisions,
+            self._get_teleports(),
+            arrived,
+            self._get_departed(),
         )
-        self._prev_time = now + self._t0
+        self._prev_time = t0 + now
         self._last = snap
         return snap
 
     def raw_step(self) -> None:
         """Advance SUMO one step without reading anything (for benchmarks of raw stepping)."""
-        self._conn.simulationStep()
+        self._advance()
 
     # --- close --------------------------------------------------------------------------
     def _close_conn(self) -> None:

@@ -1,0 +1,87 @@
+"""Benchmarks that print figures (never timed tests).
+
+``bench_env``: env steps/s over 600-step episodes next to raw libsumo stepping of the same
+generated scenario and start state, measured in the same process, and the env's reset time.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+
+from marl_ems.config import load_scenario
+from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+from marl_ems.network import build_scenario
+from marl_ems.sim import SumoSimulation
+from marl_ems.start_state import plan_start
+
+
+def _raw_rate(cfg, files, plan, episodes: int, steps: int) -> list[float]:
+    sim = SumoSimulation(cfg, files)
+    rates = []
+    try:
+        for ep in range(episodes):
+            sim.reset(1000 + ep, plan)
+            t = time.perf_counter()
+            for _ in range(steps):
+                sim.raw_step()
+            rates.append(steps / (time.perf_counter() - t))
+    finally:
+        sim.close()
+    return rates
+
+
+def _env_rate(
+    cfg, episodes: int, steps: int, command: float | None
+) -> tuple[list[float], list[float]]:
+    env = EmsCorridorEnv(cfg)
+    rates, resets = [], []
+    act = None if command is None else np.full(1, command, dtype=np.float32)
+    action = dict.fromkeys(env.possible_agents, act)
+    try:
+        env.reset(seed=0)  # the first reset starts SUMO; later ones reload it
+        for ep in range(episodes):
+            t = time.perf_counter()
+            env.reset(seed=1000 + ep)
+            resets.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            n = 0
+            while env.agents and n < steps:
+                env.step(action)
+                n += 1
+            rates.append(n / (time.perf_counter() - t))
+    finally:
+        env.close()
+    return rates, resets
+
+
+def bench_env(scenario: str = "paper_1x2", episodes: int = 5, steps: int = 600) -> dict[str, float]:
+    # Run the full horizon whatever happens, so both sides step the same 600 steps.
+    cfg = load_scenario(scenario, {"sim.end_on_clear": False, "sim.horizon": steps})
+    files = build_scenario(cfg)
+    plan = plan_start(cfg, cfg.start.x_a if isinstance(cfg.start.x_a, float) else 40.0, 60.0)
+    raw1 = _raw_rate(cfg, files, plan, episodes, steps)
+    # Idle actions (None: SUMO's IDM drives the CAV) give exactly the raw run's traffic, so the
+    # ratio is the env's own cost; a commanded run (a = +1 m/s^2, capped by SUMO's safe speed)
+    # adds the cost of setSpeed, on slightly different traffic.
+    env_rates, resets = _env_rate(cfg, episodes, steps, None)
+    cmd_rates, _ = _env_rate(cfg, episodes, steps, 1.0 / 3.0)
+    raw2 = _raw_rate(cfg, files, plan, episodes, steps)
+    raw = statistics.median(raw1 + raw2)
+    env_med = statistics.median(env_rates)
+    cmd_med = statistics.median(cmd_rates)
+    out = {
+        "raw_steps_per_s": raw,
+        "env_steps_per_s": env_med,
+        "ratio": env_med / raw,
+        "env_commanded_steps_per_s": cmd_med,
+        "reset_ms": 1000 * statistics.median(resets),
+    }
+    print(f"scenario {cfg.name}: {episodes} episodes x {steps} steps, medians")
+    print(f"  raw libsumo stepping          : {raw:8.0f} steps/s")
+    print(f"  env, idle actions (same traffic): {env_med:8.0f} steps/s   ({out['ratio']:.2f}x raw)")
+    print(f"  env, commanded CAV            : {cmd_med:8.0f} steps/s   ({cmd_med / raw:.2f}x raw)")
+    print(f"  env reset                     : {out['reset_ms']:8.1f} ms")
+    return out

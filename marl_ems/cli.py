@@ -1,0 +1,98 @@
+"""The ``marl-ems`` command. Thin: each subcommand calls one library function."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections.abc import Sequence
+
+from marl_ems.config import ConfigError, load_scenario, parse_override
+
+
+def _overrides(items: Sequence[str] | None) -> dict:
+    return dict(parse_override(s) for s in (items or []))
+
+
+def _fmt(t: float) -> str:
+    return "never" if math.isnan(t) else f"{t:6.1f} s"
+
+
+def cmd_rollout(args: argparse.Namespace) -> int:
+    from marl_ems.controllers import make_controller
+    from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+    from marl_ems.metrics import passage_times
+    from marl_ems.rollout import run_episode
+
+    cfg = load_scenario(args.scenario, _overrides(args.set))
+    controller = make_controller(args.controller)
+    env = EmsCorridorEnv(cfg, record=True, backend=args.backend)
+    try:
+        res = run_episode(env, controller, seed=args.seed, x_a=args.x_a, d=args.d)
+    finally:
+        env.close()
+    rec = res.record
+    print(
+        f"scenario {cfg.name}  controller {controller.name}  seed {args.seed}  "
+        f"SUMO --seed {rec.meta['sumo_seed']}"
+    )
+    print(f"x_a = {rec.meta['x_a'][0]:g} m   d = {rec.meta['d']:g} m   (snapped to queue slots)")
+    for vid in rec.tracks:
+        times = passage_times(rec, vid)
+        cols = "   ".join(f"int {k + 1}: {_fmt(t)}" for k, t in enumerate(times))
+        print(f"  {vid:6s} enters the road after  {cols}")
+    end = "all passed" if res.terminated else "horizon reached"
+    print(
+        f"steps {res.steps} ({end})   collisions {len(rec.collisions)}   "
+        f"reward {sum(res.total_reward.values()):.1f}   wall {res.wall_s * 1000:.0f} ms"
+    )
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from marl_ems.bench import bench_env
+
+    bench_env(args.scenario, episodes=args.episodes)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="marl-ems", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("rollout", help="run one episode and print a summary")
+    r.add_argument(
+        "--scenario", default="paper_1x2", help="name (paper_1x1, paper_1x2) or YAML path"
+    )
+    r.add_argument(
+        "--x-a", type=float, default=None, help="m from stop line 1 (negative: downstream)"
+    )
+    r.add_argument("--d", type=float, default=None, help="m from stop line 1, EMS vehicle")
+    r.add_argument("--controller", default="idle", help="idle | shockwave | rl:PATH")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--backend", choices=("libsumo", "traci"), default="libsumo")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario key")
+    r.set_defaults(func=cmd_rollout)
+
+    b = sub.add_parser("bench", help="env steps/s next to raw libsumo stepping, and reset time")
+    b.add_argument("--scenario", default="paper_1x2")
+    b.add_argument("--episodes", type=int, default=5)
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as e:
+        print(f"marl-ems: error: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:
+        print(f"marl-ems: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,69 @@
+"""Run one episode of the env under a controller and collect its record."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from marl_ems.controllers import Controller, EpisodeContext
+from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+from marl_ems.records import EpisodeRecord, record_from_snapshots
+from marl_ems.start_state import EMS_ID
+
+
+@dataclass
+class EpisodeResult:
+    record: EpisodeRecord
+    steps: int
+    terminated: bool
+    wall_s: float
+    total_reward: dict[str, float]
+
+
+def run_episode(
+    env: EmsCorridorEnv,
+    controller: Controller,
+    seed: int | None = None,
+    x_a: float | None = None,
+    d: float | None = None,
+) -> EpisodeResult:
+    """One episode; ``env`` must have been made with ``record=True``."""
+    if not env.record:
+        raise ValueError("run_episode needs an env made with record=True")
+    options = {k: v for k, v in (("x_a", x_a), ("d", d)) if v is not None}
+    t_start = time.perf_counter()
+    obs, infos = env.reset(seed=seed, options=options)
+    plan = env.start_plan
+    controller.reset(
+        EpisodeContext(
+            cfg=env.cfg,
+            agents=tuple(env.possible_agents),
+            x_a=plan.x_a,
+            d=plan.d,
+            stop_line_gap=env.files.geometry.stop_line_gap,
+        )
+    )
+    total = dict.fromkeys(env.possible_agents, 0.0)
+    steps, terminated = 0, False
+    while env.agents:
+        obs, rewards, terms, truncs, infos = env.step(controller.act(obs))
+        steps += 1
+        for a, r in rewards.items():
+            total[a] += r
+        terminated = any(terms.values())
+    wall = time.perf_counter() - t_start
+    rec = record_from_snapshots(
+        env.episode_snapshots,
+        env.files.geometry,
+        (EMS_ID, *env.possible_agents),
+        env.cfg.sim.step_length,
+    )
+    rec.meta = {
+        "x_a": list(plan.x_a),
+        "d": plan.d,
+        "sumo_seed": env.sumo_seed,
+        "steps": steps,
+        "terminated": terminated,
+        "controller": controller.name,
+    }
+    return EpisodeResult(rec, steps, terminated, wall, total)
