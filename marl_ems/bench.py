@@ -80,8 +80,10 @@ def bench_env(scenario: str = "paper_1x2", episodes: int = 5, steps: int = 600) 
         "reset_ms": 1000 * statistics.median(resets),
     }
     print(f"scenario {cfg.name}: {episodes} episodes x {steps} steps, medians")
-    print(f"  raw libsumo stepping          : {raw:8.0f} steps/s")
-    print(f"  env, idle actions (same traffic): {env_med:8.0f} steps/s   ({out['ratio']:.2f}x raw)")
-    print(f"  env, commanded CAV            : {cmd_med:8.0f} steps/s   ({cmd_med / raw:.2f}x raw)")
-    print(f"  env reset                     : {out['reset_ms']:8.1f} ms")
+    print(f"  raw libsumo stepping            : {raw:8.0f} steps/s")
+    print(f"  env, idle CAV (same traffic)    : {env_med:8.0f} steps/s   ({out['ratio']:.2f}x raw)")
+    print(
+        f"  env, commanded CAV              : {cmd_med:8.0f} steps/s   ({cmd_med / raw:.2f}x raw)"
+    )
+    print(f"  env reset                       : {out['reset_ms']:8.1f} ms")
     return out

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import sys
 import tempfile
 import weakref
 from collections.abc import Mapping
@@ -84,6 +85,22 @@ class Snapshot(NamedTuple):
 
 _LIBSUMO_OWNER: weakref.ref | None = None
 _SIGNAL = {"G": "G", "g": "G", "y": "y", "Y": "y"}  # anything else stops the corridor: 'r'
+
+
+@contextlib.contextmanager
+def _stderr_to(path: Path):
+    """Send this process's fd 2 to ``path`` for the block. libsumo prints the reason a start
+    failed to the C++ stderr and raises only "Process Error"; this is how the reason is kept."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with open(path, "ab") as fh:
+        os.dup2(fh.fileno(), 2)
+    try:
+        yield
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 def _sumo_binary(gui: bool) -> str:
@@ -174,10 +191,11 @@ class SumoSimulation:
                 libsumo.FatalTraCIError,
             )
             try:
-                if self._conn is None:
-                    libsumo.start(args)
-                else:
-                    libsumo.simulation.load(args[1:])
+                with _stderr_to(self._log):
+                    if self._conn is None:
+                        libsumo.start(args)
+                    else:
+                        libsumo.simulation.load(args[1:])
             except self._exc_types as e:
                 self._conn = None
                 raise SimulationError(self._explain("SUMO failed to start", e)) from None

@@ -1,0 +1,47 @@
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from conftest import ROOT
+
+
+def cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "marl_ems.cli", *args], capture_output=True, text=True, cwd=ROOT,
+        timeout=300,
+    )  # fmt: skip
+
+
+def test_rollout_prints_a_summary():
+    p = cli(
+        "rollout",
+        "--scenario",
+        "paper_1x2",
+        "--x-a",
+        "40",
+        "--d",
+        "60",
+        "--controller",
+        "idle",
+        "--seed",
+        "0",
+    )
+    assert p.returncode == 0, p.stderr
+    out = p.stdout
+    assert "x_a = 38.5 m   d = 61 m" in out
+    assert "ems    enters the road after  int 1:" in out and "int 2:" in out
+    assert "steps" in out and "wall" in out
+
+
+def test_rollout_bad_arguments_are_clear():
+    p = cli("rollout", "--scenario", "paper_1x1", "--x-a", "-40")
+    assert p.returncode == 2 and "downstream of intersection 1" in p.stderr
+    p = cli("rollout", "--controller", "nope")
+    assert p.returncode == 2 and "unknown controller 'nope'" in p.stderr
+    p = cli("rollout", "--scenario", "paper_7x7")
+    assert p.returncode == 2 and "unknown scenario 'paper_7x7'" in p.stderr
+    p = cli("rollout", "--set", "sim.horizon=-1")
+    assert p.returncode == 2 and "'sim.horizon' = -1 is outside" in p.stderr
+    p = cli("rollout", "--x-a", "abc")
+    assert p.returncode == 2 and "invalid float value" in p.stderr
