@@ -87,3 +87,30 @@ def bench_env(scenario: str = "paper_1x2", episodes: int = 5, steps: int = 600) 
     )
     print(f"  env reset                       : {out['reset_ms']:8.1f} ms")
     return out
+
+
+def bench_sweep(scenario: str = "paper_1x2", seeds: int = 5, workers: int = 2) -> dict[str, float]:
+    """Wall time of the default sweep (idle, shockwave, oracle x default grid x seeds) into a
+    temporary folder, worker start-up included."""
+    import json
+    import tempfile
+    from pathlib import Path
+
+    from marl_ems.evaluate import evaluate
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        path = evaluate(
+            scenario, ["idle", "shockwave", "oracle"], seeds=seeds, workers=workers, out=tmp,
+            progress=False,
+        )  # fmt: skip
+        wall = time.perf_counter() - t
+        m = json.loads((Path(path).parent / "manifest.json").read_text())
+    sims = m["rows_total"] * 2 // 3
+    out = {"wall_s": wall, "rows": m["rows_total"], "episodes_per_s": sims / wall}
+    print(
+        f"sweep {scenario}: {m['rows_total']} rows ({sims} simulated episodes of "
+        f"{m['config']['evaluation']['episode_steps']} steps + oracle) on {workers} workers: "
+        f"{wall:.1f} s, {out['episodes_per_s']:.1f} episodes/s"
+    )
+    return out

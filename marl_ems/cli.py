@@ -49,10 +49,44 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_bench(args: argparse.Namespace) -> int:
-    from marl_ems.bench import bench_env
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    import time
 
-    bench_env(args.scenario, episodes=args.episodes)
+    from marl_ems.evaluate import evaluate, sweep_summary
+
+    record: str | list[int] = args.record
+    if args.record not in ("none", "all"):
+        try:
+            record = [int(i) for i in args.record.split(",")]
+        except ValueError:
+            raise ValueError(
+                f"--record takes none, all or setting indices like 0,13; got {args.record!r}"
+            ) from None
+    t = time.perf_counter()
+    for scenario in args.scenario.split(","):
+        path = evaluate(
+            scenario,
+            args.controllers.split(","),
+            grid=args.grid,
+            seeds=args.seeds,
+            workers=args.workers,
+            out=args.out,
+            record=record,
+            overrides=_overrides(args.set),
+        )
+        print(f"{path}  ({path.parent / 'manifest.json'})")
+        print(sweep_summary(path))
+    print(f"wall {time.perf_counter() - t:.1f} s")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from marl_ems.bench import bench_env, bench_sweep
+
+    if args.sweep:
+        bench_sweep(args.scenario, seeds=args.seeds, workers=args.workers)
+    else:
+        bench_env(args.scenario, episodes=args.episodes)
     return 0
 
 
@@ -74,9 +108,27 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario key")
     r.set_defaults(func=cmd_rollout)
 
-    b = sub.add_parser("bench", help="env steps/s next to raw libsumo stepping, and reset time")
+    e = sub.add_parser("evaluate", help="sweep (x_a, d) settings x controllers x seeds")
+    e.add_argument("--scenario", default="paper_1x2", help="name(s), comma-separated, or YAML path")
+    e.add_argument(
+        "--controllers", default="idle,shockwave,oracle", help="idle,shockwave,oracle,rl:PATH"
+    )
+    e.add_argument("--grid", default="default", help="default | held_out | 'x_a,d;x_a,d;...'")
+    e.add_argument("--seeds", type=int, default=5)
+    e.add_argument("--workers", type=int, default=2, help="processes, one SUMO each")
+    e.add_argument("--out", default="results")
+    e.add_argument(
+        "--record", default="none", help="trajectories: none | all | setting indices 0,13"
+    )
+    e.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario key")
+    e.set_defaults(func=cmd_evaluate)
+
+    b = sub.add_parser("bench", help="env steps/s vs raw libsumo and reset time; or --sweep")
     b.add_argument("--scenario", default="paper_1x2")
     b.add_argument("--episodes", type=int, default=5)
+    b.add_argument("--sweep", action="store_true", help="time the default evaluation sweep instead")
+    b.add_argument("--seeds", type=int, default=5, help="with --sweep")
+    b.add_argument("--workers", type=int, default=2, help="with --sweep")
     b.set_defaults(func=cmd_bench)
     return p
 

@@ -65,6 +65,9 @@ class VehicleConfig:
     speed_dev: float = field(default=0.1, metadata=_rng(0.0, 0.5))  # humans' desired-speed spread
     ems_speed: float = field(default=35.0, metadata=_rng(0.0, 60.0, lo_open=True))  # m/s, desired
     ems_mode: Literal["plain", "bluelight"] = "plain"  # bluelight: SUMO's device, may pass red
+    # LC2013 lcSpeedGain of the EMS vehicle. SUMO's default 1 never takes the gap a holding CAV
+    # opens in these scenarios (SUMO 1.28); 10 does (see scenarios/*.yaml).
+    ems_lc_speed_gain: float = field(default=10.0, metadata=_rng(0.0, 1000.0))
 
 
 @dataclass(frozen=True)
@@ -114,6 +117,27 @@ class StartConfig:
 
 
 @dataclass(frozen=True)
+class ShockwaveConfig:
+    """The model-based controller's and the oracle's parameters (paper appendix)."""
+
+    U: float = field(default=15.0, metadata=_rng(0.0, 60.0, lo_open=True))  # m/s, traffic speed
+    V: float = field(default=35.0, metadata=_rng(0.0, 60.0, lo_open=True))  # m/s, EMS speed
+    w: float = field(default=10.0, metadata=_rng(0.0, 60.0, lo_open=True))  # m/s, discharge wave
+    speed_margin: float = field(default=0.9, metadata=_rng(0.0, 1.0, lo_open=True))  # v_cav factor
+
+
+Setting = tuple[float, float]  # (x_a, d) in m
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    grid: tuple[Setting, ...] = ()  # the default (x_a, d) settings of sweeps
+    held_out: tuple[Setting, ...] = ()  # settings for periodic evaluation during training
+    episode_steps: int = field(default=240, metadata=_rng(1, 100000))  # every eval episode runs all
+    base_seed: int = field(default=20240, metadata=_rng(0, 2**31 - 1))
+
+
+@dataclass(frozen=True)
 class ScenarioConfig:
     name: str = "custom"
     description: str = ""
@@ -125,6 +149,8 @@ class ScenarioConfig:
     agents: AgentConfig = field(default_factory=AgentConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     start: StartConfig = field(default_factory=StartConfig)
+    shockwave: ShockwaveConfig = field(default_factory=ShockwaveConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return _plain(dataclasses.asdict(self))
@@ -146,6 +172,15 @@ class ScenarioConfig:
     def downstream_slot_x(self, k: int) -> float:
         """x (negative) of slot k of the queue before intersection 2."""
         return -(self.stop_line_gap - QUEUE_FIRST_SLOT_M - k * self.slot_spacing)
+
+    def ems_slot_xs(self) -> list[float]:
+        """x of the right-lane queue slots before intersection 1 (where d can be)."""
+        return [self.upstream_slot_x(k) for k in range(self.demand.queue_slots)]
+
+    def cav_slot_xs(self) -> list[float]:
+        """x of the left-lane queue slots (where x_a can be), both queues in 1x2."""
+        down = self.demand.downstream_queue_slots if self.network.intersections >= 2 else 0
+        return [self.downstream_slot_x(k) for k in range(down)] + self.ems_slot_xs()
 
 
 # netgenerate's 2-lane 4-way junction: the straight internal lane is 20.8 m long
@@ -291,6 +326,16 @@ def _convert(value: Any, tp: Any, source: str, key: str, meta: dict) -> Any:
         return ConfigError(f"{source}: '{key}' {what}")
 
     origin = get_origin(tp)
+    if origin is tuple and len(get_args(tp)) == 2 and get_args(tp)[1] is Ellipsis:
+        # A list of (x_a, d) pairs.
+        if not isinstance(value, list | tuple):
+            raise fail(f"must be a list of [x_a, d] pairs, got {value!r}")
+        pairs = []
+        for i, item in enumerate(value):
+            if not isinstance(item, list | tuple) or len(item) != 2:
+                raise fail(f"item {i} must be an [x_a, d] pair, got {item!r}")
+            pairs.append(tuple(_convert(v, float, source, f"{key}[{i}]", {}) for v in item))
+        return tuple(pairs)
     if origin in (Union, types.UnionType):
         # StartValue: a number or a [low, high] pair.
         if isinstance(value, list | tuple):
@@ -391,63 +436,59 @@ def _values(v: StartValue) -> tuple[float, float]:
     return (v, v) if isinstance(v, float | int) else (float(v[0]), float(v[1]))
 
 
+def _near(x: float, slots: list[float], half: float) -> bool:
+    return any(abs(x - s) <= half + 1e-9 for s in slots)
+
+
+def _check_start_value(cfg: ScenarioConfig, source: str, key: str, value: StartValue) -> None:
+    """A fixed value must lie within half a slot of a queue slot; a range must hold a slot."""
+    half = cfg.slot_spacing / 2
+    slots = cfg.cav_slot_xs() if key.endswith("x_a") else cfg.ems_slot_xs()
+    where = (
+        "the left-lane queue slots" + (" (both queues)" if cfg.network.intersections == 2 else "")
+        if key.endswith("x_a")
+        else "the right-lane queue slots"
+    )
+    span = f"[{min(slots):g}, {max(slots):g}] m"
+    lo, hi = _values(value)
+    if lo == hi:
+        if not _near(lo, slots, half):
+            extra = ""
+            if lo < 0 and cfg.network.intersections == 1:
+                extra = "; negative x_a (downstream) needs network.intersections: 2"
+            raise ConfigError(
+                f"{source}: '{key}' = {value!r} is not at one of {where}, which span {span} "
+                f"every {cfg.slot_spacing:g} m{extra}"
+            )
+    elif not any(lo - half <= s <= hi + half for s in slots):
+        raise ConfigError(f"{source}: '{key}' range {list(value)} holds none of {where} ({span})")
+
+
 def validate(cfg: ScenarioConfig, source: str = "<config>") -> None:
     """Checks that need more than one field. Raises ConfigError naming the key."""
     n, dmd, veh = cfg.network, cfg.demand, cfg.vehicles
     spacing = cfg.slot_spacing
-    half = spacing / 2
-    max_up = cfg.upstream_slot_x(dmd.queue_slots - 1)
-    if max_up > n.approach_length - veh.length:
-        raise ConfigError(
-            f"{source}: 'demand.queue_slots' = {dmd.queue_slots} does not fit a "
-            f"{n.approach_length} m approach (at most {int((n.approach_length - veh.length - QUEUE_FIRST_SLOT_M) // spacing) + 1})"
-        )
-    if n.intersections == 2 and dmd.downstream_queue_slots:
-        max_dn = QUEUE_FIRST_SLOT_M + (dmd.downstream_queue_slots - 1) * spacing
-        if max_dn > n.approach_length - veh.length:
+    for key, slots in (
+        ("queue_slots", dmd.queue_slots),
+        ("downstream_queue_slots", dmd.downstream_queue_slots),
+    ):
+        if slots and QUEUE_FIRST_SLOT_M + (slots - 1) * spacing > n.approach_length - veh.length:
+            most = int((n.approach_length - veh.length - QUEUE_FIRST_SLOT_M) // spacing) + 1
             raise ConfigError(
-                f"{source}: 'demand.downstream_queue_slots' does not fit the approach"
+                f"{source}: 'demand.{key}' = {slots} does not fit a {n.approach_length:g} m "
+                f"approach at {spacing:g} m spacing (at most {most})"
             )
-    d_lo, d_hi = _values(cfg.start.d)
-    if d_lo < 0 or d_hi > max_up + half:
-        raise ConfigError(
-            f"{source}: 'start.d' must lie in [0, {max_up + half:g}] m (the right-lane queue of "
-            f"{dmd.queue_slots} slots), got {cfg.start.d!r}"
-        )
-    x_lo, x_hi = _values(cfg.start.x_a)
-    if x_hi > max_up + half:
-        raise ConfigError(
-            f"{source}: 'start.x_a' must be at most {max_up + half:g} m (the left-lane queue), got {cfg.start.x_a!r}"
-        )
-    if x_lo < 0:
-        if n.intersections == 1:
-            raise ConfigError(
-                f"{source}: 'start.x_a' = {cfg.start.x_a!r} is downstream of the only intersection; "
-                "negative x_a needs network.intersections: 2"
-            )
-        if dmd.downstream_queue_slots == 0:
-            raise ConfigError(
-                f"{source}: negative 'start.x_a' needs demand.downstream_queue_slots >= 1"
-            )
-        lowest = cfg.downstream_slot_x(0) - half
-        highest = cfg.downstream_slot_x(dmd.downstream_queue_slots - 1) + half
-        if x_lo < lowest or (x_hi < 0 and x_hi > highest):
-            raise ConfigError(
-                f"{source}: negative 'start.x_a' must lie in [{lowest:g}, {highest:g}] m (the queue "
-                f"before intersection 2, {dmd.downstream_queue_slots} slots), got {cfg.start.x_a!r}"
-            )
-        if x_hi >= 0 and x_lo < 0:
-            raise ConfigError(
-                f"{source}: a 'start.x_a' range may not span both sides of intersection 1; give "
-                "one side (sample the other in a second scenario)"
-            )
+    _check_start_value(cfg, source, "start.x_a", cfg.start.x_a)
+    _check_start_value(cfg, source, "start.d", cfg.start.d)
+    for key in ("grid", "held_out"):
+        for i, (x_a, d) in enumerate(getattr(cfg.evaluation, key)):
+            _check_start_value(cfg, source, f"evaluation.{key}[{i}] x_a", x_a)
+            _check_start_value(cfg, source, f"evaluation.{key}[{i}] d", d)
     ag = cfg.agents
-    extra = (ag.num_cavs - 1) * ag.cav_spacing_slots
-    slots = dmd.downstream_queue_slots if x_hi < 0 else dmd.queue_slots
-    if extra >= slots:
+    if (ag.num_cavs - 1) * ag.cav_spacing_slots >= dmd.queue_slots:
         raise ConfigError(
             f"{source}: 'agents.num_cavs' = {ag.num_cavs} CAVs spaced {ag.cav_spacing_slots} slots "
-            f"need more than the {slots} left-lane queue slots"
+            f"need more than the {dmd.queue_slots} left-lane queue slots"
         )
     if n.intersections == 1 and cfg.signals.offset_2 != 0:
         raise ConfigError(f"{source}: 'signals.offset_2' needs network.intersections: 2")

@@ -66,9 +66,12 @@ corridor's last intersection (``sim.end_on_clear``); truncation at ``sim.horizon
 ## Arguments
 
 ``parallel_env(scenario="paper_1x2", backend="libsumo", cache_dir=None, render_mode=None,
-**overrides)``: a scenario name or YAML path, and overrides by dotted (``"sim.horizon"``) or
-unique bare key (``horizon=100``). ``backend="traci"`` allows several envs in one process;
-``render_mode="human"`` opens sumo-gui (traci).
+record=False, record_corridor=False, sumo_args=(), **overrides)``: a scenario name or YAML
+path, and overrides by dotted (``"sim.horizon"``) or unique bare key (``horizon=100``).
+``backend="traci"`` allows several envs in one process; ``render_mode="human"`` opens sumo-gui
+(traci). ``record`` keeps the episode's snapshots in ``env.episode_snapshots`` (for metrics);
+``record_corridor`` adds every corridor vehicle to them (for time-space diagrams);
+``sumo_args`` are extra SUMO options.
 
 ## Version history
 
@@ -83,7 +86,7 @@ import gymnasium
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from marl_ems.config import ScenarioConfig, load_scenario
+from marl_ems.config import ConfigError, ScenarioConfig, load_scenario
 from marl_ems.network import ScenarioFiles, build_scenario
 from marl_ems.observations import OBS_HIGH, OBS_LOW, observe
 from marl_ems.rewards import cav_reward
@@ -108,6 +111,30 @@ def env(scenario: str | ScenarioConfig = "paper_1x2", **kwargs: Any):
     return parallel_to_aec(parallel_env(scenario, **kwargs))
 
 
+def _start_candidates(cfg: ScenarioConfig, which: str) -> list[float]:
+    """Queue slots a scenario's ``start`` value can give: the value itself, or every slot
+    inside a [low, high] range (sampled uniformly per episode; positions snap to slots anyway)."""
+    value = getattr(cfg.start, which)
+    if not isinstance(value, tuple):
+        return [float(value)]
+    half = cfg.slot_spacing / 2
+    slots = cfg.cav_slot_xs() if which == "x_a" else cfg.ems_slot_xs()
+    out = [x for x in slots if value[0] - half <= x <= value[1] + half]
+    if which == "x_a":  # keep slots where every extra CAV fits behind cav_0
+        d = cfg.ems_slot_xs()[0]
+        ok = []
+        for x in out:
+            try:
+                plan_start(cfg, x, d)
+                ok.append(x)
+            except ConfigError:
+                pass
+        out = ok
+    if not out:
+        raise ConfigError(f"{cfg.name}: 'start.{which}' = {list(value)} holds no usable queue slot")
+    return out
+
+
 class EmsCorridorEnv(ParallelEnv):
     metadata = {"name": "ems_corridor_v0", "render_modes": ["human"], "is_parallelizable": True}
 
@@ -118,6 +145,8 @@ class EmsCorridorEnv(ParallelEnv):
         cache_dir: str | None = None,
         render_mode: str | None = None,
         record: bool = False,
+        record_corridor: bool = False,
+        sumo_args: tuple[str, ...] = (),
         **overrides: Any,
     ) -> None:
         if render_mode not in (None, "human"):
@@ -127,6 +156,8 @@ class EmsCorridorEnv(ParallelEnv):
         self.backend = "traci" if render_mode == "human" else backend
         self._cache_dir = cache_dir
         self.record = record
+        self.record_corridor = record_corridor
+        self._sumo_args = tuple(sumo_args)
         n = self.cfg.agents.num_cavs
         self.possible_agents = [cav_id(i) for i in range(n)]
         self.agents = self.possible_agents[:]
@@ -145,6 +176,8 @@ class EmsCorridorEnv(ParallelEnv):
         self._collisions = 0
         self._sumo_seed = -1
         self.episode_snapshots: list[Snapshot] = []
+        self._x_a_slots = _start_candidates(self.cfg, "x_a")
+        self._d_slots = _start_candidates(self.cfg, "d")
 
     # --- PettingZoo API ---------------------------------------------------------------------
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
@@ -182,16 +215,22 @@ class EmsCorridorEnv(ParallelEnv):
             raise ValueError(
                 f"unknown reset option(s) {sorted(unknown)}; allowed: x_a, d, sumo_seed"
             )
-        x_a = float(options["x_a"]) if "x_a" in options else self._sample(self.cfg.start.x_a)
-        d = float(options["d"]) if "d" in options else self._sample(self.cfg.start.d)
+        x_a = float(options["x_a"]) if "x_a" in options else self._sample(self._x_a_slots)
+        d = float(options["d"]) if "d" in options else self._sample(self._d_slots)
         self._sumo_seed = int(options.get("sumo_seed", self._rng.integers(0, 2**31 - 1)))
         self._plan = plan_start(self.cfg, x_a, d)
         if self._sim is None:
             g = self.files.geometry
             self._exit_x = g.lane_x0[f"{g.last_exit_edge}_0"]
             self._sim = SumoSimulation(
-                self.cfg, self.files, backend=self.backend, gui=self.render_mode == "human"
+                self.cfg,
+                self.files,
+                backend=self.backend,
+                gui=self.render_mode == "human",
+                record_corridor=self.record_corridor,
+                extra_args=self._sumo_args,
             )
+        self._sim.record_corridor = self.record_corridor
         self.agents = self.possible_agents[:]
         self._steps = 0
         self._collisions = 0
@@ -201,10 +240,10 @@ class EmsCorridorEnv(ParallelEnv):
         obs = {a: observe(self._snapshot, a, self.cfg) for a in self.agents}
         return obs, self._infos(self._snapshot)
 
-    def _sample(self, v: float | tuple[float, float]) -> float:
-        if isinstance(v, tuple):
-            return float(self._rng.uniform(v[0], v[1]))
-        return float(v)
+    def _sample(self, candidates: list[float]) -> float:
+        if len(candidates) == 1:
+            return candidates[0]
+        return candidates[int(self._rng.integers(len(candidates)))]
 
     def step(self, actions: dict[str, Any]):
         if self._snapshot is None or not self.agents:

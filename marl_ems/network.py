@@ -22,7 +22,7 @@ from typing import Any
 from marl_ems.config import JUNCTION_CROSSING_M, ScenarioConfig
 from marl_ems.versions import SUMO_VERSION
 
-BUILD_FORMAT = 1  # bump when this module changes what it writes
+BUILD_FORMAT = 2  # bump when this module changes what it writes
 
 
 class NetworkBuildError(RuntimeError):
@@ -309,6 +309,7 @@ def routes_xml(cfg: ScenarioConfig, geo: CorridorGeometry) -> str:
         f'    <vType id="cav" {common} speedDev="{v.speed_dev}" color="1,0.5,0"/>',
         f'    <vType id="ems" vClass="emergency" guiShape="emergency" {common} '
         f'maxSpeed="{v.ems_speed}" speedFactor="{ems_speed_factor(cfg):.6f}" speedDev="0" '
+        f'lcSpeedGain="{v.ems_lc_speed_gain:g}" '
         f'color="1,0,1">{bluelight}',
         "    </vType>",
         f'    <route id="corridor" edges="{" ".join(geo.edges)}"/>',

@@ -26,11 +26,12 @@ def run_episode(
     seed: int | None = None,
     x_a: float | None = None,
     d: float | None = None,
+    sumo_seed: int | None = None,
 ) -> EpisodeResult:
     """One episode; ``env`` must have been made with ``record=True``."""
     if not env.record:
         raise ValueError("run_episode needs an env made with record=True")
-    options = {k: v for k, v in (("x_a", x_a), ("d", d)) if v is not None}
+    options = {k: v for k, v in (("x_a", x_a), ("d", d), ("sumo_seed", sumo_seed)) if v is not None}
     t_start = time.perf_counter()
     obs, infos = env.reset(seed=seed, options=options)
     plan = env.start_plan
@@ -57,6 +58,8 @@ def run_episode(
         env.files.geometry,
         (EMS_ID, *env.possible_agents),
         env.cfg.sim.step_length,
+        start_x={s.veh_id: s.x for s in plan.spawns},
+        hard_brake_decel=env.cfg.vehicles.decel,
     )
     rec.meta = {
         "x_a": list(plan.x_a),

@@ -20,6 +20,9 @@ vehicles:
   speed_dev: 0.1          # spread of humans' desired speed (what makes seeds differ)
   ems_speed: 35.0         # m/s, EMS desired speed
   ems_mode: plain         # plain: obeys signals (paper); bluelight: SUMO's bluelight device
+  ems_lc_speed_gain: 10.0 # LC2013 lcSpeedGain of the EMS vehicle: with SUMO's default 1 it
+                          # never took the gap a holding CAV opens (6 of 6 settings, SUMO 1.28);
+                          # with 10 it did in 3 of 6 (100 changed nothing more)
 demand:
   corridor_inflow: 1000.0 # veh/h entering the corridor, both lanes together
   cross_inflow: 0.0       # veh/h per cross-street direction (0 as in the authors' code)
@@ -43,3 +46,22 @@ reward:                   # paper Table II (two intersections)
 start:                    # the (x_a, d) setting at t0, m from stop line 1; a [low, high] pair samples
   x_a: 40.0               # CAV, left lane; negative: downstream, in the queue of intersection 2
   d: 60.0                 # EMS vehicle, right lane
+shockwave:                # the model-based controller and the oracle (paper appendix)
+  U: 15.0                 # m/s, speed of discharging traffic
+  V: 35.0                 # m/s, EMS speed after its lane change
+  w: 10.0                 # m/s, queue-discharge (start) wave; tuned in the paper, a knob here
+  speed_margin: 0.9       # x_a > x_L: the CAV drives at this fraction of the largest speed
+                          # that keeps it from reaching x_L before the EMS vehicle
+evaluation:
+  # Default sweep grid [x_a, d] (m). Positions snap to the 7.5 m queue slots (1, 8.5, 16, ...).
+  # Positive x_a: both stop at intersection 1 (the paper's green region; x_a = 1, d = 16 is its
+  # Fig. 11). Negative x_a: the CAV waits at intersection 2 (yellow/purple regions; x_a = -191,
+  # d = 8.5 is its Fig. 12, snapped to -187.3).
+  grid: [[1, 16], [16, 16], [31, 16], [46, 16],
+         [1, 31], [16, 31], [31, 31], [46, 31],
+         [1, 46], [16, 46], [31, 46], [46, 46],
+         [-194.8, 8.5], [-191, 8.5], [-179.8, 8.5], [-172.3, 8.5],
+         [-194.8, 31], [-187.3, 31], [-179.8, 31], [-172.3, 31]]
+  held_out: [[8.5, 23.5], [38.5, 38.5], [23.5, 61], [-179.8, 16]]  # for evaluation in training
+  episode_steps: 240      # 120 s: every controller is measured on the same window
+  base_seed: 20240        # SUMO seeds of sweeps derive from this, the setting and the seed index

@@ -69,10 +69,14 @@ def test_defaults_load_from_an_empty_file(tmp_path):
             "'signals.green' = 0.0 is outside the allowed range (0.0, 300.0]",
         ),
         ("sim:\n  horizon: 2.5\n", "'sim.horizon' must be an integer"),
-        ("start:\n  d: 170\n", "'start.d' must lie in [0, "),
+        ("start:\n  d: 170\n", "'start.d' = 170.0 is not at one of the right-lane queue slots"),
+        ("start:\n  x_a: 100\n", "'start.x_a' = 100.0 is not at one of the left-lane queue slots"),
+        ("start:\n  x_a: [100, 120]\n", "holds none of the left-lane queue slots"),
+        ("evaluation:\n  grid: [[1, 16], [1, 500]]\n", "'evaluation.grid[1] d' = 500.0"),
+        ("evaluation:\n  grid: [1, 16]\n", "item 0 must be an [x_a, d] pair"),
         (
             "network:\n  intersections: 1\nstart:\n  x_a: -20\n",
-            "negative x_a needs network.intersections: 2",
+            "negative x_a (downstream) needs network.intersections: 2",
         ),
         ("agents:\n  num_cavs: 5\n", "'agents.num_cavs' = 5"),
         ("demand:\n  queue_slots: 30\n", "'demand.queue_slots' = 30 does not fit"),
@@ -107,7 +111,7 @@ def test_bad_overrides_are_named():
         load_scenario("paper_1x2", {"horizonn": 1})
     with pytest.raises(ConfigError, match="'sim.horizon' = 0 is outside"):
         load_scenario("paper_1x2", {"horizon": 0})
-    with pytest.raises(ConfigError, match="'start.x_a'"):
+    with pytest.raises(ConfigError, match="'start.x_a' = -5.0 is not at one of"):
         load_scenario("paper_1x1", {"x_a": -5.0})
 
 

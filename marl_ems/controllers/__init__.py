@@ -1,12 +1,24 @@
 """Controllers behind one interface: ``reset(context)`` per episode, ``act(observations)``."""
 
 from marl_ems.controllers.base import Actions, Controller, EpisodeContext, IdleController
+from marl_ems.controllers.shockwave import ShockwaveController
 
-__all__ = ["Actions", "Controller", "EpisodeContext", "IdleController", "make_controller"]
+__all__ = [
+    "Actions",
+    "Controller",
+    "EpisodeContext",
+    "IdleController",
+    "ShockwaveController",
+    "make_controller",
+]
+
+SIMULATED = ("idle", "shockwave")  # plus rl:PATH; "oracle" is analytic (marl_ems.oracle)
 
 
 def make_controller(name: str) -> Controller:
     """A controller by name: ``idle``, ``shockwave`` or ``rl:PATH`` (a policy bundle)."""
     if name == "idle":
         return IdleController()
-    raise ValueError(f"unknown controller '{name}'; known: idle")
+    if name == "shockwave":
+        return ShockwaveController()
+    raise ValueError(f"unknown controller '{name}'; known: idle, shockwave, oracle, rl:PATH")

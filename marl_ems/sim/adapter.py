@@ -79,8 +79,10 @@ class Snapshot(NamedTuple):
     crossings: tuple[Crossing, ...]  # stop-line crossings during this step
     collisions: tuple[Collision, ...]  # collisions SUMO detected during this step
     teleports: int  # teleports started this step (should stay 0: teleporting is off)
-    arrived: tuple[str, ...]  # tracked vehicles that left the network this step
-    departed: int  # vehicles inserted this step
+    arrived: tuple[str, ...]  # every vehicle that left the network this step
+    departed: tuple[str, ...]  # every vehicle inserted this step
+    # With record_corridor: (veh_id, x, lane index, speed) of every vehicle on a corridor lane.
+    corridor: tuple[tuple[str, float, int, float], ...] = ()
 
 
 _LIBSUMO_OWNER: weakref.ref | None = None
@@ -125,6 +127,7 @@ class SumoSimulation:
         backend: Backend = "libsumo",
         gui: bool = False,
         record_corridor: bool = False,
+        extra_args: tuple[str, ...] = (),
     ) -> None:
         if backend not in ("libsumo", "traci"):
             raise ValueError(f"backend must be 'libsumo' or 'traci', got {backend!r}")
@@ -136,6 +139,7 @@ class SumoSimulation:
         self.backend = backend
         self.gui = gui
         self.record_corridor = record_corridor
+        self.extra_args = tuple(extra_args)  # more SUMO options, e.g. output files
         self._conn: Any = None
         self._label = f"marl_ems_{id(self)}"
         self._tracked: tuple[str, ...] = ()
@@ -170,6 +174,7 @@ class SumoSimulation:
             "--no-step-log", "true",
             "--no-warnings", "true",
             "--error-log", str(self._log),
+            *self.extra_args,
         ]  # fmt: skip
 
     def _start(self, seed: int) -> None:
@@ -331,7 +336,11 @@ class SumoSimulation:
         self._signal_valid_until = [-1.0] * len(self._tls)
         self._get_teleports = c.simulation.getStartingTeleportNumber
         self._get_arrived = c.simulation.getArrivedIDList
-        self._get_departed = c.simulation.getDepartedNumber
+        self._get_departed = c.simulation.getDepartedIDList
+        self._corridor_lanes = tuple(self._lane_x0)
+        self._get_lane_vehicles = c.lane.getLastStepVehicleIDs
+        self._get_lane_pos = c.vehicle.getLanePosition
+        self._get_lane_index = c.vehicle.getLaneIndex
         self._get_colliding = c.simulation.getCollidingVehiclesNumber
         self._loops = tuple(
             (d, k, lane) for d, (k, lane) in zip(self._det_ids, self._det_meta, strict=True)
@@ -390,9 +399,7 @@ class SumoSimulation:
                 Collision(col.collider, col.victim, col.type, now)
                 for col in self._conn.simulation.getCollisions()
             )
-        arrived = self._get_arrived()
-        if arrived:
-            arrived = tuple([v for v in arrived if v in self._tracked])
+        corridor = self._read_corridor() if self.record_corridor else ()
         snap = Snapshot(
             now,
             vehicles,
@@ -400,12 +407,24 @@ class SumoSimulation:
             tuple(crossings),
             collisions,
             self._get_teleports(),
-            arrived,
+            self._get_arrived(),
             self._get_departed(),
+            corridor,
         )
         self._prev_time = t0 + now
         self._last = snap
         return snap
+
+    def _read_corridor(self) -> tuple[tuple[str, float, int, float], ...]:
+        """Every vehicle on the corridor's lanes (for time-space diagrams; recording only)."""
+        out = []
+        speed, pos = self._get_speed, self._get_lane_pos
+        for lane_id in self._corridor_lanes:
+            x0 = self._lane_x0[lane_id]
+            lane = int(lane_id.rsplit("_", 1)[1])
+            for vid in self._get_lane_vehicles(lane_id):
+                out.append((vid, x0 - pos(vid), lane, speed(vid)))
+        return tuple(out)
 
     def raw_step(self) -> None:
         """Advance SUMO one step without reading anything (for benchmarks of raw stepping)."""

@@ -1,0 +1,137 @@
+"""The model-based ("Jordan") controller of the paper's appendix, extended to one CAV.
+
+Formulas (Eq. 3a-3f, 6, 7 and the two-intersection special case) are pure functions of
+distances in m and speeds in m/s; distances are measured upstream of stop line 1 like x_a and d.
+U: speed of discharging traffic, V: EMS speed, w: queue-discharge wave speed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from marl_ems.controllers.base import Actions, Controller, EpisodeContext
+from marl_ems.observations import POSITION_SCALE_M
+
+# --- the appendix's formulas ---------------------------------------------------------------
+
+
+def splitting_point(d: float, U: float, V: float, w: float) -> float:
+    """x_L = d (1/w + 1/U) / (1/w + 2/U - 1/V)   (Eq. 3f)."""
+    return d * (1 / w + 1 / U) / (1 / w + 2 / U - 1 / V)
+
+
+@dataclass(frozen=True)
+class ShockwaveTimes:
+    x_L: float  # m, optimal splitting point
+    t_1: float  # s, the vehicle ahead of the split starts moving (Eq. 3a)
+    t_2: float  # s, the EMS vehicle starts moving (Eq. 3b)
+    t_s: float  # s, the EMS vehicle reaches x_L and switches lanes (Eq. 3c)
+    t_ev: float  # s, the EMS vehicle reaches the stop line (Eq. 3d)
+    t_pre: float  # s, the vehicle ahead of the split reaches the stop line (Eq. 3e)
+
+
+def shockwave_times(d: float, U: float, V: float, w: float) -> ShockwaveTimes:
+    x_L = splitting_point(d, U, V, w)
+    t_1 = x_L / w
+    t_2 = d / w
+    t_s = t_2 + (d - x_L) / U
+    return ShockwaveTimes(x_L, t_1, t_2, t_s, t_s + x_L / V, t_1 + x_L / U)
+
+
+def cav_start_time(x_a: float, w: float) -> float:
+    """t_a = x_a / w: when the discharge wave lets the CAV move (Eq. 7)."""
+    return x_a / w
+
+
+def max_cav_speed(x_a: float, d: float, U: float, V: float, w: float) -> float:
+    """Largest v_cav with (x_a - x_L) / v_cav > t_s - t_a (Eq. 6), for x_a > x_L: the CAV does
+    not reach x_L before the EMS vehicle. inf when the EMS vehicle gets there before the CAV
+    can move at all (t_s <= t_a)."""
+    t = shockwave_times(d, U, V, w)
+    slack = t.t_s - cav_start_time(x_a, w)
+    if slack <= 0:
+        return math.inf
+    return (x_a - t.x_L) / slack
+
+
+def downstream_cav_need_not_wait(s: float, d: float, U: float, V: float, w: float) -> bool:
+    """Two intersections, CAV downstream (the appendix's special case): with s = z - |x_a| the
+    CAV's distance to stop line 2, it drives on if s/w + s/U <= d/w + d/V, i.e. it clears
+    intersection 2 before the EMS vehicle could reach intersection 1."""
+    return s / w + s / U <= d / w + d / V
+
+
+# --- the controller ------------------------------------------------------------------------
+
+
+class ShockwaveController(Controller):
+    """One CAV (the one nearest the splitting point, in the EMS vehicle's adjacent lane):
+
+    * x_a <= x_L: hold (v = 0) until the EMS vehicle has moved into the CAV's lane ahead of it
+      (or has crossed the stop line ahead of the CAV in its own lane: then holding is pointless).
+    * x_a > x_L: drive at most ``speed_margin * max_cav_speed`` (so it does not reach x_L before
+      the EMS vehicle) and hold at x_L if it gets there first; normal driving (SUMO's IDM) once
+      the EMS vehicle is in its lane ahead of it.
+    * 1x2, CAV downstream of intersection 1 (x_a < 0): drive normally if the special case holds,
+      else hold in the queue of intersection 2 until the EMS vehicle is in its lane ahead of it.
+
+    Other CAVs drive by SUMO's IDM. It reads only the observation (EMS position and lane within
+    V2V range) and what the context says was known at t0.
+    """
+
+    name = "shockwave"
+
+    def reset(self, context: EpisodeContext) -> None:
+        cfg = context.cfg
+        sw = cfg.shockwave
+        self._agents = context.agents
+        self._dt = cfg.sim.step_length
+        self._amax = cfg.agents.max_accel
+        self._speed_scale = cfg.vehicles.ems_speed  # observations divide speeds by it
+        self._left = 1.0  # observation l_ev of the CAV's lane (left, lane index 1)
+        d = context.d
+        x_L = splitting_point(d, sw.U, sw.V, sw.w)
+        # the CAV nearest the splitting point is the one that splits the platoon
+        dist = [abs(x - x_L) for x in context.x_a]
+        self._active = context.agents[int(np.argmin(dist))]
+        x_a = context.x_a[self._agents.index(self._active)]
+        self.x_L = x_L
+        self._hold_at: float | None = None  # x (m) the CAV holds at; None = no hold point
+        self._v_cap = math.inf
+        if x_a < 0:  # downstream CAV, 1x2
+            s = context.stop_line_gap + x_a
+            self.mode = "drive" if downstream_cav_need_not_wait(s, d, sw.U, sw.V, sw.w) else "hold"
+        elif x_a <= x_L:
+            self.mode = "hold"
+        else:
+            self.mode = "slow"
+            self._v_cap = sw.speed_margin * max_cav_speed(x_a, d, sw.U, sw.V, sw.w)
+            self._hold_at = x_L
+        self._released = self.mode == "drive"
+        # The stop line the CAV waits behind: once the EMS vehicle has crossed it without
+        # changing lanes, holding cannot help any more.
+        self._stop_x = 0.0 if x_a >= 0 else -context.stop_line_gap
+
+    def act(self, observations: dict[str, np.ndarray]) -> Actions:
+        actions: Actions = dict.fromkeys(observations)
+        obs = observations.get(self._active)
+        if obs is None or self._released or not obs.any():
+            return actions
+        p_cav = float(obs[8]) * POSITION_SCALE_M
+        p_ev = float(obs[6]) * POSITION_SCALE_M
+        if obs[9] > 0.5 and p_ev < p_cav:
+            in_my_lane = abs(float(obs[5]) - self._left) < 1e-6
+            if in_my_lane or p_ev < self._stop_x:
+                self._released = True  # the EMS vehicle is ahead in the CAV's lane (or gone
+                return actions  # through the intersection in its own): drive on
+        if self.mode == "hold" or (self._hold_at is not None and p_cav <= self._hold_at):
+            actions[self._active] = np.array([-1.0], dtype=np.float32)
+            return actions
+        # "slow": track a speed no higher than v_cap (SUMO's safe speed still applies)
+        speed = float(obs[7]) * self._speed_scale
+        a = (self._v_cap - speed) / self._dt / self._amax
+        actions[self._active] = np.array([min(1.0, max(-1.0, a))], dtype=np.float32)
+        return actions
