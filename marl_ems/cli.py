@@ -80,6 +80,37 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from marl_ems.training import default_train_config_path, load_train_config, train
+
+    if args.resume:
+        bundle = train(None, args.resume, resume=True)
+        print(f"policy bundle: {bundle}")
+        return 0
+    if not args.out:
+        raise ValueError("--out runs/NAME is required (or --resume runs/NAME)")
+    over = _overrides(args.set)
+    for key, val in (
+        ("total_steps", args.total_steps),
+        ("workers", args.workers),
+        ("seed", args.seed),
+    ):
+        if val is not None:
+            over[key] = val
+    if args.scenario:
+        over["scenario"] = args.scenario
+    path = args.config or default_train_config_path(args.scenario or "paper_1x2")
+    tcfg = load_train_config(path, over)
+    try:
+        bundle = train(tcfg, args.out)
+    except KeyboardInterrupt:
+        print(f"interrupted: checkpoint saved in {args.out}/checkpoints; resume with "
+              f"marl-ems train --resume {args.out}", file=sys.stderr)  # fmt: skip
+        return 130
+    print(f"policy bundle: {bundle}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from marl_ems.bench import bench_env, bench_sweep
 
@@ -122,6 +153,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario key")
     e.set_defaults(func=cmd_evaluate)
+
+    t = sub.add_parser("train", help="shared-policy PPO over the CAV slots")
+    t.add_argument("--scenario", default=None, help="paper_1x1 | paper_1x2 (default: the config's)")
+    t.add_argument(
+        "--config", default=None, help="training YAML (default train/configs/SCENARIO.yaml)"
+    )
+    t.add_argument("--total-steps", type=int, default=None)
+    t.add_argument("--workers", type=int, default=None, help="processes, one SUMO each")
+    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--out", default=None, help="run folder, e.g. runs/NAME")
+    t.add_argument(
+        "--resume", default=None, metavar="RUN", help="continue runs/NAME from its last checkpoint"
+    )
+    t.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override a training key (ppo.n_steps=256)",
+    )
+    t.set_defaults(func=cmd_train)
 
     b = sub.add_parser("bench", help="env steps/s vs raw libsumo and reset time; or --sweep")
     b.add_argument("--scenario", default="paper_1x2")

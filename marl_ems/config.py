@@ -307,6 +307,49 @@ def _section_from_dict(cls: type, value: Any, source: str, section: str):
     return cls(**kwargs)
 
 
+def dataclass_from_yaml(
+    cls: type, path: str | os.PathLike, overrides: dict[str, Any] | None = None
+):
+    """Load a flat-or-sectioned frozen dataclass (e.g. the training config) from YAML with the
+    same checks as scenarios: unknown and duplicate keys, types and ranges, file named."""
+    path = Path(path)
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = yaml.load(fh, Loader=_UniqueKeyLoader)  # noqa: S506 - SafeLoader subclass
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+    except (OSError, yaml.YAMLError) as e:
+        raise ConfigError(f"{path}: cannot read: {e}") from None
+    data = data or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping")
+    for key, value in (overrides or {}).items():
+        node = data
+        parts = key.replace("__", ".").split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    return dataclass_from_dict(cls, data, str(path))
+
+
+def dataclass_from_dict(cls: type, data: dict[str, Any], source: str, section: str = ""):
+    hints = typing.get_type_hints(cls)
+    fields_ = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for k, v in data.items():
+        key = f"{section}.{k}" if section else k
+        if k not in fields_:
+            raise ConfigError(f"{source}: unknown key '{key}'; allowed: {sorted(fields_)}")
+        tp = hints[k]
+        if dataclasses.is_dataclass(tp):
+            if not isinstance(v, dict):
+                raise ConfigError(f"{source}: '{key}' must be a mapping")
+            kwargs[k] = dataclass_from_dict(tp, v, source, key)
+        else:
+            kwargs[k] = _convert(v, tp, source, key, dict(fields_[k].metadata))
+    return cls(**kwargs)
+
+
 def _type_name(tp: Any) -> str:
     if tp is float:
         return "a number"
@@ -327,6 +370,11 @@ def _convert(value: Any, tp: Any, source: str, key: str, meta: dict) -> Any:
 
     origin = get_origin(tp)
     if origin is tuple and len(get_args(tp)) == 2 and get_args(tp)[1] is Ellipsis:
+        inner = get_args(tp)[0]
+        if inner is int:  # a list of integers (layer sizes)
+            if not isinstance(value, list | tuple) or not value:
+                raise fail(f"must be a non-empty list of integers, got {value!r}")
+            return tuple(_convert(v, int, source, f"{key}[{i}]", meta) for i, v in enumerate(value))
         # A list of (x_a, d) pairs.
         if not isinstance(value, list | tuple):
             raise fail(f"must be a list of [x_a, d] pairs, got {value!r}")
@@ -336,6 +384,10 @@ def _convert(value: Any, tp: Any, source: str, key: str, meta: dict) -> Any:
                 raise fail(f"item {i} must be an [x_a, d] pair, got {item!r}")
             pairs.append(tuple(_convert(v, float, source, f"{key}[{i}]", {}) for v in item))
         return tuple(pairs)
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise fail(f"must be a mapping, got {value!r}")
+        return dict(value)
     if origin in (Union, types.UnionType):
         # StartValue: a number or a [low, high] pair.
         if isinstance(value, list | tuple):

@@ -237,6 +237,13 @@ class EmsCorridorEnv(ParallelEnv):
         self._x_a_of = dict(zip(self.possible_agents, self._plan.x_a, strict=True))
         self._snapshot = self._sim.reset(self._sumo_seed, self._plan)
         self.episode_snapshots = [self._snapshot] if self.record else []
+        # A light log kept in every episode for the end-of-episode summary (training logs):
+        # passage times and stop-line crossings are rare events, signals one char a step.
+        self._t_pass: dict[str, float] = {}
+        self._pending = [EMS_ID, *self.possible_agents]  # not yet past the last intersection
+        self._log_time: list[float] = [self._snapshot.time]
+        self._log_signals: list[str] = ["".join(self._snapshot.signals)]
+        self._log_crossings: list[tuple[int, int, str, float]] = []
         obs = {a: observe(self._snapshot, a, self.cfg) for a in self.agents}
         return obs, self._infos(self._snapshot)
 
@@ -265,6 +272,14 @@ class EmsCorridorEnv(ParallelEnv):
             self._collisions += len(snap.collisions)
         if self.record:
             self.episode_snapshots.append(snap)
+        self._log_time.append(snap.time)
+        self._log_signals.append("".join(snap.signals))
+        if snap.crossings:
+            self._log_crossings.extend(snap.crossings)
+        if self._pending:
+            for vid in [v for v in self._pending if self._passed_last(snap, v)]:
+                self._t_pass[vid] = snap.time
+                self._pending.remove(vid)
         agents = self.agents
         cfg = self.cfg
         obs = {}
@@ -272,14 +287,42 @@ class EmsCorridorEnv(ParallelEnv):
         for a in agents:
             obs[a] = observe(snap, a, cfg)
             rewards[a] = cav_reward(snap, a, cfg.reward)
-        cleared = cfg.sim.end_on_clear and self._all_passed(snap)
+        cleared = cfg.sim.end_on_clear and not self._pending
         truncated = self._steps >= cfg.sim.horizon and not cleared
         terminations = dict.fromkeys(agents, cleared)
         truncations = dict.fromkeys(agents, truncated)
         infos = self._infos(snap)
         if cleared or truncated:
             self.agents = []
+            summary = self.episode_summary()
+            for a in infos:
+                infos[a]["episode_summary"] = summary
         return obs, rewards, terminations, truncations, infos
+
+    def episode_summary(self) -> dict[str, float]:
+        """Facts of the episode so far: T_ev and T_cav (s since t0, step resolution; nan if
+        not passed), throughput at the last intersection (veh/h per lane), collisions, steps."""
+        from marl_ems.metrics import throughput
+        from marl_ems.records import EpisodeRecord
+
+        g = self.files.geometry
+        rec = EpisodeRecord(
+            step_length=self.cfg.sim.step_length,
+            stop_line_x=[it.stop_line_x for it in g.intersections],
+            exit_x=[],
+            time=self._log_time,
+            signals=self._log_signals,
+            crossings=[tuple(c) for c in self._log_crossings],
+        )
+        q, _ = throughput(rec, len(g.intersections) - 1)
+        nan = float("nan")
+        return {
+            "T_ev": self._t_pass.get(EMS_ID, nan),
+            "T_cav": self._t_pass.get(self.possible_agents[0], nan),
+            "q": q,
+            "collisions": self._collisions,
+            "steps": self._steps,
+        }
 
     def _passed_last(self, snap: Snapshot, vid: str) -> bool:
         state = snap.vehicles.get(vid)
@@ -287,16 +330,11 @@ class EmsCorridorEnv(ParallelEnv):
             return True
         return state.x <= self._exit_x
 
-    def _all_passed(self, snap: Snapshot) -> bool:
-        return self._passed_last(snap, EMS_ID) and all(
-            self._passed_last(snap, a) for a in self.possible_agents
-        )
-
     def _infos(self, snap: Snapshot) -> dict[str, dict[str, Any]]:
         base = {
             "d": self._plan.d,
             "t": snap.time,
-            "ems_passed": self._passed_last(snap, EMS_ID),
+            "ems_passed": EMS_ID in self._t_pass,
             "collisions": self._collisions,
             "sumo_seed": self._sumo_seed,
         }

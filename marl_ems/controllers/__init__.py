@@ -21,4 +21,8 @@ def make_controller(name: str) -> Controller:
         return IdleController()
     if name == "shockwave":
         return ShockwaveController()
+    if name.startswith("rl:"):
+        from marl_ems.policy import LearnedController  # torch only when a policy is used
+
+        return LearnedController(name[3:])
     raise ValueError(f"unknown controller '{name}'; known: idle, shockwave, oracle, rl:PATH")

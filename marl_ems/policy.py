@@ -1,0 +1,210 @@
+"""Learned policies as files users can trust, and as a controller.
+
+A bundle is a folder with ``policy.pt`` (the actor-critic's state dict: tensors only, loaded
+with ``torch.load(weights_only=True)``), ``policy.json`` (architecture, observation layout and
+scaling, scenario name and hashes, training facts) and ``SHA256SUMS`` (a SHA-256 for each of
+the two). Nothing pickled is ever loaded. The network is stable-baselines3's ``MlpPolicy``
+layout (separate tanh MLPs for policy and value, a linear head each, a state-independent
+log-std), so a trained SB3 policy exports as is and the forward pass can be rebuilt from the
+state dict alone, in numpy (rollout workers) or torch (evaluation).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marl_ems.controllers.base import Actions, Controller
+from marl_ems.observations import OBS_FEATURES, OBS_HIGH, OBS_LOW, POSITION_SCALE_M
+
+BUNDLE_FORMAT = 1
+PI = "mlp_extractor.policy_net"
+VF = "mlp_extractor.value_net"
+
+
+class BundleError(ValueError):
+    """A policy bundle that is missing, altered or not a bundle."""
+
+
+def _layers(params: dict[str, np.ndarray], prefix: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    idx = sorted(
+        {int(k[len(prefix) + 1 :].split(".")[0]) for k in params if k.startswith(prefix + ".")}
+    )
+    return [(params[f"{prefix}.{i}.weight"], params[f"{prefix}.{i}.bias"]) for i in idx]
+
+
+class NumpyActorCritic:
+    """The SB3 MlpPolicy forward pass (tanh hidden layers) in float32 numpy.
+
+    The policy and value MLPs are fused into one network with block-diagonal weights, so a
+    step costs 4 matrix products instead of 8 (numpy's per-call overhead dominates at this
+    size): hidden state [pi | vf], heads [mean | value].
+    """
+
+    def __init__(self, params: dict[str, np.ndarray]):
+        p = {k: np.asarray(v, dtype=np.float32) for k, v in params.items()}
+        self.pi = _layers(p, PI)
+        self.vf = _layers(p, VF)
+        self.action_w, self.action_b = p["action_net.weight"], p["action_net.bias"]
+        self.value_w, self.value_b = p["value_net.weight"], p["value_net.bias"]
+        self.log_std = p["log_std"]
+        self.fused = len(self.pi) == len(self.vf)
+        if self.fused:
+            self.layers = []
+            for i, ((wp, bp), (wv, bv)) in enumerate(zip(self.pi, self.vf, strict=True)):
+                if i == 0:
+                    w = np.concatenate([wp, wv], axis=0)  # both read the observation
+                else:
+                    w = np.zeros((wp.shape[0] + wv.shape[0], wp.shape[1] + wv.shape[1]), np.float32)
+                    w[: wp.shape[0], : wp.shape[1]] = wp
+                    w[wp.shape[0] :, wp.shape[1] :] = wv
+                self.layers.append((np.ascontiguousarray(w.T), np.concatenate([bp, bv])))
+            n_pi, n_a = self.pi[-1][0].shape[0], self.action_w.shape[0]
+            head = np.zeros((n_pi + self.vf[-1][0].shape[0], n_a + 1), np.float32)
+            head[:n_pi, :n_a] = self.action_w.T
+            head[n_pi:, n_a:] = self.value_w.T
+            self.head = (head, np.concatenate([self.action_b, self.value_b]))
+            self.n_actions = n_a
+
+    @staticmethod
+    def _mlp(x: np.ndarray, layers) -> np.ndarray:
+        for w, b in layers:
+            x = np.tanh(x @ w.T + b)
+        return x
+
+    def mean(self, obs: np.ndarray) -> np.ndarray:
+        return self._mlp(obs, self.pi) @ self.action_w.T + self.action_b
+
+    def value(self, obs: np.ndarray) -> np.ndarray:
+        return (self._mlp(obs, self.vf) @ self.value_w.T + self.value_b)[:, 0]
+
+    def mean_and_value(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if not self.fused:
+            return self.mean(obs), self.value(obs)
+        x = obs
+        for w_t, b in self.layers:
+            x = np.tanh(x @ w_t + b)
+        out = x @ self.head[0] + self.head[1]
+        return out[:, : self.n_actions], out[:, self.n_actions]
+
+    def sample(
+        self, obs: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(actions, log-probs, values) as SB3's DiagGaussian policy would give them."""
+        mean, value = self.mean_and_value(obs)
+        noise = rng.standard_normal(mean.shape, dtype=np.float32)
+        actions = mean + np.exp(self.log_std) * noise
+        log_prob = (-0.5 * noise**2 - self.log_std - 0.5 * np.log(2 * np.pi)).sum(axis=1)
+        return actions.astype(np.float32), log_prob.astype(np.float32), value.astype(np.float32)
+
+
+# --- bundles -------------------------------------------------------------------------------
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 16), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def export_bundle(
+    state_dict: dict[str, Any], folder: str | os.PathLike, meta: dict[str, Any]
+) -> Path:
+    """Write a bundle atomically (a temp folder renamed into place)."""
+    import torch
+
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    tensors = {k: v.detach().cpu().clone() for k, v in state_dict.items()}
+    torch.save(tensors, tmp / "policy.pt")
+    info = {
+        "format": BUNDLE_FORMAT,
+        "architecture": {
+            "type": "sb3-mlp-actor-critic",
+            "activation": "tanh",
+            "pi": [
+                int(w.shape[0]) for w, _ in _layers({k: v.numpy() for k, v in tensors.items()}, PI)
+            ],
+            "vf": [
+                int(w.shape[0]) for w, _ in _layers({k: v.numpy() for k, v in tensors.items()}, VF)
+            ],
+            "action": "mean of a diagonal Gaussian, clipped to [-1, 1] x agents.max_accel",
+        },
+        "observation": {
+            "features": list(OBS_FEATURES),
+            "low": OBS_LOW.tolist(),
+            "high": OBS_HIGH.tolist(),
+            "scaling": f"speeds / vehicles.ems_speed, gaps / agents.sensor_range, x / {POSITION_SCALE_M} m",
+            "normalization": "none beyond the env's fixed scaling",
+        },
+        **meta,
+    }
+    (tmp / "policy.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
+    sums = "".join(f"{_sha256(tmp / n)}  {n}\n" for n in ("policy.pt", "policy.json"))
+    (tmp / "SHA256SUMS").write_text(sums)
+    if folder.exists():
+        old = folder.with_name(f".{folder.name}.old")
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(folder, old)
+        os.replace(tmp, folder)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, folder)
+    return folder
+
+
+def load_bundle(folder: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """(parameters as numpy arrays, metadata), after checking every file's SHA-256."""
+    import torch
+
+    folder = Path(folder)
+    sums_path = folder / "SHA256SUMS"
+    if not sums_path.exists():
+        raise BundleError(f"{folder} is not a policy bundle (no SHA256SUMS)")
+    expected = {}
+    for line in sums_path.read_text().splitlines():
+        digest, _, name = line.partition("  ")
+        expected[name.strip()] = digest
+    for name in ("policy.pt", "policy.json"):
+        path = folder / name
+        if name not in expected or not path.exists():
+            raise BundleError(f"{folder}: {name} is missing")
+        if _sha256(path) != expected[name]:
+            raise BundleError(f"{folder}: {name} does not match its SHA-256 (altered or corrupt)")
+    meta = json.loads((folder / "policy.json").read_text())
+    if meta.get("format") != BUNDLE_FORMAT:
+        raise BundleError(f"{folder}: bundle format {meta.get('format')} is not {BUNDLE_FORMAT}")
+    try:
+        tensors = torch.load(folder / "policy.pt", map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unpickling problem is a bad bundle
+        raise BundleError(f"{folder}: policy.pt could not be read safely: {e}") from None
+    return {k: v.numpy() for k, v in tensors.items()}, meta
+
+
+class LearnedController(Controller):
+    """A bundle behind the Controller interface: the deterministic action (the Gaussian's
+    mean) for every CAV slot, one batched forward pass per step."""
+
+    def __init__(self, folder: str | os.PathLike):
+        params, self.meta = load_bundle(folder)
+        self.net = NumpyActorCritic(params)
+        self.name = f"rl:{Path(folder).name}"
+
+    def act(self, observations: dict[str, np.ndarray]) -> Actions:
+        agents = list(observations)
+        if not agents:
+            return {}
+        mean = self.net.mean(np.stack([observations[a] for a in agents]))
+        mean = np.clip(mean, -1.0, 1.0).astype(np.float32)
+        return {a: mean[i] for i, a in enumerate(agents)}

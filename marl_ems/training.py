@@ -1,0 +1,595 @@
+"""Shared-policy PPO (stable-baselines3) over the CAV slots, with rollout workers.
+
+One policy serves every CAV slot of every simulation. Rollouts come from ``RolloutWorkers``
+(one SUMO per process, each running a numpy copy of the current policy, one message per
+rollout); the update is stable-baselines3's PPO ``train()`` unchanged. A run folder holds:
+
+* ``run.json``: resolved training and scenario config, seeds, versions, git commit, command,
+  status, resumes;
+* ``progress.csv``: one row per rollout (steps, wall time, steps/s, episode reward, EMS and CAV
+  travel times, throughput, collisions); ``tb/``: the same for TensorBoard;
+* ``evals.csv``: periodic evaluation on the scenario's held-out settings next to the shockwave
+  controller; ``best/``: the best policy so far by that evaluation;
+* ``checkpoints/``: the last two checkpoints (atomic); ``policy/``: the final bundle.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import random
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marl_ems.config import ConfigError, _rng, dataclass_from_yaml, load_scenario
+from marl_ems.evaluate import atomic_write_text, read_rows
+from marl_ems.versions import provenance
+
+CHECKPOINT_FORMAT = 1
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used (truncated, corrupt, or from another run)."""
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    n_steps: int = field(default=512, metadata=_rng(8, 100000))  # per CAV row per rollout
+    batch_size: int = field(default=512, metadata=_rng(8, 1000000))
+    n_epochs: int = field(default=5, metadata=_rng(1, 100))
+    learning_rate: float = field(default=1e-3, metadata=_rng(0.0, 1.0, lo_open=True))  # paper
+    gamma: float = field(default=0.999, metadata=_rng(0.0, 1.0))  # paper
+    gae_lambda: float = field(default=0.95, metadata=_rng(0.0, 1.0))
+    clip_range: float = field(default=0.2, metadata=_rng(0.0, 1.0, lo_open=True))
+    ent_coef: float = field(default=0.0, metadata=_rng(0.0, 1.0))
+    vf_coef: float = field(default=0.5, metadata=_rng(0.0, 10.0))
+    max_grad_norm: float = field(default=0.5, metadata=_rng(0.0, 100.0, lo_open=True))
+    log_std_init: float = field(default=0.0, metadata=_rng(-5.0, 2.0))
+    net_arch: tuple[int, ...] = (32, 32, 32)  # paper: MLP 3 x 32
+    normalize_reward: bool = True  # scale rewards by a running std of the discounted return
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    scenario: str = "paper_1x2"
+    # Scenario overrides for training, e.g. start.x_a / start.d ranges sampled per episode.
+    scenario_overrides: dict[str, Any] = field(default_factory=dict)
+    total_steps: int = field(default=200_000, metadata=_rng(1, 10**10))  # CAV-row steps
+    workers: int = field(default=2, metadata=_rng(1, 256))  # processes, one SUMO each
+    seed: int = field(default=0, metadata=_rng(0, 2**31 - 1))
+    torch_threads: int = field(default=1, metadata=_rng(1, 64))
+    checkpoint_every: int = field(default=50_000, metadata=_rng(1, 10**10))
+    keep_checkpoints: int = field(default=2, metadata=_rng(1, 100))
+    eval_every: int = field(default=50_000, metadata=_rng(0, 10**10))  # 0: no periodic eval
+    eval_seeds: int = field(default=2, metadata=_rng(1, 100))
+    eval_workers: int = field(default=2, metadata=_rng(1, 64))
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+
+def load_train_config(
+    path: str | os.PathLike | None, overrides: dict[str, Any] | None = None
+) -> TrainConfig:
+    if path is None:
+        from marl_ems.config import dataclass_from_dict
+
+        cfg = dataclass_from_dict(TrainConfig, {}, "<defaults>")
+        if overrides:
+            data = asdict(cfg)
+            for k, v in overrides.items():
+                node = data
+                parts = k.split(".")
+                for p in parts[:-1]:
+                    node = node[p]
+                node[parts[-1]] = v
+            cfg = dataclass_from_dict(TrainConfig, data, "<defaults with overrides>")
+    else:
+        cfg = dataclass_from_yaml(TrainConfig, path, overrides)
+    # The scenario and its overrides must load: fail now, not in a worker.
+    load_scenario(cfg.scenario, cfg.scenario_overrides or None)
+    return cfg
+
+
+def default_train_config_path(scenario: str) -> Path | None:
+    p = Path(__file__).resolve().parent.parent / "train" / "configs" / f"{scenario}.yaml"
+    return p if p.exists() else None
+
+
+# --- PPO with rollout workers ----------------------------------------------------------------
+
+
+class RunningReturnNorm:
+    """VecNormalize's reward scaling: divide rewards by the running std of the discounted
+    return (per env row), clip to +-10. Pure numpy, saved in checkpoints."""
+
+    def __init__(self, n_envs: int, gamma: float, clip: float = 10.0, eps: float = 1e-8):
+        from stable_baselines3.common.running_mean_std import RunningMeanStd
+
+        self.rms = RunningMeanStd(shape=())
+        self.ret = np.zeros(n_envs)
+        self.gamma, self.clip, self.eps = gamma, clip, eps
+
+    def __call__(self, rewards: np.ndarray, starts: np.ndarray) -> np.ndarray:
+        out = np.empty_like(rewards)
+        for t in range(rewards.shape[0]):
+            self.ret = np.where(starts[t] > 0, 0.0, self.ret)  # a new episode restarts it
+            self.ret = self.ret * self.gamma + rewards[t]
+            self.rms.update(self.ret)
+            out[t] = np.clip(rewards[t] / np.sqrt(self.rms.var + self.eps), -self.clip, self.clip)
+        return out
+
+    def scale(self) -> float:
+        return float(np.sqrt(self.rms.var + self.eps))
+
+    def state(self) -> dict[str, Any]:
+        return {"mean": float(self.rms.mean), "var": float(self.rms.var),
+                "count": float(self.rms.count), "ret": self.ret.tolist()}  # fmt: skip
+
+    def load(self, s: dict[str, Any]) -> None:
+        self.rms.mean, self.rms.var, self.rms.count = s["mean"], s["var"], s["count"]
+        self.ret = np.array(s["ret"], dtype=np.float64)
+
+
+def make_model(tcfg: TrainConfig, workers):
+    import torch
+    from stable_baselines3 import PPO
+
+    p = tcfg.ppo
+    rows = workers.num_envs
+    n_steps = p.n_steps
+    batch = min(p.batch_size, n_steps * rows)
+    model = PPO(
+        "MlpPolicy",
+        workers,
+        n_steps=n_steps,
+        batch_size=batch,
+        n_epochs=p.n_epochs,
+        learning_rate=p.learning_rate,
+        gamma=p.gamma,
+        gae_lambda=p.gae_lambda,
+        clip_range=p.clip_range,
+        ent_coef=p.ent_coef,
+        vf_coef=p.vf_coef,
+        max_grad_norm=p.max_grad_norm,
+        policy_kwargs={
+            "net_arch": {"pi": list(p.net_arch), "vf": list(p.net_arch)},
+            "activation_fn": torch.nn.Tanh,
+            "log_std_init": p.log_std_init,
+        },
+        device="cpu",
+        verbose=0,
+        seed=None,  # PPO(seed=...) would seed the env through a path SuperSuit lacks: seeded below
+    )
+    return model
+
+
+def collect(model, workers, norm: RunningReturnNorm | None) -> tuple[list[dict[str, Any]], float]:
+    """Fill the model's rollout buffer from the workers and compute advantages."""
+    import torch
+    from stable_baselines3.common.utils import obs_as_tensor
+
+    t = time.perf_counter()
+    params = {k: v.detach().cpu().numpy() for k, v in model.policy.state_dict().items()}
+    rolls = workers.collect(params, model.n_steps)
+
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(r, name) for r in rolls], axis=1)
+
+    buf = model.rollout_buffer
+    buf.reset()
+    starts = cat("episode_starts")
+    rewards = cat("rewards")
+    if norm is not None:
+        rewards = norm(rewards, starts)
+    # Truncated episodes bootstrap from V(terminal obs) (already in the normalized scale).
+    rewards = rewards + model.gamma * cat("terminal_values")
+    buf.observations[:] = cat("obs")
+    buf.actions[:] = cat("actions")
+    buf.rewards[:] = rewards
+    buf.episode_starts[:] = starts
+    buf.values[:] = cat("values")
+    buf.log_probs[:] = cat("log_probs")
+    buf.pos, buf.full = buf.buffer_size, True
+    last_obs = np.concatenate([r.last_obs for r in rolls])
+    last_start = np.concatenate([r.last_episode_start for r in rolls])
+    with torch.no_grad():
+        last_values = model.policy.predict_values(obs_as_tensor(last_obs, model.device))
+    buf.compute_returns_and_advantage(last_values=last_values, dones=last_start)
+    model.num_timesteps += model.n_steps * workers.num_envs
+    episodes = [e for r in rolls for e in r.episodes]
+    return episodes, time.perf_counter() - t
+
+
+# --- checkpoints -------------------------------------------------------------------------
+
+
+def _rng_states() -> dict[str, Any]:
+    import torch
+
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": [kind, [int(k) for k in keys], int(pos), int(has_gauss), float(cached)],
+        "python": random.getstate(),
+    }
+
+
+def _set_rng_states(s: dict[str, Any]) -> None:
+    import torch
+
+    torch.set_rng_state(s["torch"])
+    kind, keys, pos, has_gauss, cached = s["numpy"]
+    np.random.set_state((kind, np.array(keys, dtype=np.uint32), pos, has_gauss, cached))
+    py = s["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+
+
+def save_checkpoint(run: Path, model, norm, extra: dict[str, Any], keep: int) -> Path:
+    import torch
+
+    folder = run / "checkpoints"
+    folder.mkdir(parents=True, exist_ok=True)
+    state = {
+        "format": CHECKPOINT_FORMAT,
+        "num_timesteps": int(model.num_timesteps),
+        "policy": model.policy.state_dict(),
+        "optimizer": model.policy.optimizer.state_dict(),
+        "reward_norm": norm.state() if norm is not None else None,
+        "rng": _rng_states(),
+        **extra,
+    }
+    path = folder / f"ckpt_{model.num_timesteps:012d}.pt"
+    fd, tmp = tempfile.mkstemp(prefix=".ckpt.", dir=folder)
+    os.close(fd)
+    try:
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    for old in sorted(folder.glob("ckpt_*.pt"))[:-keep]:
+        old.unlink()
+    return path
+
+
+def latest_checkpoint(run: Path) -> Path:
+    found = sorted((run / "checkpoints").glob("ckpt_*.pt"))
+    if not found:
+        raise CheckpointError(f"{run} has no checkpoint to resume from (checkpoints/ckpt_*.pt)")
+    return found[-1]
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    import torch
+
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - anything torch raises on a bad file
+        raise CheckpointError(
+            f"checkpoint {path} is truncated or corrupt ({type(e).__name__}: {e}); delete it to "
+            "resume from the one before"
+        ) from None
+    missing = {"format", "num_timesteps", "policy", "optimizer", "rng"} - set(state)
+    if not isinstance(state, dict) or missing or state.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"checkpoint {path} is not a marl-ems checkpoint (missing {missing})")
+    return state
+
+
+# --- logging -----------------------------------------------------------------------------
+
+
+class CsvLog:
+    """Append-free CSV: the whole table is rewritten atomically at each row."""
+
+    def __init__(self, path: Path, rows: list[dict[str, Any]] | None = None):
+        self.path, self.rows = path, list(rows or [])
+
+    def add(self, row: dict[str, Any]) -> None:
+        self.rows.append(row)
+        cols: list[str] = []
+        for r in self.rows:
+            cols += [k for k in r if k not in cols]
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
+        w.writeheader()
+        w.writerows(self.rows)
+        atomic_write_text(self.path, buf.getvalue())
+
+
+def _nanmean(vals: list[float]) -> float:
+    v = [x for x in vals if x is not None and not (isinstance(x, float) and math.isnan(x))]
+    return float(np.mean(v)) if v else math.nan
+
+
+# --- evaluation during training ----------------------------------------------------------
+
+
+def _held_out_means(csv_path: Path, controller: str) -> dict[str, float]:
+    rows = [r for r in read_rows(csv_path) if r["controller"] == controller]
+    return {
+        "T_ev": _nanmean([r["T_ev"] for r in rows]),
+        "T_cav": _nanmean([r["T_cav"] for r in rows]),
+        "q": _nanmean([r.get("q", math.nan) for r in rows]),
+        "collisions": float(sum(r.get("collisions", 0) for r in rows)),
+        "ems_failed": float(sum(1 for r in rows if not r["ems_passed"])),
+    }
+
+
+def beats_shockwave(
+    rl: dict[str, float], sw: dict[str, float], ems_tolerance: float = 0.02
+) -> bool:
+    """Lower mean CAV travel time at (within 2 %) equal mean EMS travel time, no collisions."""
+    return (
+        rl["T_cav"] < sw["T_cav"]
+        and rl["T_ev"] <= sw["T_ev"] * (1 + ems_tolerance)
+        and rl["collisions"] == 0
+        and rl["ems_failed"] == 0
+    )
+
+
+def eval_score(rl: dict[str, float], sw: dict[str, float]) -> float:
+    """Lower is better: CAV travel time, with EMS travel time beyond 2 % over shockwave
+    weighted heavily (the EMS vehicle comes first)."""
+    excess = max(0.0, rl["T_ev"] - sw["T_ev"] * 1.02)
+    return rl["T_cav"] + 10.0 * excess + 100.0 * (rl["collisions"] + rl["ems_failed"])
+
+
+# --- the run -----------------------------------------------------------------------------
+
+
+def _bundle_meta(tcfg: TrainConfig, scfg, steps: int, wall: float, run: Path) -> dict[str, Any]:
+    from marl_ems.evaluate import config_hash
+    from marl_ems.network import build_hash
+
+    return {
+        "scenario": {
+            "name": scfg.name,
+            "config_hash": config_hash(scfg),
+            "build_hash": build_hash(scfg),
+        },
+        "training": {
+            "total_steps": steps,
+            "wall_s": round(wall, 1),
+            "seed": tcfg.seed,
+            "workers": tcfg.workers,
+            "run": str(run),
+            "train_config": asdict(tcfg),
+        },
+        **provenance(),
+    }
+
+
+def train(
+    tcfg: TrainConfig | None,
+    out: str | os.PathLike,
+    resume: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Train (or resume) into run folder ``out``; returns the final bundle's folder."""
+    import torch
+    from stable_baselines3.common.logger import configure
+
+    run = Path(out)
+    run_json = run / "run.json"
+    meta: dict[str, Any]
+    state = None
+    if resume:
+        if not run_json.exists():
+            raise CheckpointError(f"{run} is not a training run (no run.json) to resume")
+        meta = json.loads(run_json.read_text())
+        tcfg = load_train_config_from_dict(meta["train_config"])
+        ckpt = latest_checkpoint(run)
+        state = load_checkpoint(ckpt)
+        meta.setdefault("resumes", []).append(
+            {"from_checkpoint": ckpt.name, "at_steps": state["num_timesteps"],
+             "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "command": " ".join(sys.argv)}
+        )  # fmt: skip
+        meta["resumed"] = True
+    else:
+        if run_json.exists():
+            raise ValueError(
+                f"{run} already holds a run: pass --resume {run} or choose another --out"
+            )
+        meta = {"train_config": asdict(tcfg), "resumed": False, "command": " ".join(sys.argv)}
+    scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
+    meta.update(scenario_config=scfg.to_dict(), **provenance(), status="running")
+    meta["seeds"] = {
+        "torch_numpy_python": tcfg.seed,
+        "worker_env_seeds": "seed * 1000 + worker (each env draws its SUMO --seed per episode)",
+        "worker_noise_seeds": "[seed, worker]",
+    }
+    run.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(run_json, json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n")
+
+    torch.set_num_threads(tcfg.torch_threads)
+    random.seed(tcfg.seed)
+    np.random.seed(tcfg.seed)
+    torch.manual_seed(tcfg.seed)
+    # Workers of a resumed run get fresh seeds (their env state cannot be restored).
+    worker_seed = tcfg.seed + 7919 * len(meta.get("resumes", []))
+    from marl_ems.rollout_workers import RolloutWorkers
+
+    env_kwargs = {"scenario": scfg}
+    workers = RolloutWorkers(env_kwargs, tcfg.workers, worker_seed)
+    model = make_model(tcfg, workers)
+    model.set_logger(configure(str(run / "tb"), ["tensorboard"] if _has_tensorboard() else []))
+    norm = (
+        RunningReturnNorm(workers.num_envs, tcfg.ppo.gamma) if tcfg.ppo.normalize_reward else None
+    )
+    wall_before = 0.0
+    progress_rows: list[dict[str, Any]] = []
+    eval_rows: list[dict[str, Any]] = []
+    best_score = math.inf
+    first_beat: float | None = None
+    if state is not None:
+        model.policy.load_state_dict(state["policy"])
+        model.policy.optimizer.load_state_dict(state["optimizer"])
+        model.num_timesteps = state["num_timesteps"]
+        if norm is not None and state.get("reward_norm"):
+            norm.load(state["reward_norm"])
+        _set_rng_states(state["rng"])
+        wall_before = float(state.get("wall_s", 0.0))
+        best_score = float(state.get("best_score", math.inf))
+        first_beat = state.get("first_beat_wall_s")
+        for name, rows in (("progress.csv", progress_rows), ("evals.csv", eval_rows)):
+            if (run / name).exists():
+                rows.extend(
+                    r
+                    for r in csv.DictReader(open(run / name))
+                    if int(r["steps"]) <= model.num_timesteps
+                )
+    progress_log = CsvLog(run / "progress.csv", progress_rows)
+    eval_log = CsvLog(run / "evals.csv", eval_rows)
+    model._setup_learn(tcfg.total_steps, None, reset_num_timesteps=False, progress_bar=False)
+    model._total_timesteps = tcfg.total_steps
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=tcfg.total_steps, initial=model.num_timesteps, unit="step", disable=not progress,
+               desc=f"train {scfg.name}", smoothing=0.1)  # fmt: skip
+    t0 = time.perf_counter()
+    next_ckpt = (model.num_timesteps // tcfg.checkpoint_every + 1) * tcfg.checkpoint_every
+    next_eval = (
+        (model.num_timesteps // tcfg.eval_every + 1) * tcfg.eval_every
+        if tcfg.eval_every
+        else math.inf
+    )
+    sw_means = None
+    status = "complete"
+
+    def wall() -> float:
+        return wall_before + time.perf_counter() - t0
+
+    def extra() -> dict[str, Any]:
+        return {"wall_s": wall(), "best_score": best_score, "first_beat_wall_s": first_beat}
+
+    try:
+        if tcfg.eval_every:
+            sw_means = _shockwave_reference(scfg, tcfg, run)
+        while model.num_timesteps < tcfg.total_steps:
+            steps_before = model.num_timesteps
+            episodes, t_collect = collect(model, workers, norm)
+            model._update_current_progress_remaining(model.num_timesteps, tcfg.total_steps)
+            t_train = time.perf_counter()
+            model.train()
+            t_train = time.perf_counter() - t_train
+            n_new = model.num_timesteps - steps_before
+            row = {
+                "steps": model.num_timesteps,
+                "wall_s": round(wall(), 2),
+                "steps_per_s": round(n_new / (t_collect + t_train), 1),
+                "collect_s": round(t_collect, 3),
+                "update_s": round(t_train, 3),
+                "episodes": len(episodes),
+                "ep_reward": _nanmean([e["r"] for e in episodes]),
+                "ep_length": _nanmean([e["l"] for e in episodes]),
+                "T_ev": _nanmean([e["T_ev"] for e in episodes]),
+                "T_cav": _nanmean([e["T_cav"] for e in episodes]),
+                "q": _nanmean([e["q"] for e in episodes]),
+                "collisions": int(sum(e["collisions"] for e in episodes)),
+                "reward_scale": norm.scale() if norm is not None else 1.0,
+            }
+            progress_log.add(row)
+            for k in ("ep_reward", "T_ev", "T_cav", "q", "collisions", "steps_per_s"):
+                if not (isinstance(row[k], float) and math.isnan(row[k])):
+                    model.logger.record(f"marl_ems/{k}", row[k])
+            model.logger.dump(model.num_timesteps)
+            bar.update(n_new)
+            bar.set_postfix(
+                steps_s=f"{row['steps_per_s']:.0f}",
+                T_cav=f"{row['T_cav']:.1f}",
+                T_ev=f"{row['T_ev']:.1f}",
+            )
+            if model.num_timesteps >= next_eval or (
+                tcfg.eval_every and model.num_timesteps >= tcfg.total_steps
+            ):
+                next_eval += tcfg.eval_every
+                rl = _evaluate_now(model, tcfg, scfg, run, wall())
+                beat = beats_shockwave(rl, sw_means)
+                if beat and first_beat is None:
+                    first_beat = wall()
+                score = eval_score(rl, sw_means)
+                if score < best_score:
+                    best_score = score
+                    _export(model, run / "best", tcfg, scfg, wall(), run)
+                eval_log.add({
+                    "steps": model.num_timesteps, "wall_s": round(wall(), 1),
+                    **{f"rl_{k}": v for k, v in rl.items()},
+                    **{f"shockwave_{k}": v for k, v in sw_means.items()},
+                    "beats_shockwave": beat, "score": score,
+                })  # fmt: skip
+            if model.num_timesteps >= next_ckpt:
+                next_ckpt += tcfg.checkpoint_every
+                save_checkpoint(run, model, norm, extra(), tcfg.keep_checkpoints)
+    except KeyboardInterrupt:
+        status = "interrupted"
+    finally:
+        bar.close()
+        try:
+            if status == "interrupted" or model.num_timesteps % tcfg.checkpoint_every:
+                save_checkpoint(run, model, norm, extra(), tcfg.keep_checkpoints)
+            bundle = _export(model, run / "policy", tcfg, scfg, wall(), run)
+        finally:
+            workers.close()
+        meta.update(status=status if status != "complete" else "complete", steps=model.num_timesteps,
+                    wall_s=round(wall(), 1), first_beats_shockwave_wall_s=first_beat)  # fmt: skip
+        atomic_write_text(run_json, json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n")
+    if status == "interrupted":
+        raise KeyboardInterrupt
+    return bundle
+
+
+def load_train_config_from_dict(d: dict[str, Any]) -> TrainConfig:
+    from marl_ems.config import dataclass_from_dict
+
+    return dataclass_from_dict(TrainConfig, d, "run.json train_config")
+
+
+def _has_tensorboard() -> bool:
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _export(model, folder: Path, tcfg: TrainConfig, scfg, wall: float, run: Path) -> Path:
+    from marl_ems.policy import export_bundle
+
+    return export_bundle(
+        model.policy.state_dict(), folder, _bundle_meta(tcfg, scfg, model.num_timesteps, wall, run)
+    )
+
+
+def _shockwave_reference(scfg, tcfg: TrainConfig, run: Path) -> dict[str, float]:
+    from marl_ems.evaluate import evaluate
+
+    path = evaluate(scfg, ["shockwave"], grid="held_out", seeds=tcfg.eval_seeds,
+                    workers=tcfg.eval_workers, out=run / "evals" / "shockwave", progress=False)  # fmt: skip
+    return _held_out_means(path, "shockwave")
+
+
+def _evaluate_now(model, tcfg: TrainConfig, scfg, run: Path, wall: float) -> dict[str, float]:
+    from marl_ems.evaluate import evaluate
+
+    bundle = _export(model, run / "evals" / "current_policy", tcfg, scfg, wall, run)
+    name = f"rl:{bundle}"
+    out = run / "evals" / f"step_{model.num_timesteps:012d}"
+    path = evaluate(scfg, [name], grid="held_out", seeds=tcfg.eval_seeds,
+                    workers=tcfg.eval_workers, out=out, progress=False)  # fmt: skip
+    return _held_out_means(path, name)
+
+
+def check_out_folder(out: str | os.PathLike) -> None:
+    p = Path(out)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"run folder {p} cannot be created: {e}") from None

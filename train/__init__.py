@@ -1,0 +1,1 @@
+"""Training entry points: ``python -m train.ppo`` is ``marl-ems train``."""

@@ -1,0 +1,28 @@
+# PPO for the paper's single-intersection scenario (marl-ems train --scenario paper_1x1).
+scenario: paper_1x1
+scenario_overrides:
+  start.x_a: [1.0, 61.0]     # m: left-lane queue slots 0..8, one per episode
+  start.d: [8.5, 61.0]       # m: right-lane slots 1..8
+total_steps: 400000          # CAV-row steps (one row per CAV slot per env step)
+workers: 2                   # processes, one SUMO each (2 cores)
+seed: 0
+torch_threads: 1             # one torch thread is as fast as two here
+checkpoint_every: 50000
+keep_checkpoints: 2
+eval_every: 50000            # held-out settings (scenario evaluation.held_out) vs shockwave
+eval_seeds: 2
+eval_workers: 2
+ppo:
+  n_steps: 1024              # per worker per rollout: 2048 samples a rollout with 2 workers
+  batch_size: 512
+  n_epochs: 5
+  learning_rate: 0.001       # paper
+  gamma: 0.999               # paper
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.0
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+  log_std_init: 0.0
+  net_arch: [32, 32, 32]     # paper: MLP 3 x 32
+  normalize_reward: true
