@@ -15,6 +15,7 @@ and closes them) and report errors as text (libsumo exceptions do not pickle).
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import signal
 import traceback
@@ -117,10 +118,8 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
     except (EOFError, KeyboardInterrupt, BrokenPipeError):
         pass
     except Exception as e:  # noqa: BLE001 - report anything to the trainer, as text
-        try:
+        with contextlib.suppress(BrokenPipeError, OSError):
             conn.send(("error", f"{type(e).__name__}: {e}\n{traceback.format_exc()}"))
-        except (BrokenPipeError, OSError):
-            pass
     finally:
         if env is not None:
             env.close()
@@ -216,7 +215,5 @@ class RolloutWorkers(VecEnv):
         return [None] * self.num_envs  # seeded at construction, per worker
 
     def __del__(self) -> None:
-        try:
+        with contextlib.suppress(Exception):
             self.close()
-        except Exception:  # noqa: BLE001
-            pass

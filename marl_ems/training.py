@@ -440,11 +440,10 @@ def train(
         first_beat = state.get("first_beat_wall_s")
         for name, rows in (("progress.csv", progress_rows), ("evals.csv", eval_rows)):
             if (run / name).exists():
-                rows.extend(
-                    r
-                    for r in csv.DictReader(open(run / name))
-                    if int(r["steps"]) <= model.num_timesteps
-                )
+                with open(run / name, newline="") as fh:
+                    rows.extend(
+                        r for r in csv.DictReader(fh) if int(r["steps"]) <= model.num_timesteps
+                    )
     progress_log = CsvLog(run / "progress.csv", progress_rows)
     eval_log = CsvLog(run / "evals.csv", eval_rows)
     model._setup_learn(tcfg.total_steps, None, reset_num_timesteps=False, progress_bar=False)
