@@ -114,3 +114,70 @@ def bench_sweep(scenario: str = "paper_1x2", seeds: int = 5, workers: int = 2) -
         f"{wall:.1f} s, {out['episodes_per_s']:.1f} episodes/s"
     )
     return out
+
+
+def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int = 2,
+                baseline: bool = True) -> dict[str, float]:  # fmt: skip
+    """End-to-end training env-steps/s next to one core's raw libsumo stepping of the same
+    scenario, measured in the same run: marl-ems's rollout workers (policy in the workers, one
+    message per rollout) and, for reference, the straightforward SB3 + SuperSuit per-step setup
+    (one process per simulation, a policy call and a pipe round trip per step)."""
+    import csv
+    import tempfile
+    from pathlib import Path
+
+    from marl_ems.training import default_train_config_path, load_train_config, train
+
+    cfg = load_scenario(scenario, {"sim.end_on_clear": False, "sim.horizon": 600})
+    files = build_scenario(cfg)
+    plan = plan_start(cfg, cfg.start.x_a if isinstance(cfg.start.x_a, float) else 40.0, 60.0)
+    raw = statistics.median(_raw_rate(cfg, files, plan, 5, 600))
+    tcfg = load_train_config(
+        default_train_config_path(scenario),
+        {"scenario": scenario, "total_steps": steps, "workers": workers, "eval_every": 0,
+         "checkpoint_every": 10**9},
+    )  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        train(tcfg, Path(tmp) / "run", progress=False)
+        wall = time.perf_counter() - t
+        with open(Path(tmp) / "run" / "progress.csv", newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    done = int(rows[-1]["steps"])
+    loop = statistics.median(float(r["steps_per_s"]) for r in rows[1:])
+    out = {"raw_steps_per_s": raw, "train_steps_per_s": done / wall, "train_loop_steps_per_s": loop}
+    print(f"training benchmark, {scenario}, {workers} workers, {done} steps")
+    print(f"  raw libsumo stepping, one core        : {raw:8.0f} steps/s")
+    print(
+        f"  marl-ems train, end to end           : {done / wall:8.0f} steps/s   ({done / wall / raw:.2f}x raw; start-up included)"
+    )
+    print(f"  marl-ems train, rollout + update loop: {loop:8.0f} steps/s   ({loop / raw:.2f}x raw)")
+    if baseline:
+        rate = _supersuit_sb3_rate(scenario, tcfg, min(steps, 20_000), workers)
+        out["supersuit_sb3_steps_per_s"] = rate
+        print(
+            f"  SB3 PPO + SuperSuit, per-step IPC    : {rate:8.0f} steps/s   ({rate / raw:.2f}x raw)"
+        )
+    return out
+
+
+def _supersuit_sb3_rate(scenario: str, tcfg, steps: int, workers: int) -> float:
+    import supersuit as ss
+    import torch
+    from stable_baselines3 import PPO
+
+    torch.set_num_threads(1)
+    env = EmsCorridorEnv(
+        scenario, **{k.replace(".", "__"): v for k, v in tcfg.scenario_overrides.items()}
+    )
+    vec = ss.pettingzoo_env_to_vec_env_v1(env)
+    vec = ss.concat_vec_envs_v1(vec, workers, num_cpus=workers, base_class="stable_baselines3")
+    p = tcfg.ppo
+    model = PPO("MlpPolicy", vec, n_steps=p.n_steps, batch_size=p.batch_size, n_epochs=p.n_epochs,
+                learning_rate=p.learning_rate, gamma=p.gamma, device="cpu",
+                policy_kwargs={"net_arch": {"pi": list(p.net_arch), "vf": list(p.net_arch)}})  # fmt: skip
+    t = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    rate = model.num_timesteps / (time.perf_counter() - t)
+    vec.close()
+    return rate

@@ -111,10 +111,35 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_bench(args: argparse.Namespace) -> int:
-    from marl_ems.bench import bench_env, bench_sweep
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    import time
 
-    if args.sweep:
+    from marl_ems.analysis.report import reproduce
+
+    t = time.perf_counter()
+    path = reproduce(quick=args.quick, out=args.out, results=args.results, workers=args.workers)
+    print(f"report: {path} and {path.with_suffix('.html')}")
+    print(f"wall time {time.perf_counter() - t:.1f} s")
+    return 0
+
+
+def cmd_card(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from marl_ems.analysis.model_card import write_model_card
+
+    notes = Path(args.notes).read_text() if args.notes else ""
+    path = write_model_card(args.policy, seeds=args.seeds, workers=args.workers, notes=notes)
+    print(path.read_text())
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from marl_ems.bench import bench_env, bench_sweep, bench_train
+
+    if args.train:
+        bench_train(args.scenario, steps=args.steps, workers=args.workers)
+    elif args.sweep:
         bench_sweep(args.scenario, seeds=args.seeds, workers=args.workers)
     else:
         bench_env(args.scenario, episodes=args.episodes)
@@ -174,12 +199,30 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.set_defaults(func=cmd_train)
 
+    rp = sub.add_parser("reproduce", help="sweeps of both paper scenarios, figures and the report")
+    rp.add_argument("--quick", action="store_true", help="one seed, a few settings (CI)")
+    rp.add_argument("--out", default="report")
+    rp.add_argument("--results", default="results")
+    rp.add_argument("--workers", type=int, default=2)
+    rp.set_defaults(func=cmd_reproduce)
+
+    cd = sub.add_parser("card", help="evaluate a policy bundle and write its MODEL_CARD.md")
+    cd.add_argument("--policy", required=True, help="bundle folder, e.g. train/policies/paper_1x2")
+    cd.add_argument("--seeds", type=int, default=5)
+    cd.add_argument("--workers", type=int, default=2)
+    cd.add_argument("--notes", default=None, help="a text file appended as the card's notes")
+    cd.set_defaults(func=cmd_card)
+
     b = sub.add_parser("bench", help="env steps/s vs raw libsumo and reset time; or --sweep")
     b.add_argument("--scenario", default="paper_1x2")
     b.add_argument("--episodes", type=int, default=5)
     b.add_argument("--sweep", action="store_true", help="time the default evaluation sweep instead")
+    b.add_argument(
+        "--train", action="store_true", help="time training instead (vs raw libsumo, SB3+SuperSuit)"
+    )
+    b.add_argument("--steps", type=int, default=40_000, help="with --train")
     b.add_argument("--seeds", type=int, default=5, help="with --sweep")
-    b.add_argument("--workers", type=int, default=2, help="with --sweep")
+    b.add_argument("--workers", type=int, default=2, help="with --sweep or --train")
     b.set_defaults(func=cmd_bench)
     return p
 

@@ -149,6 +149,12 @@ def episode_metrics(
     }
     cav_t = {c: passage_times(rec, c) for c in cavs}
     row["T_cav"] = cav_t[cavs[0]][-1] if cavs else math.nan
+    row["cav_passed"] = not math.isnan(row["T_cav"])
+    # Censored at the window's end: a vehicle that never passed counts as passing at the end
+    # (a lower bound), so averages cannot improve by leaving vehicles stuck.
+    end = rec.time[-1] if rec.time else math.nan
+    row["T_ev_c"] = end if math.isnan(row["T_ev"]) else row["T_ev"]
+    row["T_cav_c"] = end if math.isnan(row["T_cav"]) else row["T_cav"]
     for k in range(n):
         row[f"T_ev_{k + 1}"] = t_ev[k]
         row[f"T_cav_{k + 1}"] = cav_t[cavs[0]][k] if cavs else math.nan

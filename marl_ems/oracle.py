@@ -63,5 +63,6 @@ def oracle_times(cfg: ScenarioConfig, x_a: float, d: float) -> dict[str, float]:
     n = cfg.network.intersections
     row["T_ev"] = row[f"T_ev_{n}"]
     row["T_cav"] = row[f"T_cav_{n}"]
-    row["ems_passed"] = True
+    row["ems_passed"] = row["cav_passed"] = True
+    row["T_ev_c"], row["T_cav_c"] = row["T_ev"], row["T_cav"]
     return row

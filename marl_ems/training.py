@@ -313,9 +313,10 @@ def _nanmean(vals: list[float]) -> float:
 
 def _held_out_means(csv_path: Path, controller: str) -> dict[str, float]:
     rows = [r for r in read_rows(csv_path) if r["controller"] == controller]
+    # Censored times (window end for a vehicle that never passed): stuck CAVs count.
     return {
-        "T_ev": _nanmean([r["T_ev"] for r in rows]),
-        "T_cav": _nanmean([r["T_cav"] for r in rows]),
+        "T_ev": _nanmean([r["T_ev_c"] for r in rows]),
+        "T_cav": _nanmean([r["T_cav_c"] for r in rows]),
         "q": _nanmean([r.get("q", math.nan) for r in rows]),
         "collisions": float(sum(r.get("collisions", 0) for r in rows)),
         "ems_failed": float(sum(1 for r in rows if not r["ems_passed"])),

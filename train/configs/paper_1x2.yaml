@@ -3,6 +3,12 @@ scenario: paper_1x2
 scenario_overrides:
   start.x_a: [-195.0, 50.0]  # m: every left-lane queue slot of both queues, one per episode
   start.d: [8.5, 61.0]       # m: right-lane slots 1..8
+  # Fixed 120 s episodes (the evaluation window), as Flow ran them. Ending an episode once the
+  # EMS vehicle and the CAV have passed rewards dawdling: the paper's reward pays the EMS
+  # vehicle's speed every step while it is still in the network, so a CAV that delays its own
+  # passing keeps the episode, and that income, going (seen: T_cav 55-63 s in training).
+  sim.end_on_clear: false
+  sim.horizon: 240
 total_steps: 400000          # CAV-row steps (one row per CAV slot per env step)
 workers: 2                   # processes, one SUMO each (2 cores)
 seed: 0

@@ -1,0 +1,179 @@
+"""Figures from result files only (episodes.csv rows, trajectory .npz files); never SUMO.
+
+Every figure is written as PNG and SVG. The data behind each figure comes from a pure function
+(``heatmap_data``, ``time_space_data``) so tests can check cells, signs and marks directly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marl_ems.summary import TIME_METRICS, compare
+
+METRIC_LABEL = {
+    "T_cav": "CAV travel time",
+    "T_ev": "EMS travel time",
+    "q": "throughput",
+}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save(fig, path_stem: Path) -> list[Path]:
+    path_stem.parent.mkdir(parents=True, exist_ok=True)
+    out = []
+    for ext in ("png", "svg"):
+        p = path_stem.with_suffix(f".{ext}")
+        fig.savefig(p, dpi=130, bbox_inches="tight")
+        out.append(p)
+    _plt().close(fig)
+    return out
+
+
+# --- heatmaps ------------------------------------------------------------------------------
+
+
+@dataclass
+class HeatmapData:
+    x_a: list[float]  # columns
+    d: list[float]  # rows
+    pct: np.ndarray  # (len(d), len(x_a)), nan where no setting
+    significant: np.ndarray  # bool, same shape
+    metric: str
+    controller: str
+    reference: str
+
+
+def heatmap_data(
+    rows: list[dict[str, Any]], controller: str, reference: str, metric: str
+) -> HeatmapData:
+    """% better than the reference per (x_a, d) cell: positive = ``controller`` is better."""
+    cells = compare(rows, controller, reference, TIME_METRICS.get(metric, metric))
+    xs = sorted({round(c.x_a, 3) for c in cells})
+    ds = sorted({round(c.d, 3) for c in cells})
+    pct = np.full((len(ds), len(xs)), np.nan)
+    sig = np.zeros((len(ds), len(xs)), dtype=bool)
+    for c in cells:
+        i, j = ds.index(round(c.d, 3)), xs.index(round(c.x_a, 3))
+        pct[i, j] = c.pct
+        sig[i, j] = c.significant
+    return HeatmapData(xs, ds, pct, sig, metric, controller, reference)
+
+
+def short_name(controller: str) -> str:
+    return "DRL" if controller.startswith("rl:") else controller
+
+
+def plot_heatmap(data: HeatmapData, title: str, path_stem: Path) -> list[Path]:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(1.0 + 0.75 * len(data.x_a), 1.2 + 0.55 * len(data.d)))
+    finite = np.abs(data.pct[np.isfinite(data.pct)])
+    lim = max(5.0, float(np.percentile(finite, 95))) if finite.size else 5.0
+    im = ax.imshow(np.ma.masked_invalid(data.pct), cmap="RdYlGn", vmin=-lim, vmax=lim,
+                   origin="lower", aspect="auto")  # fmt: skip
+    ax.set_xticks(range(len(data.x_a)), [f"{x:g}" for x in data.x_a], rotation=45)
+    ax.set_yticks(range(len(data.d)), [f"{d:g}" for d in data.d])
+    ax.set_xlabel("x_a: CAV distance to stop line 1 at t0 (m; negative: downstream)")
+    ax.set_ylabel("d: EMS distance to stop line 1 (m)")
+    for i in range(len(data.d)):
+        for j in range(len(data.x_a)):
+            v = data.pct[i, j]
+            if math.isnan(v):
+                continue
+            mark = "" if data.significant[i, j] else "\n(n.s.)"
+            ax.text(j, i, f"{v:+.0f}%{mark}", ha="center", va="center", fontsize=7)
+    cb = fig.colorbar(im, ax=ax)
+    cb.set_label(f"% better than {short_name(data.reference)}")
+    ax.set_title(title, fontsize=9)
+    return save(fig, path_stem)
+
+
+# --- time-space diagrams -------------------------------------------------------------------
+
+
+@dataclass
+class TimeSpaceData:
+    time: np.ndarray
+    signals: list[str]
+    tracks: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]  # id -> (t, distance, lane)
+    stop_lines: list[float]  # distance downstream of the corridor entrance
+    entrance_x: float
+    controller: str
+    x_a: float
+    d: float
+
+
+def time_space_data(npz_path: str | Path, stop_line_x: list[float], entrance_x: float = 175.0,
+                    lane: int = 1) -> TimeSpaceData:  # fmt: skip
+    """Trajectories of the vehicles that were in ``lane`` (the CAV's, left) at some time, plus
+    the EMS vehicle in any lane; distance is measured downstream from the corridor entrance."""
+    z = np.load(npz_path, allow_pickle=False)
+    ids = [str(v) for v in z["vehicle_ids"]]
+    time = z["time"]
+    tracks: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    step, veh, x, ln = z["step"], z["vehicle"], z["x"], z["lane"]
+    for k, vid in enumerate(ids):
+        m = veh == k
+        if vid != "ems" and not np.any(ln[m] == lane):
+            continue
+        tracks[vid] = (time[step[m]], entrance_x - x[m].astype(float), ln[m])
+    return TimeSpaceData(time, [str(s) for s in z["signals"]], tracks,
+                         [entrance_x - s for s in stop_line_x], entrance_x,
+                         str(z["controller"]), float(z["x_a"]), float(z["d"]))  # fmt: skip
+
+
+_SIGNAL_COLOR = {"G": "#2ca02c", "y": "#ffbf00", "r": "#d62728"}
+
+
+def plot_time_space(
+    panels: list[TimeSpaceData], title: str, path_stem: Path, lane: int = 1
+) -> list[Path]:
+    plt = _plt()
+    fig, axes = plt.subplots(
+        1, len(panels), figsize=(5.2 * len(panels), 4.2), sharey=True, squeeze=False
+    )
+    for ax, p in zip(axes[0], panels, strict=True):
+        for vid, (t, dist, ln) in p.tracks.items():
+            if vid == "ems" or vid.startswith("cav_"):
+                continue
+            sel = ln == lane
+            ax.plot(np.where(sel, t, np.nan), np.where(sel, dist, np.nan), color="0.55", lw=0.7)
+        for vid, (t, dist, _) in p.tracks.items():
+            if vid.startswith("cav_"):
+                ax.plot(t, dist, color="#ff7f0e", lw=2.4, label="CAV" if vid == "cav_0" else None)
+        if "ems" in p.tracks:
+            t, dist, ln = p.tracks["ems"]
+            other = ln != lane
+            ax.plot(np.where(other, t, np.nan), np.where(other, dist, np.nan), color="#e377c2",
+                    lw=2.0, ls="--", label="EMS (right lane)")  # fmt: skip
+            ax.plot(np.where(~other, t, np.nan), np.where(~other, dist, np.nan), color="#e377c2",
+                    lw=2.2, label="EMS (left lane)")  # fmt: skip
+        for k, y in enumerate(p.stop_lines):
+            states = [s[k] if len(s) > k else "r" for s in p.signals]
+            start = 0
+            for i in range(1, len(states) + 1):
+                if i == len(states) or states[i] != states[start]:
+                    t0 = p.time[start - 1] if start > 0 else 0.0
+                    ax.plot([t0, p.time[i - 1]], [y, y], color=_SIGNAL_COLOR.get(states[start], "k"),
+                            lw=5, solid_capstyle="butt")  # fmt: skip
+                    start = i
+        ax.set_title(f"{short_name(p.controller)}  (x_a = {p.x_a:g} m, d = {p.d:g} m)", fontsize=9)
+        ax.set_xlabel("time since t0 (s)")
+        ax.set_xlim(0, min(float(p.time[-1]), 60.0))
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("distance from the corridor entrance (m)")
+    axes[0][0].legend(fontsize=7, loc="upper left")
+    fig.suptitle(title + " (bands: corridor signal at each stop line)", fontsize=10)
+    return save(fig, path_stem)

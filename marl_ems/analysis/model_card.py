@@ -1,0 +1,100 @@
+"""Model cards for shipped policies: how the bundle was trained and how it does on the
+scenario's default grid against the shockwave controller, the unassisted baseline and the
+oracle (``marl-ems card --policy train/policies/paper_1x2``)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from marl_ems.evaluate import atomic_write_text, evaluate, read_rows
+from marl_ems.policy import load_bundle
+from marl_ems.summary import controller_means, summary_table
+
+
+def _f(v: float, spec: str = ".2f") -> str:
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+
+
+def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2,
+                     results: str | os.PathLike | None = None, notes: str = "") -> Path:  # fmt: skip
+    policy = Path(policy)
+    _, meta = load_bundle(policy)
+    scen = meta["scenario"]["name"]
+    tr = meta["training"]
+    run = Path(tr["run"])
+    run_meta: dict[str, Any] = {}
+    if (run / "run.json").exists():
+        run_meta = json.loads((run / "run.json").read_text())
+    out_dir = Path(results) if results else policy / "evaluation"
+    rl = f"rl:{policy}"
+    t = time.perf_counter()
+    csv_path = evaluate(scen, [rl, "shockwave", "idle", "oracle"], seeds=seeds, workers=workers,
+                        out=out_dir, progress=False)  # fmt: skip
+    wall_eval = time.perf_counter() - t
+    rows = read_rows(csv_path)
+    lines = [f"# Model card: `{policy.name}` ({scen})", ""]
+    lines += [
+        "Shared-policy PPO (stable-baselines3 update, marl-ems rollout workers), MLP 3 x 32 tanh "
+        "for policy and value, trained on the scenario with (x_a, d) sampled per episode from "
+        f"the training ranges {json.dumps(tr['train_config'].get('scenario_overrides', {}))}.",
+        "",
+        "## Training",
+        "",
+        f"- command: `{run_meta.get('command', 'see run.json')}`",
+        f"- total steps: {tr['total_steps']:,} (CAV-row steps), workers: {tr['workers']}, seed: {tr['seed']}",
+        f"- wall time: {tr['wall_s'] / 60:.1f} min on {meta['versions']['platform']} "
+        f"({os.cpu_count()} CPUs), SUMO {meta['versions']['eclipse-sumo']}, torch {meta['versions']['torch']}",
+        f"- git commit at training: `{meta['git_commit']}`",
+        "- time to quality (first held-out evaluation that beat the shockwave controller's mean "
+        "CAV travel time at equal EMS travel time): "
+        + (f"{run_meta['first_beats_shockwave_wall_s'] / 60:.1f} min"
+           if run_meta.get("first_beats_shockwave_wall_s") else "not reached during training"),
+        f"- PPO settings: {json.dumps(tr['train_config']['ppo'])}",
+        "",
+        f"## Evaluation on the default grid ({len({r['setting'] for r in rows})} settings x {seeds} seeds)",
+        "",
+        f"Command: `marl-ems card --policy {policy} --seeds {seeds}` ({wall_eval:.0f} s). "
+        "Means over the grid with 95 % intervals over seeds; travel times censored at the 120 s "
+        "window for a vehicle that never passed.",
+        "",
+        "| controller | T_ev (s) | T_cav (s) | q (veh/h/lane) | collisions | EMS not passed | CAV not passed |",
+        "|---|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    for c in (rl, "shockwave", "idle", "oracle"):
+        cells = []
+        for m in ("T_ev_c", "T_cav_c", "q"):
+            mean, ci = controller_means(rows, c, m)
+            cells.append(f"{_f(mean)} +- {_f(ci)}" if not math.isnan(ci) else _f(mean))
+        mine = [r for r in rows if r["controller"] == c]
+        coll = sum(int(r.get("collisions", 0) or 0) for r in mine) if c != "oracle" else "n/a"
+        ev = sum(1 for r in mine if not r.get("ems_passed", True))
+        cv = sum(1 for r in mine if not r.get("cav_passed", True))
+        name = "DRL (this policy)" if c == rl else c
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {coll} | {ev} | {cv} |")
+    s = summary_table(rows, rl, "shockwave")
+    lines += [
+        "",
+        "Against the shockwave controller (per-setting % of the seed means, averaged over the grid; "
+        "positive = better):",
+        "",
+        f"- CAV travel time: {_f(s['T_cav_pct_mean'], '+.1f')} % (better in {s['T_cav_better_settings']} of {s['settings']} settings; "
+        f"25 % or more better in {s['T_cav_25pct_settings']})",
+        f"- EMS travel time: {_f(s['T_ev_pct_mean'], '+.1f')} % (better in {s['T_ev_better_settings']} of {s['settings']})",
+        f"- throughput: {_f(s['q_pct_mean'], '+.1f')} % (better in {s['q_better_settings']} of {s['settings']})",
+        f"- collisions: {s['collisions']}",
+        "",
+        "The paper's bar: EMS travel time within a few percent of the shockwave controller while "
+        "lowering CAV travel time and raising throughput in most settings, with zero collisions.",
+        "",
+    ]  # fmt: skip
+    if notes:
+        lines += ["## Notes", "", notes.strip(), ""]
+    lines += [f"Results: `{csv_path}`.", ""]
+    path = policy / "MODEL_CARD.md"
+    atomic_write_text(path, "\n".join(lines))
+    return path

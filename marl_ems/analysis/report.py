@@ -1,0 +1,227 @@
+"""``marl-ems reproduce``: the default sweeps of both paper scenarios with the shipped policies,
+the shockwave controller, the unassisted baseline and the oracle; figures; ``report/index.md``
+and a self-contained ``report/index.html``. Sweeps reuse complete results on a rerun.
+
+Figure and table functions read result files only.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from marl_ems.analysis.figures import (
+    heatmap_data,
+    plot_heatmap,
+    plot_time_space,
+    short_name,
+    time_space_data,
+)
+from marl_ems.config import load_scenario
+from marl_ems.evaluate import atomic_write_text, evaluate, read_rows
+from marl_ems.summary import TIME_METRICS, controller_means, summary_table
+from marl_ems.versions import provenance
+
+SCENARIOS = ("paper_1x1", "paper_1x2")
+NAMED = ((1.0, 16.0), (-191.0, 8.5))  # the paper's Fig. 11 and Fig. 12 settings
+PAPER_CLAIM = (
+    "Paper (reported, Suo et al., 19 settings, 1x2): the DRL controller keeps EMS travel time, "
+    "cuts CAV travel time by 9 % on average and by 25 % or more in six of 19 settings."
+)
+
+
+def policy_path(scenario: str) -> Path:
+    return Path(__file__).resolve().parents[2] / "train" / "policies" / scenario
+
+
+def named_indices(grid: list[tuple[float, float]]) -> list[int]:
+    return [i for i, p in enumerate(grid) if tuple(p) in NAMED]
+
+
+def quick_grid(grid: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """The named settings plus the first and last of the grid: every step still runs."""
+    keep = sorted(set(named_indices(grid)) | {0, len(grid) - 1})
+    return [tuple(grid[i]) for i in keep]
+
+
+def run_sweeps(results: Path, quick: bool, workers: int) -> dict[str, dict[str, Any]]:
+    out = {}
+    for scen in SCENARIOS:
+        cfg = load_scenario(scen)
+        grid = [tuple(p) for p in cfg.evaluation.grid]
+        if quick:
+            grid = quick_grid(grid)
+        controllers = ["shockwave", "idle", "oracle"]
+        pol = policy_path(scen)
+        if (pol / "SHA256SUMS").exists():
+            controllers.insert(0, f"rl:{pol}")
+        sub = results / ("quick" if quick else "full")
+        csv_path = evaluate(scen, controllers, grid=grid, seeds=1 if quick else 5, workers=workers,
+                            out=sub, record=named_indices(grid))  # fmt: skip
+        out[scen] = {"csv": csv_path, "controllers": controllers, "grid": grid, "cfg": cfg}
+    return out
+
+
+def _fmt(v: float, spec: str = ".1f") -> str:
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+
+
+def scenario_section(
+    scen: str, info: dict[str, Any], fig_dir: Path
+) -> tuple[list[str], list[Path]]:
+    rows = read_rows(info["csv"])
+    controllers = info["controllers"]
+    cfg = info["cfg"]
+    lines = [f"## {scen}", ""]
+    figs: list[Path] = []
+    lines += ["### Means over the grid (95 % interval over seeds)", "",
+              "| controller | T_ev (s) | T_cav (s) | q (veh/h/lane) | human delay (s) | collisions |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+    for c in controllers:
+        cells = []
+        for m in ("T_ev_c", "T_cav_c", "q", "human_delay"):
+            mean, ci = controller_means(rows, c, m)
+            cells.append(f"{_fmt(mean)} +- {_fmt(ci)}" if not math.isnan(ci) else _fmt(mean))
+        coll = sum(
+            int(r.get("collisions", 0) or 0) for r in rows if r["controller"] == c and c != "oracle"
+        )
+        lines.append(
+            f"| {short_name(c)} | " + " | ".join(cells) + f" | {coll if c != 'oracle' else 'n/a'} |"
+        )
+    lines += ["", "T_ev and T_cav: t0 to entering the road after the last intersection, censored at "
+              "the 120 s window for a vehicle that never passed. q: at the last intersection, "
+              "vehicles crossing after the EMS vehicle in the same green.", ""]  # fmt: skip
+    learned = [c for c in controllers if c.startswith("rl:")]
+    lines += ["### Summary vs the shockwave controller (positive = better)", "",
+              "| controller | CAV travel time | EMS travel time | throughput | settings with CAV >= 25 % better | collisions |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+    for c in [*learned, "idle"]:
+        s = summary_table(rows, c, "shockwave")
+        lines.append(
+            f"| {short_name(c)} | {_fmt(s['T_cav_pct_mean'], '+.1f')} % | {_fmt(s['T_ev_pct_mean'], '+.1f')} % | "
+            f"{_fmt(s['q_pct_mean'], '+.1f')} % | {s['T_cav_25pct_settings']} of {s['settings']} | {s['collisions']} |"
+        )
+    lines += ["", f"*{PAPER_CLAIM}*", ""]
+    if not learned:
+        lines += ["No shipped policy found under `train/policies/`: DRL rows are absent.", ""]
+    # heatmaps
+    lines += ["### Heatmaps", ""]
+    pairs = [(c, "shockwave", m) for c in learned for m in ("T_cav", "T_ev", "q")]
+    pairs += [(c, "oracle", m) for c in [*learned, "shockwave"] for m in ("T_cav", "T_ev")]
+    for c, ref, m in pairs:
+        data = heatmap_data(rows, c, ref, m)
+        name = f"{scen}_heatmap_{short_name(c)}_vs_{ref}_{m}"
+        title = (f"{scen}: {METRIC_TITLE[m]}, % {short_name(c)} better than {ref} "
+                 "(n.s.: within the seed-to-seed 95 % interval)")  # fmt: skip
+        paths = plot_heatmap(data, title, fig_dir / name)
+        figs += paths
+        lines += [f"![{title}](figures/{paths[0].name})", ""]
+    # time-space diagrams
+    traj = info["csv"].parent / "trajectories"
+    grid = info["grid"]
+    stop_x = [0.0] + ([-cfg.stop_line_gap] if cfg.network.intersections == 2 else [])
+    for idx in named_indices(grid):
+        panels = []
+        for c in [*learned, "shockwave", "idle"]:
+            p = traj / f"{_safe(c)}_set{idx}_seed0.npz"
+            if p.exists():
+                panels.append(time_space_data(p, stop_x, cfg.network.approach_length))
+        if panels:
+            x_a, d = grid[idx]
+            title = f"{scen}, x_a = {x_a:g} m, d = {d:g} m: left-lane vehicles, CAV and EMS vehicle"
+            paths = plot_time_space(panels, title, fig_dir / f"{scen}_timespace_set{idx}")
+            figs += paths
+            lines += [f"![{title}](figures/{paths[0].name})", ""]
+    return lines, figs
+
+
+METRIC_TITLE = {"T_cav": "CAV travel time", "T_ev": "EMS travel time", "q": "throughput"}
+
+
+def _safe(name: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)
+
+
+def write_report(sweeps: dict[str, dict[str, Any]], out: Path, command: str, wall_s: float) -> Path:
+    fig_dir = out / "figures"
+    body = ["# marl-ems: reproduction of Suo, Jayawardana & Wu (corridor clearance)", ""]
+    prov = provenance()
+    body += [f"Made by `{command}` in {wall_s:.0f} s on {prov['versions']['platform']} "
+             f"({os.cpu_count()} CPUs), git commit `{prov['git_commit']}`, "
+             f"SUMO {prov['versions']['eclipse-sumo']}, at {time.strftime('%Y-%m-%d %H:%M %Z')}.", ""]  # fmt: skip
+    figures: list[Path] = []
+    for scen, info in sweeps.items():
+        lines, figs = scenario_section(scen, info, fig_dir)
+        body += lines
+        figures += figs
+        body += [f"Results: `{info['csv']}` (manifest beside it).", ""]
+    body += ["## Versions", "", "```", json.dumps(prov["versions"], indent=1), "```", ""]
+    md = "\n".join(body) + "\n"
+    atomic_write_text(out / "index.md", md)
+    atomic_write_text(out / "index.html", _html(md, out))
+    return out / "index.md"
+
+
+def _html(md: str, out: Path) -> str:
+    """A self-contained HTML page: the markdown's tables, text and images (embedded)."""
+    parts = ["<!doctype html><meta charset='utf-8'><title>marl-ems report</title>",
+             "<style>body{font-family:sans-serif;max-width:1100px;margin:auto}"
+             "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:3px 6px}"
+             "img{max-width:100%}</style>"]  # fmt: skip
+    table: list[str] = []
+    code = False
+    for line in md.splitlines() + [""]:
+        if line.startswith("```"):
+            parts.append("</pre>" if code else "<pre>")
+            code = not code
+            continue
+        if code:
+            parts.append(html.escape(line))
+            continue
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            if set("".join(cells)) <= set("-"):
+                continue
+            tag = "th" if not table else "td"
+            table.append(
+                "<tr>" + "".join(f"<{tag}>{html.escape(c)}</{tag}>" for c in cells) + "</tr>"
+            )
+            continue
+        if table:
+            parts.append("<table>" + "".join(table) + "</table>")
+            table = []
+        if line.startswith("!["):
+            alt, src = line[2:].split("](", 1)
+            data = base64.b64encode((out / src.rstrip(")")).read_bytes()).decode()
+            parts.append(
+                f"<p><img alt='{html.escape(alt)}' src='data:image/png;base64,{data}'></p>"
+            )
+        elif line.startswith("#"):
+            level = len(line) - len(line.lstrip("#"))
+            parts.append(f"<h{level}>{html.escape(line.lstrip('#').strip())}</h{level}>")
+        elif line.strip():
+            parts.append(f"<p>{html.escape(line)}</p>")
+    return "\n".join(parts) + "\n"
+
+
+def reproduce(quick: bool = False, out: str | os.PathLike = "report",
+              results: str | os.PathLike = "results", workers: int = 2) -> Path:  # fmt: skip
+    import sys
+
+    t = time.perf_counter()
+    sweeps = run_sweeps(Path(results), quick, workers)
+    command = (
+        "marl-ems " + " ".join(sys.argv[1:])
+        if sys.argv[0].endswith("marl-ems")
+        else "marl-ems reproduce" + (" --quick" if quick else "")
+    )
+    return write_report(sweeps, Path(out), command, time.perf_counter() - t)
+
+
+__all__ = ["TIME_METRICS", "reproduce", "write_report"]

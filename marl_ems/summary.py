@@ -1,0 +1,129 @@
+"""Summaries of sweep results (pure functions of rows read from episodes.csv).
+
+Conventions: travel-time % differences are "positive = better", i.e. (ref - x) / ref * 100
+for T_ev and T_cav (less time is better) and (x - ref) / ref * 100 for throughput q (more is
+better), matching the paper's heatmaps. Intervals are 95 % Student-t intervals over seeds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+LOWER_IS_BETTER = {"T_ev": True, "T_cav": True, "T_ev_c": True, "T_cav_c": True, "q": False,
+                   "human_tt": True, "human_delay": True}  # fmt: skip
+# Travel times are compared censored at the window's end (T_*_c): a vehicle that never passed
+# counts as passing at the end, so a controller cannot look better by leaving a CAV stuck.
+TIME_METRICS = {"T_cav": "T_cav_c", "T_ev": "T_ev_c"}
+
+# Student-t 97.5 % quantiles for n - 1 degrees of freedom (n = number of seeds).
+_T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
+         9: 2.262, 10: 2.228, 15: 2.131, 20: 2.086, 30: 2.042}  # fmt: skip
+
+
+def t975(dof: int) -> float:
+    if dof <= 0:
+        return math.nan
+    keys = sorted(_T975)
+    for k in keys:
+        if dof <= k:
+            return _T975[k]
+    return 1.96
+
+
+def mean_ci(values: Iterable[float]) -> tuple[float, float, int]:
+    """(mean, half-width of the 95 % interval, n) ignoring nan."""
+    v = np.array([x for x in values if x is not None and not math.isnan(x)], dtype=float)
+    if v.size == 0:
+        return math.nan, math.nan, 0
+    if v.size == 1:
+        return float(v[0]), math.nan, 1
+    return float(v.mean()), float(t975(v.size - 1) * v.std(ddof=1) / math.sqrt(v.size)), int(v.size)
+
+
+def pct_better(x: float, ref: float, metric: str) -> float:
+    if math.isnan(x) or math.isnan(ref) or ref == 0:
+        return math.nan
+    d = (ref - x) if LOWER_IS_BETTER.get(metric, True) else (x - ref)
+    return 100.0 * d / abs(ref)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One (setting) comparison of a controller against a reference on one metric."""
+
+    setting: int
+    x_a: float
+    d: float
+    pct: float  # % better than the reference, of the means over seeds
+    ci: float  # 95 % half-width of the per-seed paired % differences
+    significant: bool  # the interval excludes 0
+
+
+def by_setting(rows: list[dict[str, Any]], controller: str) -> dict[int, list[dict[str, Any]]]:
+    out: dict[int, list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        if r["controller"] == controller:
+            out[int(r["setting"])].append(r)
+    return dict(out)
+
+
+def compare(rows: list[dict[str, Any]], controller: str, reference: str, metric: str) -> list[Cell]:
+    """Per setting: % better than ``reference`` (means over seeds) and whether the seed-paired
+    differences' 95 % interval excludes zero. A reference with no seed variation (the oracle)
+    is compared with the controller's own seed-to-seed interval."""
+    mine, ref = by_setting(rows, controller), by_setting(rows, reference)
+    cells = []
+    for s in sorted(set(mine) & set(ref)):
+        a = {int(r["seed"]): r[metric] for r in mine[s]}
+        b = {int(r["seed"]): r[metric] for r in ref[s]}
+        ma, _, _ = mean_ci(a.values())
+        mb, _, _ = mean_ci(b.values())
+        pct = pct_better(ma, mb, metric)
+        paired = [pct_better(a[k], b[k], metric) for k in sorted(set(a) & set(b))]
+        _, ci, n = mean_ci(paired)
+        sig = n >= 2 and not math.isnan(ci) and abs(np.nanmean(paired)) > ci
+        x_a, d = mine[s][0]["x_a"], mine[s][0]["d"]
+        cells.append(Cell(s, x_a, d, pct, ci, bool(sig)))
+    return cells
+
+
+def controller_means(
+    rows: list[dict[str, Any]], controller: str, metric: str
+) -> tuple[float, float]:
+    """Mean over the grid and its 95 % interval over seeds (each seed's grid mean)."""
+    per_seed: dict[int, list[float]] = defaultdict(list)
+    for r in rows:
+        if r["controller"] == controller and not math.isnan(r.get(metric, math.nan)):
+            per_seed[int(r["seed"])].append(r[metric])
+    m, ci, _ = mean_ci([float(np.mean(v)) for v in per_seed.values()])
+    return m, ci
+
+
+def summary_table(
+    rows: list[dict[str, Any]], controller: str, reference: str = "shockwave"
+) -> dict[str, Any]:
+    """The paper's headline numbers for ``controller`` vs ``reference`` over the grid."""
+    out: dict[str, Any] = {"controller": controller, "reference": reference}
+    for metric in ("T_cav", "T_ev", "q"):
+        cells = compare(rows, controller, reference, TIME_METRICS.get(metric, metric))
+        vals = [c.pct for c in cells if not math.isnan(c.pct)]
+        out[f"{metric}_pct_mean"] = float(np.mean(vals)) if vals else math.nan
+        out[f"{metric}_better_settings"] = sum(1 for c in cells if c.pct > 0)
+        out["settings"] = len(cells)
+    cav = compare(rows, controller, reference, "T_cav_c")
+    out["T_cav_25pct_settings"] = sum(1 for c in cav if c.pct >= 25.0)
+    mine = [r for r in rows if r["controller"] == controller]
+    out["collisions"] = int(
+        sum(
+            r.get("collisions", 0) or 0 for r in mine if not math.isnan(r.get("collisions", 0) or 0)
+        )
+    )
+    out["ems_failed"] = sum(1 for r in mine if not r.get("ems_passed", True))
+    out["cav_failed"] = sum(1 for r in mine if not r.get("cav_passed", True))
+    return out

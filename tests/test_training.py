@@ -1,0 +1,229 @@
+"""Training end to end on real SUMO: a short run, determinism, resume, Ctrl-C, bad files."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import ROOT
+
+from marl_ems.policy import BundleError, LearnedController, export_bundle, load_bundle
+from marl_ems.training import (
+    CheckpointError,
+    RunningReturnNorm,
+    beats_shockwave,
+    default_train_config_path,
+    load_train_config,
+    train,
+)
+
+SHORT = {
+    "scenario": "paper_1x1",
+    "total_steps": 4096,
+    "workers": 2,
+    "checkpoint_every": 2048,
+    "eval_every": 0,
+    "ppo.n_steps": 512,
+    "ppo.batch_size": 512,
+    "ppo.n_epochs": 2,
+}
+
+
+def short_cfg(**kw):
+    return load_train_config(default_train_config_path("paper_1x1"), {**SHORT, **kw})
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("runs") / "short"
+    bundle = train(short_cfg(eval_every=2048, eval_seeds=1), run, progress=False)
+    return run, bundle
+
+
+def test_short_run_produces_checkpoints_bundle_and_logs(short_run):
+    run, bundle = short_run
+    assert [p.name for p in sorted((run / "checkpoints").glob("*.pt"))] == [
+        "ckpt_000000002048.pt", "ckpt_000000004096.pt"]  # fmt: skip
+    import csv
+
+    with open(run / "progress.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r["steps"]) for r in rows] == [1024, 2048, 3072, 4096]
+    for col in ("ep_reward", "T_ev", "T_cav", "q", "collisions", "steps_per_s"):
+        assert col in rows[0]
+    with open(run / "evals.csv", newline="") as fh:
+        evals = list(csv.DictReader(fh))
+    assert [int(r["steps"]) for r in evals] == [2048, 4096]
+    assert float(evals[0]["shockwave_T_ev"]) > 0 and (run / "best" / "policy.pt").exists()
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["status"] == "complete" and meta["steps"] == 4096 and not meta["resumed"]
+    assert (
+        "git_commit" in meta and meta["versions"]["libsumo"] and meta["train_config"]["seed"] == 0
+    )
+    assert list((run / "tb").iterdir())  # TensorBoard events
+
+
+def test_bundle_loads_and_evaluates(short_run, tmp_path):
+    from marl_ems.evaluate import evaluate, read_rows
+
+    _, bundle = short_run
+    params, meta = load_bundle(bundle)
+    assert meta["architecture"]["pi"] == [32, 32, 32] and meta["scenario"]["name"] == "paper_1x1"
+    assert sum(p.size for p in params.values()) < 10_000  # a few KB
+    path = evaluate("paper_1x1", [f"rl:{bundle}", "shockwave"], grid="1,16", seeds=1, workers=1,
+                    out=tmp_path, progress=False)  # fmt: skip
+    rows = read_rows(path)
+    assert {r["controller"] for r in rows} == {f"rl:{bundle}", "shockwave"}
+    assert all(np.isfinite(r["T_ev"]) for r in rows)
+
+
+def test_same_seed_same_weights(tmp_path):
+    a = train(short_cfg(total_steps=2048), tmp_path / "a", progress=False)
+    b = train(short_cfg(total_steps=2048), tmp_path / "b", progress=False)
+    c = train(short_cfg(total_steps=2048, seed=1), tmp_path / "c", progress=False)
+    ta, tb, tc = (torch.load(p / "policy.pt", weights_only=True) for p in (a, b, c))
+    assert all(torch.equal(ta[k], tb[k]) for k in ta)
+    assert not all(torch.equal(ta[k], tc[k]) for k in ta)
+
+
+def _procs_in_group(pgid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if os.getpgid(int(d.name)) == pgid:
+                    out.append(int(d.name))
+            except ProcessLookupError:
+                pass
+    return out
+
+
+def test_ctrl_c_saves_then_resume_finishes(tmp_path):
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "marl_ems.cli", "train", "--scenario", "paper_1x1",
+           "--total-steps", "200000", "--workers", "2", "--out", str(run),
+           "--set", "eval_every=0", "--set", "checkpoint_every=100000", "--set", "ppo.n_steps=512"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            start_new_session=True, text=True)  # fmt: skip
+    deadline = time.time() + 120
+    while not (run / "progress.csv").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(1.0)
+    os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "resume with" in err
+    deadline = time.time() + 10  # exiting children may take a moment to be reaped
+    while _procs_in_group(proc.pid) and time.time() < deadline:
+        time.sleep(0.2)
+    assert _procs_in_group(proc.pid) == []  # no worker (and no SUMO) left behind
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["status"] == "interrupted"
+    saved = sorted((run / "checkpoints").glob("*.pt"))
+    assert saved and meta["steps"] < 200000
+    # Resume to a smaller total so the test stays short: the run config is the run's own.
+    cfg = json.loads((run / "run.json").read_text())
+    cfg["train_config"]["total_steps"] = meta["steps"] + 2048
+    (run / "run.json").write_text(json.dumps(cfg))
+    train(None, run, resume=True, progress=False)
+    meta = json.loads((run / "run.json").read_text())
+    assert (
+        meta["resumed"]
+        and meta["status"] == "complete"
+        and meta["steps"] >= cfg["train_config"]["total_steps"]
+    )
+    assert meta["resumes"][0]["from_checkpoint"] == saved[-1].name
+
+
+def test_corrupt_checkpoint_is_a_clear_error(short_run, tmp_path):
+    import shutil
+
+    run = tmp_path / "copy"
+    shutil.copytree(short_run[0], run)
+    last = sorted((run / "checkpoints").glob("*.pt"))[-1]
+    last.write_bytes(last.read_bytes()[:1000])  # truncated
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        train(None, run, resume=True, progress=False)
+    with pytest.raises(CheckpointError, match="no run.json"):
+        train(None, tmp_path / "nothing", resume=True, progress=False)
+
+
+def test_existing_run_folder_is_not_overwritten(short_run):
+    with pytest.raises(ValueError, match="already holds a run"):
+        train(short_cfg(), short_run[0], progress=False)
+
+
+def test_bundle_hash_check_and_no_pickled_code(short_run, tmp_path):
+    import shutil
+
+    _, bundle = short_run
+    bad = tmp_path / "bad"
+    shutil.copytree(bundle, bad)
+    meta = json.loads((bad / "policy.json").read_text())
+    meta["scenario"]["name"] = "tampered"
+    (bad / "policy.json").write_text(json.dumps(meta))
+    with pytest.raises(BundleError, match="policy.json does not match its SHA-256"):
+        load_bundle(bad)
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("touch " + str(tmp_path / "pwned"),))
+
+    evil = tmp_path / "evil"
+    params, meta = load_bundle(bundle)
+    export_bundle(
+        {k: torch.tensor(v) for k, v in params.items()}, evil, {"scenario": meta["scenario"]}
+    )
+    torch.save({"x": Evil()}, evil / "policy.pt")  # a malicious file with a correct hash:
+    import hashlib
+
+    sums = (evil / "SHA256SUMS").read_text().splitlines()
+    digest = hashlib.sha256((evil / "policy.pt").read_bytes()).hexdigest()
+    (evil / "SHA256SUMS").write_text("\n".join([f"{digest}  policy.pt", sums[1]]) + "\n")
+    with pytest.raises(BundleError, match="could not be read safely"):
+        LearnedController(evil)
+    assert not (tmp_path / "pwned").exists()
+
+
+def test_running_return_norm_hand_computed():
+    norm = RunningReturnNorm(n_envs=1, gamma=0.5)
+    r = np.array([[2.0], [2.0]])
+    starts = np.array([[1.0], [0.0]])
+    out = norm(r, starts)
+    # returns 2, 3; running var of {0 (prior, count eps), 2, 3} -> about var([2, 3]) plus mean shift
+    assert out.shape == (2, 1) and np.all(out > 0)
+    assert norm.ret[0] == pytest.approx(3.0)
+
+
+def test_beats_shockwave_rule():
+    sw = {"T_ev": 20.0, "T_cav": 30.0, "collisions": 0.0, "ems_failed": 0.0}
+    assert beats_shockwave({"T_ev": 20.3, "T_cav": 25.0, "collisions": 0.0, "ems_failed": 0.0}, sw)
+    assert not beats_shockwave(
+        {"T_ev": 21.0, "T_cav": 25.0, "collisions": 0.0, "ems_failed": 0.0}, sw
+    )
+    assert not beats_shockwave(
+        {"T_ev": 19.0, "T_cav": 31.0, "collisions": 0.0, "ems_failed": 0.0}, sw
+    )
+    assert not beats_shockwave(
+        {"T_ev": 19.0, "T_cav": 25.0, "collisions": 1.0, "ems_failed": 0.0}, sw
+    )
+
+
+def test_bad_training_config_is_named(tmp_path):
+    from marl_ems.config import ConfigError
+
+    bad = tmp_path / "t.yaml"
+    bad.write_text("scenario: paper_1x1\nppo:\n  n_stepz: 5\n")
+    with pytest.raises(ConfigError, match="unknown key 'ppo.n_stepz'"):
+        load_train_config(bad)
+    bad.write_text("scenario: paper_1x1\nworkers: 0\n")
+    with pytest.raises(ConfigError, match="'workers' = 0 is outside"):
+        load_train_config(bad)
