@@ -47,7 +47,9 @@ No leader within sensor range reads as (v_lead, h_lead) = (1, 1); no follower as
 The paper's Eq. 7 with p = p_cav - p_ev (m) and speeds in m/s (``marl_ems.rewards``):
 ``nu3 v_ev + nu4 v_cav`` if p > 0 (EMS vehicle ahead); ``nu1 v_ev + nu2 v_cav`` if p <= 0 and
 the lanes differ; ``v_cav`` if p <= 0 in the same lane or the EMS vehicle has left the network.
-nu comes from the scenario (1x1: 0.1, 0.9, 0, 1; 1x2: 1, 0.6, 1, 1).
+nu comes from the scenario (1x1: 0.1, 0.9, 0, 1; 1x2: 1, 0.6, 1, 1). A CAV that has left the
+network gets 0 (``reward.after_exit: zero``, the default), or with ``free_flow`` the reward of
+driving on ahead at the speed limit (used for training: see train/configs).
 
 ## Starting state
 
@@ -286,7 +288,7 @@ class EmsCorridorEnv(ParallelEnv):
         rewards = {}
         for a in agents:
             obs[a] = observe(snap, a, cfg)
-            rewards[a] = cav_reward(snap, a, cfg.reward)
+            rewards[a] = cav_reward(snap, a, cfg.reward, cfg.network.speed_limit)
         cleared = cfg.sim.end_on_clear and not self._pending
         truncated = self._steps >= cfg.sim.horizon and not cleared
         terminations = dict.fromkeys(agents, cleared)

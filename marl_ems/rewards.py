@@ -38,14 +38,19 @@ def paper_reward(
     return v_cav
 
 
-def cav_reward(snapshot: Snapshot, agent: str, nu: RewardConfig) -> float:
-    """Reward of CAV ``agent`` in ``snapshot``: 0 when the CAV is not in the network. The EMS
-    vehicle counts while it is in the network (the reward is the trainer's, not the CAV's
-    sensor, so it is not cut at the V2V range)."""
+def cav_reward(snapshot: Snapshot, agent: str, nu: RewardConfig, free_speed: float = 0.0) -> float:
+    """Reward of CAV ``agent`` in ``snapshot``. The EMS vehicle counts while it is in the
+    network (the reward is the trainer's, not the CAV's sensor, so it is not cut at the V2V
+    range). A CAV not in the network (it left) gets 0, or with ``nu.after_exit ==
+    "free_flow"`` the reward of driving on far ahead in the left lane at ``free_speed``."""
     me = snapshot.vehicles.get(agent)
-    if me is None:
-        return 0.0
     ems = snapshot.vehicles.get(EMS_ID)
+    if me is None:
+        if nu.after_exit == "zero":
+            return 0.0
+        if ems is None:
+            return free_speed
+        return paper_reward(free_speed, -1e9, 1, ems.speed, ems.x, ems.lane, nu)
     if ems is None:
         return paper_reward(me.speed, me.x, me.lane, None, None, None, nu)
     return paper_reward(me.speed, me.x, me.lane, ems.speed, ems.x, ems.lane, nu)

@@ -62,6 +62,7 @@ evaluation:
          [1, 46], [16, 46], [31, 46], [46, 46],
          [-194.8, 8.5], [-191, 8.5], [-179.8, 8.5], [-172.3, 8.5],
          [-194.8, 31], [-187.3, 31], [-179.8, 31], [-172.3, 31]]
-  held_out: [[8.5, 23.5], [38.5, 38.5], [23.5, 61], [-179.8, 16]]  # for evaluation in training
+  # For evaluation during training: settings outside the grid, both regions, both queues.
+  held_out: [[8.5, 23.5], [38.5, 38.5], [23.5, 61], [-179.8, 16], [-194.8, 23.5], [-187.3, 38.5]]
   episode_steps: 240      # 120 s: every controller is measured on the same window
   base_seed: 20240        # SUMO seeds of sweeps derive from this, the setting and the seed index

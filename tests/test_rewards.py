@@ -34,3 +34,17 @@ def test_same_lane_cav_ahead_gives_cav_speed():
 
 def test_no_ems_vehicle_gives_cav_speed():
     assert paper_reward(7.5, 10.0, 1, None, None, None, NU_1X2) == 7.5
+
+
+def test_after_exit_reward():
+    from marl_ems.rewards import cav_reward
+    from marl_ems.sim import Snapshot, VehicleState
+
+    ems = VehicleState(-50.0, 20.0, 0, "e_0", 0.0)
+    snap = Snapshot(1.0, {"ems": ems}, ("G",), (), (), 0, (), ())
+    assert cav_reward(snap, "cav_0", NU_1X2, 15.0) == 0.0  # the spec's default
+    free = RewardConfig(nu1=1.0, nu2=0.6, nu3=1.0, nu4=1.0, after_exit="free_flow")
+    # gone far ahead in the left lane, EMS in the right lane: nu1 * 20 + nu2 * 15
+    assert cav_reward(snap, "cav_0", free, 15.0) == pytest.approx(20.0 + 9.0)
+    gone = Snapshot(1.0, {}, ("G",), (), (), 0, (), ())
+    assert cav_reward(gone, "cav_0", free, 15.0) == 15.0

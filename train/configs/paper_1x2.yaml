@@ -9,6 +9,11 @@ scenario_overrides:
   # passing keeps the episode, and that income, going (seen: T_cav 55-63 s in training).
   sim.end_on_clear: false
   sim.horizon: 240
+  # With fixed episodes a CAV that leaves the network would earn 0 from then on while one that
+  # waits keeps earning nu * v_ev: the paper's reward pays it for waiting (seen: it held at
+  # intersection 2 for 60-75 s where the shockwave controller drives on). After exit it is paid
+  # as if it drove on at the speed limit instead.
+  reward.after_exit: free_flow
 total_steps: 400000          # CAV-row steps (one row per CAV slot per env step)
 workers: 2                   # processes, one SUMO each (2 cores)
 seed: 0
