@@ -104,10 +104,11 @@ class RewardConfig:
     nu2: float = 0.9  # CAV speed weight, same case
     nu3: float = 0.0  # EMS speed weight, EMS vehicle ahead of the CAV
     nu4: float = 1.0  # CAV speed weight, same case
-    # Reward of a CAV that has left the network. "zero" (the env's spec). "free_flow": as if it
-    # drove on ahead at the speed limit; for training, where "zero" pays a CAV for staying in
-    # the network (each step with the EMS vehicle about earns nu * v_ev), i.e. for waiting.
-    after_exit: Literal["zero", "free_flow"] = "zero"
+    # Reward of a CAV that has left the network. "zero" (the env's spec). For training, where
+    # "zero" pays a CAV for staying in the network (each step with the EMS vehicle about earns
+    # nu * v_ev), i.e. for waiting: "ems_only" keeps paying the EMS term nu1 * v_ev (the CAV's
+    # own speed term stops), "free_flow" pays as if it drove on ahead at the speed limit.
+    after_exit: Literal["zero", "ems_only", "free_flow"] = "zero"
 
 
 # A start coordinate is a fixed value (m) or a [low, high] range sampled uniformly per episode.

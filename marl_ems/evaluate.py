@@ -19,7 +19,6 @@ import json
 import math
 import multiprocessing as mp
 import os
-import sys
 import tempfile
 import time
 from collections.abc import Iterable, Sequence
@@ -30,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from marl_ems.config import ScenarioConfig, load_scenario
-from marl_ems.versions import provenance
+from marl_ems.versions import command_line, provenance
 
 KEY_COLUMNS = ("scenario", "controller", "setting", "x_a_req", "d_req", "seed")
 INFO_COLUMNS = ("x_a", "d", "sumo_seed", "steps")
@@ -341,7 +340,7 @@ def evaluate(
         "seeds": seeds,
         "sumo_seeds": "SeedSequence([evaluation.base_seed, setting, seed]) per row (column sumo_seed)",
         "workers": workers,
-        "command": " ".join(sys.argv),
+        "command": command_line(),
         "rows_total": len(tasks),
         "rows_run": len(todo),  # the rest were complete from an earlier run
         **provenance(),

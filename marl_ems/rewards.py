@@ -41,13 +41,16 @@ def paper_reward(
 def cav_reward(snapshot: Snapshot, agent: str, nu: RewardConfig, free_speed: float = 0.0) -> float:
     """Reward of CAV ``agent`` in ``snapshot``. The EMS vehicle counts while it is in the
     network (the reward is the trainer's, not the CAV's sensor, so it is not cut at the V2V
-    range). A CAV not in the network (it left) gets 0, or with ``nu.after_exit ==
-    "free_flow"`` the reward of driving on far ahead in the left lane at ``free_speed``."""
+    range). A CAV not in the network (it left) gets 0; with ``nu.after_exit == "ems_only"``
+    nu1 * v_ev while the EMS vehicle is in the network; with ``"free_flow"`` the reward of
+    driving on far ahead in the left lane at ``free_speed``."""
     me = snapshot.vehicles.get(agent)
     ems = snapshot.vehicles.get(EMS_ID)
     if me is None:
-        if nu.after_exit == "zero":
+        if nu.after_exit == "zero" or (ems is None and nu.after_exit == "ems_only"):
             return 0.0
+        if nu.after_exit == "ems_only":
+            return nu.nu1 * ems.speed
         if ems is None:
             return free_speed
         return paper_reward(free_speed, -1e9, 1, ems.speed, ems.x, ems.lane, nu)

@@ -21,7 +21,6 @@ import json
 import math
 import os
 import random
-import sys
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field
@@ -32,7 +31,7 @@ import numpy as np
 
 from marl_ems.config import ConfigError, _rng, dataclass_from_yaml, load_scenario
 from marl_ems.evaluate import atomic_write_text, read_rows
-from marl_ems.versions import provenance
+from marl_ems.versions import command_line, provenance
 
 CHECKPOINT_FORMAT = 1
 
@@ -390,7 +389,7 @@ def train(
         state = load_checkpoint(ckpt)
         meta.setdefault("resumes", []).append(
             {"from_checkpoint": ckpt.name, "at_steps": state["num_timesteps"],
-             "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "command": " ".join(sys.argv)}
+             "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "command": command_line()}
         )  # fmt: skip
         meta["resumed"] = True
     else:
@@ -398,7 +397,7 @@ def train(
             raise ValueError(
                 f"{run} already holds a run: pass --resume {run} or choose another --out"
             )
-        meta = {"train_config": asdict(tcfg), "resumed": False, "command": " ".join(sys.argv)}
+        meta = {"train_config": asdict(tcfg), "resumed": False, "command": command_line()}
     scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
     meta.update(scenario_config=scfg.to_dict(), **provenance(), status="running")
     meta["seeds"] = {
@@ -518,7 +517,9 @@ def train(
                 score = eval_score(rl, sw_means)
                 if score < best_score:
                     best_score = score
-                    _export(model, run / "best", tcfg, scfg, wall(), run)
+                    _export(model, run / "best", tcfg, scfg, wall(), run,
+                            {"command": meta["command"], "first_beats_shockwave_wall_s": first_beat,
+                             "selected_by": f"held-out score {score:.2f} at {model.num_timesteps} steps"})  # fmt: skip
                 eval_log.add({
                     "steps": model.num_timesteps, "wall_s": round(wall(), 1),
                     **{f"rl_{k}": v for k, v in rl.items()},
@@ -535,7 +536,15 @@ def train(
         try:
             if status == "interrupted" or model.num_timesteps % tcfg.checkpoint_every:
                 save_checkpoint(run, model, norm, extra(), tcfg.keep_checkpoints)
-            bundle = _export(model, run / "policy", tcfg, scfg, wall(), run)
+            bundle = _export(
+                model,
+                run / "policy",
+                tcfg,
+                scfg,
+                wall(),
+                run,
+                {"command": meta["command"], "first_beats_shockwave_wall_s": first_beat},
+            )
         finally:
             workers.close()
         meta.update(status=status if status != "complete" else "complete", steps=model.num_timesteps,
@@ -560,12 +569,15 @@ def _has_tensorboard() -> bool:
     return True
 
 
-def _export(model, folder: Path, tcfg: TrainConfig, scfg, wall: float, run: Path) -> Path:
+def _export(
+    model, folder: Path, tcfg: TrainConfig, scfg, wall: float, run: Path,
+    facts: dict[str, Any] | None = None,
+) -> Path:  # fmt: skip
     from marl_ems.policy import export_bundle
 
-    return export_bundle(
-        model.policy.state_dict(), folder, _bundle_meta(tcfg, scfg, model.num_timesteps, wall, run)
-    )
+    meta = _bundle_meta(tcfg, scfg, model.num_timesteps, wall, run)
+    meta["training"].update(facts or {})
+    return export_bundle(model.policy.state_dict(), folder, meta)
 
 
 def _shockwave_reference(scfg, tcfg: TrainConfig, run: Path) -> dict[str, float]:

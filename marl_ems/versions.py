@@ -44,3 +44,14 @@ def git_commit() -> str:
 
 def provenance() -> dict[str, object]:
     return {"versions": package_versions(), "git_commit": git_commit()}
+
+
+def command_line() -> str:
+    """The command that is running, as a user would type it (``marl-ems ...``)."""
+    import os
+    import shlex
+
+    prog = os.path.basename(sys.argv[0]) if sys.argv else "python"
+    if prog in ("cli.py", "__main__.py"):
+        prog = "marl-ems"
+    return " ".join([prog, *map(shlex.quote, sys.argv[1:])])

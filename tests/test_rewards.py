@@ -48,3 +48,6 @@ def test_after_exit_reward():
     assert cav_reward(snap, "cav_0", free, 15.0) == pytest.approx(20.0 + 9.0)
     gone = Snapshot(1.0, {}, ("G",), (), (), 0, (), ())
     assert cav_reward(gone, "cav_0", free, 15.0) == 15.0
+    ems_only = RewardConfig(nu1=1.0, nu2=0.6, nu3=1.0, nu4=1.0, after_exit="ems_only")
+    assert cav_reward(snap, "cav_0", ems_only, 15.0) == pytest.approx(20.0)  # nu1 * v_ev
+    assert cav_reward(gone, "cav_0", ems_only, 15.0) == 0.0

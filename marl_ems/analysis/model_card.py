@@ -45,15 +45,16 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
         "",
         "## Training",
         "",
-        f"- command: `{run_meta.get('command', 'see run.json')}`",
+        f"- command: `{tr.get('command') or run_meta.get('command', 'see run.json')}`",
         f"- total steps: {tr['total_steps']:,} (CAV-row steps), workers: {tr['workers']}, seed: {tr['seed']}",
         f"- wall time: {tr['wall_s'] / 60:.1f} min on {meta['versions']['platform']} "
         f"({os.cpu_count()} CPUs), SUMO {meta['versions']['eclipse-sumo']}, torch {meta['versions']['torch']}",
         f"- git commit at training: `{meta['git_commit']}`",
         "- time to quality (first held-out evaluation that beat the shockwave controller's mean "
         "CAV travel time at equal EMS travel time): "
-        + (f"{run_meta['first_beats_shockwave_wall_s'] / 60:.1f} min"
-           if run_meta.get("first_beats_shockwave_wall_s") else "not reached during training"),
+        + (f"{beat / 60:.1f} min" if (beat := tr.get("first_beats_shockwave_wall_s")
+           or run_meta.get("first_beats_shockwave_wall_s")) else "not reached during training"),
+        f"- this bundle: {tr.get('selected_by', 'the final policy')}",
         f"- PPO settings: {json.dumps(tr['train_config']['ppo'])}",
         "",
         f"## Evaluation on the default grid ({len({r['setting'] for r in rows})} settings x {seeds} seeds)",

@@ -26,7 +26,7 @@ from marl_ems.analysis.figures import (
 from marl_ems.config import load_scenario
 from marl_ems.evaluate import atomic_write_text, evaluate, read_rows
 from marl_ems.summary import TIME_METRICS, controller_means, summary_table
-from marl_ems.versions import provenance
+from marl_ems.versions import command_line, provenance
 
 SCENARIOS = ("paper_1x1", "paper_1x2")
 NAMED = ((1.0, 16.0), (-191.0, 8.5))  # the paper's Fig. 11 and Fig. 12 settings
@@ -212,15 +212,9 @@ def _html(md: str, out: Path) -> str:
 
 def reproduce(quick: bool = False, out: str | os.PathLike = "report",
               results: str | os.PathLike = "results", workers: int = 2) -> Path:  # fmt: skip
-    import sys
-
     t = time.perf_counter()
     sweeps = run_sweeps(Path(results), quick, workers)
-    command = (
-        "marl-ems " + " ".join(sys.argv[1:])
-        if sys.argv[0].endswith("marl-ems")
-        else "marl-ems reproduce" + (" --quick" if quick else "")
-    )
+    command = command_line()
     return write_report(sweeps, Path(out), command, time.perf_counter() - t)
 
 

@@ -11,24 +11,29 @@ scenario_overrides:
   sim.horizon: 240
   # With fixed episodes a CAV that leaves the network would earn 0 from then on while one that
   # waits keeps earning nu * v_ev: the paper's reward pays it for waiting (seen: it held at
-  # intersection 2 for 60-75 s where the shockwave controller drives on). After exit it is paid
-  # as if it drove on at the speed limit instead.
-  reward.after_exit: free_flow
-total_steps: 400000          # CAV-row steps (one row per CAV slot per env step)
+  # intersection 2 for 60-75 s where the shockwave controller drives on). So after exit the EMS
+  # term nu1 * v_ev goes on ("free_flow", paying the speed limit too, taught it to ignore the
+  # EMS vehicle: T_ev 35.4 s vs 26.7 s on the held-out settings).
+  reward.after_exit: ems_only
+total_steps: 600000          # CAV-row steps (one row per CAV slot per env step)
 workers: 2                   # processes, one SUMO each (2 cores)
 seed: 0
 torch_threads: 1             # one torch thread is as fast as two here
 checkpoint_every: 50000
 keep_checkpoints: 2
 eval_every: 50000            # held-out settings (scenario evaluation.held_out) vs shockwave
-eval_seeds: 2
+eval_seeds: 3
 eval_workers: 2
 ppo:
   n_steps: 1024              # per worker per rollout: 2048 samples a rollout with 2 workers
   batch_size: 512
   n_epochs: 5
-  learning_rate: 0.001       # paper
-  gamma: 0.999               # paper
+  # The paper's 1e-3 and 0.999 are the defaults of PPOConfig. Tried here on 1x2 (900k steps
+  # each, marl-ems model cards on the default grid): with 0.999 the CAV waits for the EMS
+  # vehicle far too long (the undiscounted sum of v_cav is just distance, so waiting is almost
+  # free); 0.99 makes its own speed count. 3e-4 was steadier than 1e-3 (both peaked early).
+  learning_rate: 0.0003
+  gamma: 0.99
   gae_lambda: 0.95
   clip_range: 0.2
   ent_coef: 0.0
