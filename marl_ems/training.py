@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from marl_ems.config import ConfigError, _rng, dataclass_from_yaml, load_scenario
+from marl_ems.config import _rng, dataclass_from_yaml, load_scenario
 from marl_ems.evaluate import atomic_write_text, read_rows
 from marl_ems.versions import command_line, provenance
 
@@ -597,11 +597,3 @@ def _evaluate_now(model, tcfg: TrainConfig, scfg, run: Path, wall: float) -> dic
     path = evaluate(scfg, [name], grid="held_out", seeds=tcfg.eval_seeds,
                     workers=tcfg.eval_workers, out=out, progress=False)  # fmt: skip
     return _held_out_means(path, name)
-
-
-def check_out_folder(out: str | os.PathLike) -> None:
-    p = Path(out)
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ConfigError(f"run folder {p} cannot be created: {e}") from None

@@ -228,7 +228,7 @@ class SumoSimulation:
             log = ""
         return f"{what}: {log or e}"
 
-    def reset(self, seed: int, plan: StartPlan, extra_tracked: tuple[str, ...] = ()) -> Snapshot:
+    def reset(self, seed: int, plan: StartPlan) -> Snapshot:
         """Start a fresh simulation with ``--seed seed`` and the start state ``plan``."""
         self._log.write_text("")
         if self._needs_restart:
@@ -244,7 +244,6 @@ class SumoSimulation:
                     departPos=f"{s.depart_pos:.3f}", departSpeed="0",
                 )  # fmt: skip
             self._tracked = tuple(s.veh_id for s in plan.spawns if s.vtype != "human")
-            self._tracked += tuple(v for v in extra_tracked if v not in self._tracked)
             self._commanded = set()
             self._t0 = c.simulation.getTime()
             self._prev_time = self._t0
