@@ -181,3 +181,34 @@ def _supersuit_sb3_rate(scenario: str, tcfg, steps: int, workers: int) -> float:
     rate = model.num_timesteps / (time.perf_counter() - t)
     vec.close()
     return rate
+
+
+def bench_penetration(scenario: str = "paper_1x2", episodes: int = 5, steps: int = 240,
+                      rate: float = 0.5, max_cavs: int = 64) -> dict[str, float]:  # fmt: skip
+    """Env steps/s at penetration ``rate`` next to p = 0 (same slots), in the same run."""
+    out = {}
+    for p in (0.0, rate):
+        env = EmsCorridorEnv(scenario, placement="penetration", penetration=p, num_cavs=max_cavs,
+                             end_on_clear=False, horizon=steps)  # fmt: skip
+        act = {a: np.full(1, 1 / 3, dtype=np.float32) for a in env.possible_agents}
+        rates = []
+        try:
+            env.reset(seed=0)
+            for ep in range(episodes):
+                env.reset(seed=100 + ep)
+                t, n = time.perf_counter(), 0
+                while env.agents:
+                    env.step(act)
+                    n += 1
+                rates.append(n / (time.perf_counter() - t))
+        finally:
+            env.close()
+        out[p] = statistics.median(rates)
+    print(
+        f"penetration benchmark {scenario}, {max_cavs} slots, {episodes} x {steps} steps, medians"
+    )
+    print(f"  p = 0    : {out[0.0]:8.0f} steps/s")
+    print(
+        f"  p = {rate:<4g} : {out[rate]:8.0f} steps/s   ({out[0.0] / out[rate]:.2f}x slower per step)"
+    )
+    return out

@@ -63,6 +63,20 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 f"--record takes none, all or setting indices like 0,13; got {args.record!r}"
             ) from None
     t = time.perf_counter()
+    if args.penetration:
+        from marl_ems.evaluate import evaluate_penetration
+
+        rates = [float(v) for v in args.penetration.split(",")]
+        for scenario in args.scenario.split(","):
+            for path in evaluate_penetration(
+                scenario, args.controllers.split(","), rates, max_cavs=args.max_cavs,
+                out=args.out, overrides=_overrides(args.set), grid=args.grid, seeds=args.seeds,
+                workers=args.workers, record=record,
+            ):  # fmt: skip
+                print(f"{path}")
+                print(sweep_summary(path))
+        print(f"wall {time.perf_counter() - t:.1f} s")
+        return 0
     for scenario in args.scenario.split(","):
         path = evaluate(
             scenario,
@@ -137,7 +151,11 @@ def cmd_card(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from marl_ems.bench import bench_env, bench_sweep, bench_train
 
-    if args.train:
+    if args.penetration:
+        from marl_ems.bench import bench_penetration
+
+        bench_penetration(args.scenario, rate=args.penetration)
+    elif args.train:
         bench_train(args.scenario, steps=args.steps, workers=args.workers)
     elif args.sweep:
         bench_sweep(args.scenario, seeds=args.seeds, workers=args.workers)
@@ -177,6 +195,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--record", default="none", help="trajectories: none | all | setting indices 0,13"
     )
     e.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario key")
+    e.add_argument(
+        "--penetration", default=None, help="CAV penetration rates, e.g. 0,0.1,0.25,0.5,1"
+    )
+    e.add_argument("--max-cavs", type=int, default=64, help="agent slots with --penetration")
     e.set_defaults(func=cmd_evaluate)
 
     t = sub.add_parser("train", help="shared-policy PPO over the CAV slots")
@@ -221,6 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--train", action="store_true", help="time training instead (vs raw libsumo, SB3+SuperSuit)"
     )
     b.add_argument("--steps", type=int, default=40_000, help="with --train")
+    b.add_argument(
+        "--penetration", type=float, default=None, help="time steps at this CAV rate vs 0"
+    )
     b.add_argument("--seeds", type=int, default=5, help="with --sweep")
     b.add_argument("--workers", type=int, default=2, help="with --sweep or --train")
     b.set_defaults(func=cmd_bench)

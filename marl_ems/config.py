@@ -33,6 +33,9 @@ def _rng(lo: float | None = None, hi: float | None = None, *, lo_open: bool = Fa
     return {"range": (lo, hi, lo_open)}
 
 
+Setting = tuple[float, float]  # (x_a, d) in m, or (lane, x) for placed CAVs
+
+
 @dataclass(frozen=True)
 class NetworkConfig:
     intersections: int = field(
@@ -96,6 +99,14 @@ class AgentConfig:
     v2v_range: float = field(default=300.0, metadata=_rng(0.0, 2000.0, lo_open=True))  # m, r
     sensor_range: float = field(default=100.0, metadata=_rng(1.0, 1000.0))  # m, leader/follower
     max_accel: float = field(default=3.0, metadata=_rng(0.0, 10.0, lo_open=True))  # m/s^2, |action|
+    # How CAVs appear. "spaced": cav_0 at x_a, the others cav_spacing_slots behind it (left lane).
+    # "placed": at the (lane, x) pairs of `placed`. "penetration": every vehicle of the standing
+    # queues and of the inflow is a CAV with probability `penetration` (the env's seeded RNG);
+    # num_cavs is then the number of agent slots (max_cavs): a CAV takes the next unused slot, a
+    # slot is never reused within an episode, extra CAVs drive as humans (counted in infos).
+    placement: Literal["spaced", "placed", "penetration"] = "spaced"
+    placed: tuple[Setting, ...] = ()  # (lane, x) pairs: lane 0 right, 1 left; x in m
+    penetration: float = field(default=0.0, metadata=_rng(0.0, 1.0))
 
 
 @dataclass(frozen=True)
@@ -129,9 +140,6 @@ class ShockwaveConfig:
     V: float = field(default=35.0, metadata=_rng(0.0, 60.0, lo_open=True))  # m/s, EMS speed
     w: float = field(default=10.0, metadata=_rng(0.0, 60.0, lo_open=True))  # m/s, discharge wave
     speed_margin: float = field(default=0.9, metadata=_rng(0.0, 1.0, lo_open=True))  # v_cav factor
-
-
-Setting = tuple[float, float]  # (x_a, d) in m
 
 
 @dataclass(frozen=True)
@@ -542,7 +550,19 @@ def validate(cfg: ScenarioConfig, source: str = "<config>") -> None:
             _check_start_value(cfg, source, f"evaluation.{key}[{i}] x_a", x_a)
             _check_start_value(cfg, source, f"evaluation.{key}[{i}] d", d)
     ag = cfg.agents
-    if (ag.num_cavs - 1) * ag.cav_spacing_slots >= dmd.queue_slots:
+    if ag.placement == "placed":
+        if not ag.placed or len(ag.placed) > ag.num_cavs:
+            raise ConfigError(
+                f"{source}: 'agents.placed' must list 1..num_cavs ({ag.num_cavs}) (lane, x) pairs, "
+                f"got {len(ag.placed)}"
+            )
+        for i, (lane, x) in enumerate(ag.placed):
+            if lane not in (0.0, 1.0):
+                raise ConfigError(
+                    f"{source}: 'agents.placed[{i}]' lane must be 0 or 1, got {lane:g}"
+                )
+            _check_start_value(cfg, source, f"agents.placed[{i}] x_a", x)
+    if ag.placement == "spaced" and (ag.num_cavs - 1) * ag.cav_spacing_slots >= dmd.queue_slots:
         raise ConfigError(
             f"{source}: 'agents.num_cavs' = {ag.num_cavs} CAVs spaced {ag.cav_spacing_slots} slots "
             f"need more than the {dmd.queue_slots} left-lane queue slots"

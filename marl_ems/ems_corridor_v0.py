@@ -90,7 +90,7 @@ from pettingzoo import ParallelEnv
 
 from marl_ems.config import ConfigError, ScenarioConfig, load_scenario
 from marl_ems.network import ScenarioFiles, build_scenario
-from marl_ems.observations import OBS_HIGH, OBS_LOW, observe
+from marl_ems.observations import OBS_HIGH, OBS_LOW, ZERO_OBS, observe
 from marl_ems.rewards import cav_reward
 from marl_ems.sim import Snapshot, SumoSimulation
 from marl_ems.start_state import EMS_ID, StartPlan, cav_id, plan_start
@@ -178,6 +178,7 @@ class EmsCorridorEnv(ParallelEnv):
         self._collisions = 0
         self._sumo_seed = -1
         self.episode_snapshots: list[Snapshot] = []
+        self._penetration = self.cfg.agents.placement == "penetration"
         self._x_a_slots = _start_candidates(self.cfg, "x_a")
         self._d_slots = _start_candidates(self.cfg, "d")
 
@@ -220,7 +221,7 @@ class EmsCorridorEnv(ParallelEnv):
         x_a = float(options["x_a"]) if "x_a" in options else self._sample(self._x_a_slots)
         d = float(options["d"]) if "d" in options else self._sample(self._d_slots)
         self._sumo_seed = int(options.get("sumo_seed", self._rng.integers(0, 2**31 - 1)))
-        self._plan = plan_start(self.cfg, x_a, d)
+        self._plan = plan_start(self.cfg, x_a, d, self._rng)
         if self._sim is None:
             g = self.files.geometry
             self._exit_x = g.lane_x0[f"{g.last_exit_edge}_0"]
@@ -237,17 +238,46 @@ class EmsCorridorEnv(ParallelEnv):
         self._steps = 0
         self._collisions = 0
         self._x_a_of = dict(zip(self.possible_agents, self._plan.x_a, strict=True))
+        # Agent slot -> SUMO id of the vehicle in it (None: not used yet). CAVs standing at t0
+        # have SUMO ids equal to their agent ids; inflow CAVs keep theirs ("inflow.N").
+        self._vid: dict[str, str | None] = {
+            a: (a if not np.isnan(x) else None) for a, x in self._x_a_of.items()
+        }
+        self._next_slot = sum(v is not None for v in self._vid.values())
+        self._overflow = self._plan.overflow
         self._snapshot = self._sim.reset(self._sumo_seed, self._plan)
         self.episode_snapshots = [self._snapshot] if self.record else []
         # A light log kept in every episode for the end-of-episode summary (training logs):
         # passage times and stop-line crossings are rare events, signals one char a step.
         self._t_pass: dict[str, float] = {}
-        self._pending = [EMS_ID, *self.possible_agents]  # not yet past the last intersection
+        # not yet past the last intersection
+        self._pending = [EMS_ID, *(v for v in self._vid.values() if v is not None)]
         self._log_time: list[float] = [self._snapshot.time]
         self._log_signals: list[str] = ["".join(self._snapshot.signals)]
         self._log_crossings: list[tuple[int, int, str, float]] = []
-        obs = {a: observe(self._snapshot, a, self.cfg) for a in self.agents}
+        obs = {a: self._observe(self._snapshot, a) for a in self.agents}
         return obs, self._infos(self._snapshot)
+
+    def _observe(self, snap: Snapshot, agent: str) -> np.ndarray:
+        vid = self._vid[agent]
+        return observe(snap, vid, self.cfg) if vid is not None else ZERO_OBS
+
+    def _assign_inflow_cavs(self, snap: Snapshot) -> None:
+        """Penetration mode: each vehicle entering with the inflow is a CAV with probability p
+        (drawn in SUMO's departure order, so seeded runs repeat); it takes the next unused
+        slot, or drives as a human when none is left."""
+        p = self.cfg.agents.penetration
+        for vid in snap.departed:
+            if not vid.startswith("inflow") or self._rng.random() >= p:
+                continue
+            if self._next_slot >= len(self.possible_agents):
+                self._overflow += 1
+                continue
+            agent = self.possible_agents[self._next_slot]
+            self._next_slot += 1
+            self._vid[agent] = vid
+            self._pending.append(vid)
+            self._sim.promote(vid)
 
     def _sample(self, candidates: list[float]) -> float:
         if len(candidates) == 1:
@@ -261,12 +291,15 @@ class EmsCorridorEnv(ParallelEnv):
         limit = self.cfg.agents.max_accel
         accel: dict[str, float | None] = {}
         for a in self.agents:
+            vid = self._vid[a]
+            if vid is None:
+                continue
             act = actions.get(a)
             if act is None:
-                accel[a] = None
+                accel[vid] = None
                 continue
             u = float(act[0] if hasattr(act, "__len__") else act)
-            accel[a] = (1.0 if u > 1.0 else (u if u >= -1.0 else -1.0)) * limit
+            accel[vid] = (1.0 if u > 1.0 else (u if u >= -1.0 else -1.0)) * limit
         snap = self._sim.step(accel)
         self._snapshot = snap
         self._steps += 1
@@ -278,6 +311,8 @@ class EmsCorridorEnv(ParallelEnv):
         self._log_signals.append("".join(snap.signals))
         if snap.crossings:
             self._log_crossings.extend(snap.crossings)
+        if self._penetration and snap.departed:
+            self._assign_inflow_cavs(snap)
         if self._pending:
             for vid in [v for v in self._pending if self._passed_last(snap, v)]:
                 self._t_pass[vid] = snap.time
@@ -287,8 +322,12 @@ class EmsCorridorEnv(ParallelEnv):
         obs = {}
         rewards = {}
         for a in agents:
-            obs[a] = observe(snap, a, cfg)
-            rewards[a] = cav_reward(snap, a, cfg.reward, cfg.network.speed_limit)
+            vid = self._vid[a]
+            if vid is None:  # a slot no CAV has taken yet
+                obs[a], rewards[a] = ZERO_OBS, 0.0
+                continue
+            obs[a] = observe(snap, vid, cfg)
+            rewards[a] = cav_reward(snap, vid, cfg.reward, cfg.network.speed_limit)
         cleared = cfg.sim.end_on_clear and not self._pending
         truncated = self._steps >= cfg.sim.horizon and not cleared
         terminations = dict.fromkeys(agents, cleared)
@@ -320,7 +359,7 @@ class EmsCorridorEnv(ParallelEnv):
         nan = float("nan")
         return {
             "T_ev": self._t_pass.get(EMS_ID, nan),
-            "T_cav": self._t_pass.get(self.possible_agents[0], nan),
+            "T_cav": self._t_pass.get(self._vid[self.possible_agents[0]] or "", nan),
             "q": q,
             "collisions": self._collisions,
             "steps": self._steps,
@@ -340,9 +379,18 @@ class EmsCorridorEnv(ParallelEnv):
             "collisions": self._collisions,
             "sumo_seed": self._sumo_seed,
         }
-        x_a = self._x_a_of
+        x_a, vids = self._x_a_of, self._vid
         present = snap.vehicles
-        return {a: {"active": a in present, "x_a": x_a[a], **base} for a in self.agents}
+        if self._penetration:
+            base["cav_overflow"] = self._overflow
+        # Slots no CAV has taken yet share one info dict (with 64 slots this is most of them).
+        unused = {"active": False, "x_a": float("nan"), "sumo_id": None, **base}
+        return {
+            a: {"active": vids[a] in present, "x_a": x_a[a], "sumo_id": vids[a], **base}
+            if vids[a] is not None
+            else unused
+            for a in self.agents
+        }
 
     def render(self) -> None:
         """With render_mode="human" the sumo-gui window shows the simulation as it steps."""

@@ -228,6 +228,8 @@ def run_task(task: Task) -> dict[str, Any]:
     row: dict[str, Any] = dict(zip(KEY_COLUMNS, task.key(cfg.name), strict=True))
     row.update(x_a=rec.meta["x_a"][0], d=rec.meta["d"], sumo_seed=task.sumo_seed, steps=res.steps)
     row.update(episode_metrics(rec, tuple(env.possible_agents), cfg.network.speed_limit))
+    if cfg.agents.placement == "penetration":
+        row.update(penetration=cfg.agents.penetration, cav_overflow=rec.meta["cav_overflow"])
     if task.record:
         traj = corridor_trajectories(env.episode_snapshots)
         name = f"{_safe(task.controller)}_set{task.setting}_seed{task.seed}.npz"
@@ -390,6 +392,31 @@ def evaluate(
     manifest["episodes_per_s"] = round(len(sim_tasks) / max(time.perf_counter() - t_start, 1e-9), 2)
     flush("complete")
     return csv_path
+
+
+def evaluate_penetration(
+    scenario: str | ScenarioConfig,
+    controllers: Sequence[str],
+    rates: Sequence[float],
+    max_cavs: int = 64,
+    out: str | os.PathLike = "results",
+    overrides: dict[str, Any] | None = None,
+    **kwargs: Any,
+) -> list[Path]:
+    """The sweep at each penetration rate p (``agents.placement: penetration``, ``max_cavs``
+    slots), into ``<out>/penetration_<p>/<scenario>/``: the same tidy rows, with columns
+    ``penetration`` and ``cav_overflow`` (CAVs that found no free slot and drove as humans)."""
+    paths = []
+    for p in rates:
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"penetration rates must lie in [0, 1], got {p}")
+    for p in rates:
+        over = dict(overrides or {})
+        over.update({"agents.placement": "penetration", "agents.penetration": float(p),
+                     "agents.num_cavs": max_cavs})  # fmt: skip
+        paths.append(evaluate(scenario, controllers, out=Path(out) / f"penetration_{p:g}",
+                              overrides=over, **kwargs))  # fmt: skip
+    return paths
 
 
 def sweep_summary(csv_path: Path) -> str:

@@ -37,6 +37,11 @@ NO_LEADER = (1.0, 1.0)  # (v_lead, h_lead), scaled
 NO_FOLLOWER = (0.0, 1.0)  # (v_follower, h_follower), scaled
 
 
+# What an absent CAV sees: shared and read-only, so many empty slots cost nothing per step.
+ZERO_OBS = np.zeros(len(OBS_FEATURES), dtype=np.float32)
+ZERO_OBS.flags.writeable = False
+
+
 def _clip(v: float, lo: float, hi: float) -> float:
     # Also maps nan (a vehicle on a lane outside the corridor map) to lo.
     return hi if v > hi else (v if v >= lo else lo)
@@ -46,7 +51,7 @@ def observe(snapshot: Snapshot, agent: str, cfg: ScenarioConfig) -> np.ndarray:
     """Observation of CAV ``agent``; all zeros when it is not in the network."""
     me = snapshot.vehicles.get(agent)
     if me is None:
-        return np.zeros(len(OBS_FEATURES), dtype=np.float32)
+        return ZERO_OBS
     # Plain floats, one array at the end: ~4x cheaper than numpy ops on a 10-vector.
     vs = cfg.vehicles.ems_speed
     rng = cfg.agents.sensor_range

@@ -42,12 +42,15 @@ def run_episode(
             x_a=plan.x_a,
             d=plan.d,
             stop_line_gap=env.files.geometry.stop_line_gap,
+            cav_lanes=plan.cav_lanes,
         )
     )
     total = dict.fromkeys(env.possible_agents, 0.0)
+    last_info = next(iter(infos.values()), {})
     steps, terminated = 0, False
     while env.agents:
         obs, rewards, terms, truncs, infos = env.step(controller.act(obs))
+        last_info = next(iter(infos.values()), {})
         steps += 1
         for a, r in rewards.items():
             total[a] += r
@@ -63,6 +66,7 @@ def run_episode(
     )
     rec.meta = {
         "x_a": list(plan.x_a),
+        "cav_overflow": last_info.get("cav_overflow", plan.overflow),
         "d": plan.d,
         "sumo_seed": env.sumo_seed,
         "steps": steps,

@@ -9,7 +9,10 @@ distances are returned so they can be reported.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+
+import numpy as np
 
 from marl_ems.config import ConfigError, ScenarioConfig
 
@@ -33,8 +36,10 @@ class Spawn:
 @dataclass(frozen=True)
 class StartPlan:
     spawns: tuple[Spawn, ...]
-    x_a: tuple[float, ...]  # actual x of every CAV, cav_0 first
+    x_a: tuple[float, ...]  # actual x of every CAV slot at t0 (nan: slot unused at t0)
     d: float  # actual distance of the EMS vehicle
+    cav_lanes: tuple[int, ...] = ()  # lane of every CAV slot at t0 (-1: unused)
+    overflow: int = 0  # queued vehicles drawn as CAVs beyond the slots: they drive as humans
 
 
 def _snap(x: float, first: float, spacing: float, n: int) -> int:
@@ -42,8 +47,35 @@ def _snap(x: float, first: float, spacing: float, n: int) -> int:
     return min(max(k, 0), n - 1)
 
 
-def plan_start(cfg: ScenarioConfig, x_a: float, d: float) -> StartPlan:
-    """Vehicles standing at t0. Raises ConfigError when (x_a, d) cannot be placed."""
+def _queue_position(cfg: ScenarioConfig, x: float, what: str) -> tuple[int, int]:
+    """(queue, slot) of x: queue 0 before intersection 1, 1 before intersection 2."""
+    dmd = cfg.demand
+    first, spacing = cfg.upstream_slot_x(0), cfg.slot_spacing
+    if x < 0:
+        if cfg.network.intersections < 2 or dmd.downstream_queue_slots == 0:
+            raise ConfigError(
+                f"{what} = {x} m is downstream of intersection 1: needs 2 intersections and a "
+                "downstream queue (demand.downstream_queue_slots)"
+            )
+        dist2 = cfg.stop_line_gap + x  # downstream slots measured from stop line 2
+        n = dmd.downstream_queue_slots
+        if dist2 < -spacing / 2 or dist2 > first + (n - 1) * spacing + spacing / 2:
+            raise ConfigError(
+                f"{what} = {x} m is outside the queue before intersection 2 "
+                f"[{cfg.downstream_slot_x(0):g}, {cfg.downstream_slot_x(n - 1):g}] m"
+            )
+        return 1, _snap(dist2, first, spacing, n)
+    n = dmd.queue_slots
+    if x > cfg.upstream_slot_x(n - 1) + spacing / 2:
+        raise ConfigError(f"{what} = {x} m is beyond the queue ({n} slots)")
+    return 0, _snap(x, first, spacing, n)
+
+
+def plan_start(
+    cfg: ScenarioConfig, x_a: float, d: float, rng: np.random.Generator | None = None
+) -> StartPlan:
+    """Vehicles standing at t0. Raises ConfigError when the setting cannot be placed.
+    ``rng`` draws the CAVs of ``agents.placement: penetration`` (the env's seeded RNG)."""
     dmd, ag = cfg.demand, cfg.agents
     first, spacing = cfg.upstream_slot_x(0), cfg.slot_spacing
     length = cfg.network.approach_length
@@ -52,59 +84,59 @@ def plan_start(cfg: ScenarioConfig, x_a: float, d: float) -> StartPlan:
             f"d = {d} m is outside the right-lane queue [0, {cfg.upstream_slot_x(dmd.queue_slots - 1):g}] m"
         )
     k_d = _snap(d, first, spacing, dmd.queue_slots)
+    queues = [(0, dmd.queue_slots)]
+    if cfg.network.intersections >= 2 and dmd.downstream_queue_slots > 0:
+        queues.append((1, dmd.downstream_queue_slots))
+    positions = [
+        (q, lane, k) for q, n in queues for lane in range(cfg.network.lanes) for k in range(n)
+    ]
+    ems_at = (0, 0, k_d)
 
-    downstream = x_a < 0
-    if downstream:
-        if cfg.network.intersections < 2 or dmd.downstream_queue_slots == 0:
+    def x_of(q: int, k: int) -> float:
+        dist = first + k * spacing
+        return dist if q == 0 else -(cfg.stop_line_gap - dist)
+
+    # (queue, lane, slot) -> agent slot index
+    cav_at: dict[tuple[int, int, int], int] = {}
+    overflow = 0
+    if ag.placement == "spaced":
+        q, k_a = _queue_position(cfg, x_a, "x_a")
+        n_slots = dict(queues)[q]
+        ks = [k_a + i * ag.cav_spacing_slots for i in range(ag.num_cavs)]
+        if ks[-1] >= n_slots:
             raise ConfigError(
-                f"x_a = {x_a} m is downstream of intersection 1: needs 2 intersections and a "
-                "downstream queue (demand.downstream_queue_slots)"
+                f"{ag.num_cavs} CAVs from slot {k_a} every {ag.cav_spacing_slots} slots need slot "
+                f"{ks[-1]}, but the queue has {n_slots} slots"
             )
-        # Downstream slots measured from stop line 2, x = -(z - dist).
-        z = cfg.stop_line_gap
-        dist2 = z + x_a
-        n_slots = dmd.downstream_queue_slots
-        if dist2 < -spacing / 2 or dist2 > first + (n_slots - 1) * spacing + spacing / 2:
-            raise ConfigError(
-                f"x_a = {x_a} m is outside the queue before intersection 2 "
-                f"[{cfg.downstream_slot_x(0):g}, {cfg.downstream_slot_x(n_slots - 1):g}] m"
-            )
-        k_a = _snap(dist2, first, spacing, n_slots)
-    else:
-        n_slots = dmd.queue_slots
-        if x_a > cfg.upstream_slot_x(n_slots - 1) + spacing / 2:
-            raise ConfigError(f"x_a = {x_a} m is beyond the left-lane queue")
-        k_a = _snap(x_a, first, spacing, n_slots)
-    cav_slots = [k_a + i * ag.cav_spacing_slots for i in range(ag.num_cavs)]
-    if cav_slots[-1] >= n_slots:
-        raise ConfigError(
-            f"{ag.num_cavs} CAVs from slot {k_a} every {ag.cav_spacing_slots} slots need slot "
-            f"{cav_slots[-1]}, but the queue has {n_slots} slots"
-        )
+        cav_at = {(q, 1, k): i for i, k in enumerate(ks)}
+    elif ag.placement == "placed":
+        for i, (lane, x) in enumerate(ag.placed):
+            q, k = _queue_position(cfg, x, f"agents.placed[{i}] x")
+            key = (q, int(lane), k)
+            if key == ems_at or key in cav_at:
+                raise ConfigError(f"agents.placed[{i}] = {(lane, x)} takes an occupied queue slot")
+            cav_at[key] = i
+    else:  # penetration: a fixed draw order, slots to the front-most CAVs
+        if rng is None:
+            raise ConfigError("agents.placement: penetration needs the env's RNG")
+        drawn = [pos for pos in positions if pos != ems_at and rng.random() < ag.penetration]
+        drawn.sort(key=lambda pos: (x_of(pos[0], pos[2]), pos[1]))
+        cav_at = {pos: i for i, pos in enumerate(drawn[: ag.num_cavs])}
+        overflow = max(0, len(drawn) - ag.num_cavs)
 
     spawns: list[Spawn] = []
-    x_cav: dict[int, float] = {}
-
-    def queue(which: int, slots: int) -> None:
-        for lane in range(cfg.network.lanes):
-            for k in range(slots):
-                dist = first + k * spacing
-                x = dist if which == 0 else -(cfg.stop_line_gap - dist)
-                vid, vtype = f"q{which}_{lane}_{k}", "human"
-                if which == 0 and lane == 0 and k == k_d:
-                    vid, vtype = EMS_ID, "ems"
-                elif lane == 1 and (which == 1) == downstream and k in cav_slots:
-                    i = cav_slots.index(k)
-                    vid, vtype = cav_id(i), "cav"
-                    x_cav[i] = x
-                route = "corridor" if which == 0 else "corridor_from2"
-                spawns.append(Spawn(vid, vtype, route, lane, round(x, 6), round(length - dist, 6)))
-
-    queue(0, dmd.queue_slots)
-    if cfg.network.intersections >= 2 and dmd.downstream_queue_slots > 0:
-        queue(1, dmd.downstream_queue_slots)
-    return StartPlan(
-        spawns=tuple(spawns),
-        x_a=tuple(x_cav[i] for i in range(ag.num_cavs)),
-        d=first + k_d * spacing,
-    )
+    x_cav = [math.nan] * ag.num_cavs
+    lanes = [-1] * ag.num_cavs
+    for q, lane, k in positions:
+        x = x_of(q, k)
+        dist = first + k * spacing
+        vid, vtype = f"q{q}_{lane}_{k}", "human"
+        if (q, lane, k) == ems_at:
+            vid, vtype = EMS_ID, "ems"
+        elif (q, lane, k) in cav_at:
+            i = cav_at[(q, lane, k)]
+            vid, vtype = cav_id(i), "cav"
+            x_cav[i], lanes[i] = round(x, 6), lane
+        route = "corridor" if q == 0 else "corridor_from2"
+        spawns.append(Spawn(vid, vtype, route, lane, round(x, 6), round(length - dist, 6)))
+    return StartPlan(tuple(spawns), tuple(x_cav), first + k_d * spacing, tuple(lanes), overflow)

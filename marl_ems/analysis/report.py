@@ -148,7 +148,49 @@ def _safe(name: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)
 
 
-def write_report(sweeps: dict[str, dict[str, Any]], out: Path, command: str, wall_s: float) -> Path:
+PENETRATION_RATES = (0.0, 0.1, 0.25, 0.5, 1.0)
+
+
+def run_penetration(results: Path, quick: bool, workers: int) -> dict[str, Any]:
+    """paper_1x2 at several CAV penetration rates: idle, shockwave, platoon_split and the
+    single-CAV policy run by every CAV (does a policy trained alone generalize to many?)."""
+    from marl_ems.evaluate import evaluate_penetration
+
+    scen = "paper_1x2"
+    cfg = load_scenario(scen)
+    grid = [tuple(p) for p in cfg.evaluation.grid]
+    rates = (0.0, 0.5) if quick else PENETRATION_RATES
+    controllers = ["idle", "shockwave", "platoon_split"]
+    pol = policy_path(scen)
+    if (pol / "SHA256SUMS").exists():
+        controllers.insert(0, f"rl:{pol}")
+    sub = results / ("quick" if quick else "full")
+    evaluate_penetration(scen, controllers, rates, out=sub, grid=quick_grid(grid) if quick else grid,
+                         seeds=1 if quick else 5, workers=workers)  # fmt: skip
+    return {"results": sub, "scenario": scen, "rates": rates}
+
+
+def penetration_section(info: dict[str, Any], fig_dir: Path) -> tuple[list[str], list[Path]]:
+    from marl_ems.analysis.penetration import penetration_data, penetration_rows, plot_penetration
+
+    rows = penetration_rows(info["results"], info["scenario"])
+    data = penetration_data(rows)
+    title = f"{info['scenario']}: CAVs at penetration rate p (standing queues and inflow)"
+    paths = plot_penetration(data, title, fig_dir / f"{info['scenario']}_penetration")
+    overflow = sum(int(r.get("cav_overflow", 0) or 0) for r in rows)
+    lines = ["## Penetration study (paper_1x2)", "",
+             "Every vehicle of the standing queues and of the inflow is a CAV with probability p "
+             "(64 agent slots). DRL: the single-CAV policy run by every CAV. idle at p = 0 is "
+             "the unassisted baseline; platoon_split at p = 1 is Jordan et al.'s setting. CAVs "
+             "keep their lane, so at high p fewer vehicles change lanes, also under idle. Mean "
+             "human travel time counts the vehicles that entered and left within the window.", "",
+             f"![{title}](figures/{paths[0].name})", "",
+             f"CAVs that found no free slot (drove as humans): {overflow} in {len(rows)} episodes.", ""]  # fmt: skip
+    return lines, paths
+
+
+def write_report(sweeps: dict[str, dict[str, Any]], out: Path, command: str, wall_s: float,
+                 penetration: dict[str, Any] | None = None) -> Path:  # fmt: skip
     fig_dir = out / "figures"
     body = ["# marl-ems: reproduction of Suo, Jayawardana & Wu (corridor clearance)", ""]
     prov = provenance()
@@ -161,6 +203,10 @@ def write_report(sweeps: dict[str, dict[str, Any]], out: Path, command: str, wal
         body += lines
         figures += figs
         body += [f"Results: `{info['csv']}` (manifest beside it).", ""]
+    if penetration:
+        lines, figs = penetration_section(penetration, fig_dir)
+        body += lines
+        figures += figs
     body += ["## Versions", "", "```", json.dumps(prov["versions"], indent=1), "```", ""]
     md = "\n".join(body) + "\n"
     atomic_write_text(out / "index.md", md)
@@ -214,8 +260,9 @@ def reproduce(quick: bool = False, out: str | os.PathLike = "report",
               results: str | os.PathLike = "results", workers: int = 2) -> Path:  # fmt: skip
     t = time.perf_counter()
     sweeps = run_sweeps(Path(results), quick, workers)
+    pen = run_penetration(Path(results), quick, workers)
     command = command_line()
-    return write_report(sweeps, Path(out), command, time.perf_counter() - t)
+    return write_report(sweeps, Path(out), command, time.perf_counter() - t, pen)
 
 
 __all__ = ["TIME_METRICS", "reproduce", "write_report"]

@@ -1,6 +1,7 @@
 """Controllers behind one interface: ``reset(context)`` per episode, ``act(observations)``."""
 
 from marl_ems.controllers.base import Actions, Controller, EpisodeContext, IdleController
+from marl_ems.controllers.platoon_split import PlatoonSplitController
 from marl_ems.controllers.shockwave import ShockwaveController
 
 __all__ = [
@@ -8,11 +9,16 @@ __all__ = [
     "Controller",
     "EpisodeContext",
     "IdleController",
+    "PlatoonSplitController",
     "ShockwaveController",
     "make_controller",
 ]
 
-SIMULATED = ("idle", "shockwave")  # plus rl:PATH; "oracle" is analytic (marl_ems.oracle)
+SIMULATED = (
+    "idle",
+    "shockwave",
+    "platoon_split",
+)  # plus rl:PATH; "oracle" is analytic (marl_ems.oracle)
 
 
 def make_controller(name: str) -> Controller:
@@ -21,8 +27,12 @@ def make_controller(name: str) -> Controller:
         return IdleController()
     if name == "shockwave":
         return ShockwaveController()
+    if name == "platoon_split":
+        return PlatoonSplitController()
     if name.startswith("rl:"):
         from marl_ems.policy import LearnedController  # torch only when a policy is used
 
         return LearnedController(name[3:])
-    raise ValueError(f"unknown controller '{name}'; known: idle, shockwave, oracle, rl:PATH")
+    raise ValueError(
+        f"unknown controller '{name}'; known: idle, shockwave, platoon_split, oracle, rl:PATH"
+    )

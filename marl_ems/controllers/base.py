@@ -22,9 +22,10 @@ class EpisodeContext:
 
     cfg: ScenarioConfig
     agents: tuple[str, ...]
-    x_a: tuple[float, ...]  # m, per agent (cav_0 first)
+    x_a: tuple[float, ...]  # m, per agent (cav_0 first); nan: no CAV in that slot at t0
     d: float  # m
     stop_line_gap: float  # z, m between stop lines 1 and 2 (0 in 1x1)
+    cav_lanes: tuple[int, ...] = ()  # lane per agent at t0 (1: the EMS vehicle's adjacent lane)
 
 
 class Controller(ABC):

@@ -94,11 +94,22 @@ class ShockwaveController(Controller):
         self._left = 1.0  # observation l_ev of the CAV's lane (left, lane index 1)
         d = context.d
         x_L = splitting_point(d, sw.U, sw.V, sw.w)
-        # the CAV nearest the splitting point is the one that splits the platoon
-        dist = [abs(x - x_L) for x in context.x_a]
-        self._active = context.agents[int(np.argmin(dist))]
-        x_a = context.x_a[self._agents.index(self._active)]
+        # The CAV in the EMS vehicle's adjacent lane (left, 1) nearest the splitting point is
+        # the one that splits the platoon; every other CAV drives as a human.
+        lanes = context.cav_lanes or (1,) * len(context.x_a)
+        candidates = [
+            (abs(x - x_L), i) for i, (x, lane) in enumerate(zip(context.x_a, lanes, strict=True))
+            if lane == 1 and not math.isnan(x)
+        ]  # fmt: skip
+        self._released = True
+        self._active = None
         self.x_L = x_L
+        self.mode = "none"
+        if not candidates:
+            return
+        i = min(candidates)[1]
+        self._active = context.agents[i]
+        x_a = context.x_a[i]
         self._hold_at: float | None = None  # x (m) the CAV holds at; None = no hold point
         self._v_cap = math.inf
         if x_a < 0:  # downstream CAV, 1x2
@@ -117,7 +128,7 @@ class ShockwaveController(Controller):
 
     def act(self, observations: dict[str, np.ndarray]) -> Actions:
         actions: Actions = dict.fromkeys(observations)
-        obs = observations.get(self._active)
+        obs = observations.get(self._active) if self._active else None
         if obs is None or self._released or not obs.any():
             return actions
         p_cav = float(obs[8]) * POSITION_SCALE_M

@@ -85,6 +85,8 @@ class Snapshot(NamedTuple):
     corridor: tuple[tuple[str, float, int, float], ...] = ()
 
 
+_OTHER_VARS = [VAR_SPEED, VAR_LANE_ID, VAR_LANE_INDEX, VAR_LANEPOSITION, VAR_ACCELERATION]
+_CAV_VARS = [*_OTHER_VARS, VAR_LEADER, VAR_FOLLOWER]
 _LIBSUMO_OWNER: weakref.ref | None = None
 _SIGNAL = {"G": "G", "g": "G", "y": "y", "Y": "y"}  # anything else stops the corridor: 'r'
 
@@ -276,22 +278,34 @@ class SumoSimulation:
             c.trafficlight.setPhaseDuration(it.tls_id, durations[p] - into)
 
     def _subscribe(self, plan: StartPlan) -> None:
-        c = self._conn
-        r = self.cfg.agents.sensor_range
-        cav_vars = [VAR_SPEED, VAR_LANE_ID, VAR_LANE_INDEX, VAR_LANEPOSITION, VAR_ACCELERATION,
-                    VAR_LEADER, VAR_FOLLOWER]  # fmt: skip
-        other_vars = [VAR_SPEED, VAR_LANE_ID, VAR_LANE_INDEX, VAR_LANEPOSITION, VAR_ACCELERATION]
-        # libsumo takes the look-ahead distance as a plain float, traci as a packed ("d", value).
-        dist: Any = r if self.backend == "libsumo" else ("d", r)
         for vid in self._tracked:
             if vid.startswith("cav_"):
-                c.vehicle.subscribe(
-                    vid, cav_vars, parameters={VAR_LEADER: dist, VAR_FOLLOWER: dist}
-                )
-                # The CAV has longitudinal control only (as in the paper): it keeps its lane.
-                c.vehicle.setLaneChangeMode(vid, 0)
+                self._subscribe_cav(vid)
             else:
-                c.vehicle.subscribe(vid, other_vars)
+                self._conn.vehicle.subscribe(vid, _OTHER_VARS)
+
+    def promote(self, vid: str) -> None:
+        """Make a vehicle already in the network a tracked CAV (penetration studies): the CAV
+        type (same dynamics as a human), CAV subscriptions, no lane changes. Seen from the next
+        step on."""
+        c = self._conn
+        try:
+            c.vehicle.setType(vid, "cav")
+            self._subscribe_cav(vid)
+        except self._exc_types as e:
+            self._needs_restart = True
+            raise SimulationError(self._explain(f"SUMO failed to make {vid} a CAV", e)) from None
+        self._tracked += (vid,)
+
+    def _subscribe_cav(self, vid: str) -> None:
+        r = self.cfg.agents.sensor_range
+        # libsumo takes the look-ahead distance as a plain float, traci as a packed ("d", value).
+        dist: Any = r if self.backend == "libsumo" else ("d", r)
+        self._conn.vehicle.subscribe(
+            vid, _CAV_VARS, parameters={VAR_LEADER: dist, VAR_FOLLOWER: dist}
+        )
+        # The CAV has longitudinal control only (as in the paper): it keeps its lane.
+        self._conn.vehicle.setLaneChangeMode(vid, 0)
 
     def step(self, accelerations: Mapping[str, float | None]) -> Snapshot:
         """Apply CAV accelerations (m/s^2; None or absent: SUMO's own IDM) and advance one step.
