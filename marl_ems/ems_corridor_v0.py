@@ -117,6 +117,8 @@ def _start_candidates(cfg: ScenarioConfig, which: str) -> list[float]:
     """Queue slots a scenario's ``start`` value can give: the value itself, or every slot
     inside a [low, high] range (sampled uniformly per episode; positions snap to slots anyway)."""
     value = getattr(cfg.start, which)
+    if which == "x_a" and cfg.agents.placement != "spaced":
+        return [0.0]  # x_a places no CAV here: "placed" lists positions, "penetration" draws them
     if not isinstance(value, tuple):
         return [float(value)]
     half = cfg.slot_spacing / 2

@@ -117,3 +117,10 @@ def test_full_penetration_platoon_split_at_x_l(make_env):
     # the EMS vehicle moves into the adjacent lane in the gap ahead of the split at x_L
     assert 0.0 < ems.x[k] <= x_l + 1.0
     assert not res.record.collisions
+
+
+def test_penetration_with_sampled_start_ranges(make_env):
+    env = make_env("paper_1x2", placement="penetration", penetration=0.25, num_cavs=8,
+                   x_a=[-195.0, 50.0], d=[8.5, 61.0])  # fmt: skip
+    _, infos = env.reset(seed=0)
+    assert 8.5 <= infos["cav_0"]["d"] <= 61.0

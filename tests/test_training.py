@@ -227,3 +227,17 @@ def test_bad_training_config_is_named(tmp_path):
     bad.write_text("scenario: paper_1x1\nworkers: 0\n")
     with pytest.raises(ConfigError, match="'workers' = 0 is outside"):
         load_train_config(bad)
+
+
+def test_model_card_of_a_shipped_policy(tmp_path):
+    import shutil
+
+    from marl_ems.analysis.model_card import write_model_card
+
+    bundle = tmp_path / "paper_1x1"
+    shutil.copytree(ROOT / "train" / "policies" / "paper_1x1", bundle)
+    card = write_model_card(bundle, seeds=1, workers=2).read_text()
+    for needle in ("## Training", "total steps", "| DRL (this policy) |", "| shockwave |",
+                   "| oracle |", "25 % or more better in", "collisions: 0"):  # fmt: skip
+        assert needle in card, needle
+    load_bundle(ROOT / "train" / "policies" / "paper_1x2")  # the other shipped bundle verifies

@@ -32,9 +32,15 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
         run_meta = json.loads((run / "run.json").read_text())
     out_dir = Path(results) if results else policy / "evaluation"
     rl = f"rl:{policy}"
+    # Evaluate where it was trained: the training's agent settings (several CAVs, penetration),
+    # under the scenario's own evaluation protocol.
+    agents_over = {k: v for k, v in tr["train_config"].get("scenario_overrides", {}).items()
+                   if k.startswith("agents.")}  # fmt: skip
+    several = agents_over.get("agents.placement") == "penetration"
+    others = ["shockwave", "idle", "platoon_split"] if several else ["shockwave", "idle", "oracle"]
     t = time.perf_counter()
-    csv_path = evaluate(scen, [rl, "shockwave", "idle", "oracle"], seeds=seeds, workers=workers,
-                        out=out_dir, progress=False)  # fmt: skip
+    csv_path = evaluate(scen, [rl, *others], seeds=seeds, workers=workers, out=out_dir,
+                        overrides=agents_over or None, progress=False)  # fmt: skip
     wall_eval = time.perf_counter() - t
     rows = read_rows(csv_path)
     lines = [f"# Model card: `{policy.name}` ({scen})", ""]
@@ -57,7 +63,8 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
         f"- this bundle: {tr.get('selected_by', 'the final policy')}",
         f"- PPO settings: {json.dumps(tr['train_config']['ppo'])}",
         "",
-        f"## Evaluation on the default grid ({len({r['setting'] for r in rows})} settings x {seeds} seeds)",
+        f"## Evaluation on the default grid ({len({r['setting'] for r in rows})} settings x {seeds} seeds"
+        + (f", {json.dumps(agents_over)}" if agents_over else "") + ")",
         "",
         f"Command: `marl-ems card --policy {policy} --seeds {seeds}` ({wall_eval:.0f} s). "
         "Means over the grid with 95 % intervals over seeds; travel times censored at the 120 s "
@@ -66,7 +73,7 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
         "| controller | T_ev (s) | T_cav (s) | q (veh/h/lane) | collisions | EMS not passed | CAV not passed |",
         "|---|---|---|---|---|---|---|",
     ]  # fmt: skip
-    for c in (rl, "shockwave", "idle", "oracle"):
+    for c in (rl, *others):
         cells = []
         for m in ("T_ev_c", "T_cav_c", "q"):
             mean, ci = controller_means(rows, c, m)
