@@ -235,7 +235,8 @@ def test_model_card_of_a_shipped_policy(tmp_path):
     from marl_ems.analysis.model_card import write_model_card
 
     bundle = tmp_path / "paper_1x1"
-    shutil.copytree(ROOT / "train" / "policies" / "paper_1x1", bundle)
+    shutil.copytree(ROOT / "train" / "policies" / "paper_1x1", bundle,
+                    ignore=shutil.ignore_patterns("evaluation", "MODEL_CARD.md"))  # fmt: skip
     card = write_model_card(bundle, seeds=1, workers=2).read_text()
     for needle in ("## Training", "total steps", "| DRL (this policy) |", "| shockwave |",
                    "| oracle |", "25 % or more better in", "collisions: 0"):  # fmt: skip

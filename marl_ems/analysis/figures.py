@@ -73,7 +73,11 @@ def heatmap_data(
 
 
 def short_name(controller: str) -> str:
-    return "DRL" if controller.startswith("rl:") else controller
+    """ "DRL" for a scenario's shipped single-CAV policy, "DRL (name)" for other bundles."""
+    if not controller.startswith("rl:"):
+        return controller
+    name = Path(controller[3:]).name
+    return "DRL" if name in ("paper_1x1", "paper_1x2") else f"DRL ({name})"
 
 
 def plot_heatmap(data: HeatmapData, title: str, path_stem: Path) -> list[Path]:

@@ -161,9 +161,9 @@ def run_penetration(results: Path, quick: bool, workers: int) -> dict[str, Any]:
     grid = [tuple(p) for p in cfg.evaluation.grid]
     rates = (0.0, 0.5) if quick else PENETRATION_RATES
     controllers = ["idle", "shockwave", "platoon_split"]
-    pol = policy_path(scen)
-    if (pol / "SHA256SUMS").exists():
-        controllers.insert(0, f"rl:{pol}")
+    for pol in (policy_path(scen), policy_path(f"{scen}_p025")):
+        if (pol / "SHA256SUMS").exists():
+            controllers.insert(0, f"rl:{pol}")
     sub = results / ("quick" if quick else "full")
     evaluate_penetration(scen, controllers, rates, out=sub, grid=quick_grid(grid) if quick else grid,
                          seeds=1 if quick else 5, workers=workers)  # fmt: skip
@@ -180,7 +180,8 @@ def penetration_section(info: dict[str, Any], fig_dir: Path) -> tuple[list[str],
     overflow = sum(int(r.get("cav_overflow", 0) or 0) for r in rows)
     lines = ["## Penetration study (paper_1x2)", "",
              "Every vehicle of the standing queues and of the inflow is a CAV with probability p "
-             "(64 agent slots). DRL: the single-CAV policy run by every CAV. idle at p = 0 is "
+             "(64 agent slots). DRL: the single-CAV policy run by every CAV; DRL (paper_1x2_p025): "
+             "the policy trained at p = 0.25 (it learned to drive like a human). idle at p = 0 is "
              "the unassisted baseline; platoon_split at p = 1 is Jordan et al.'s setting. CAVs "
              "keep their lane, so at high p fewer vehicles change lanes, also under idle. Mean "
              "human travel time counts the vehicles that entered and left within the window.", "",
