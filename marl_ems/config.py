@@ -269,17 +269,7 @@ def load_scenario(
     else:
         path = resolve_scenario_path(scenario)
         source = str(path)
-        try:
-            with open(path, encoding="utf-8") as fh:
-                data = yaml.load(fh, Loader=_UniqueKeyLoader)  # noqa: S506 - SafeLoader subclass
-        except ConfigError as e:
-            raise ConfigError(f"{path}: {e}") from None
-        except yaml.YAMLError as e:
-            raise ConfigError(f"{path}: not valid YAML: {e}") from None
-        if data is None:
-            data = {}
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: the top level must be a mapping of sections")
+        data = _read_yaml(path)
         data.setdefault("name", path.stem)
         cfg = config_from_dict(data, source)
     if overrides:
@@ -308,16 +298,25 @@ def _section_from_dict(cls: type, value: Any, source: str, section: str):
         value = {}
     if not isinstance(value, dict):
         raise ConfigError(f"{source}: '{section}' must be a mapping of keys to values")
-    hints = typing.get_type_hints(cls)
-    fields_ = {f.name: f for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for k, v in value.items():
-        if k not in fields_:
-            raise ConfigError(
-                f"{source}: unknown key '{section}.{k}'; allowed in '{section}': {sorted(fields_)}"
-            )
-        kwargs[k] = _convert(v, hints[k], source, f"{section}.{k}", dict(fields_[k].metadata))
-    return cls(**kwargs)
+    return dataclass_from_dict(cls, value, source, section)
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    """yaml.safe_load that refuses duplicate keys and names the file in every error."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = yaml.load(fh, Loader=_UniqueKeyLoader)  # noqa: S506 - SafeLoader subclass
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read: {e}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of sections")
+    return data
 
 
 def dataclass_from_yaml(
@@ -326,16 +325,7 @@ def dataclass_from_yaml(
     """Load a flat-or-sectioned frozen dataclass (e.g. the training config) from YAML with the
     same checks as scenarios: unknown and duplicate keys, types and ranges, file named."""
     path = Path(path)
-    try:
-        with open(path, encoding="utf-8") as fh:
-            data = yaml.load(fh, Loader=_UniqueKeyLoader)  # noqa: S506 - SafeLoader subclass
-    except ConfigError as e:
-        raise ConfigError(f"{path}: {e}") from None
-    except (OSError, yaml.YAMLError) as e:
-        raise ConfigError(f"{path}: cannot read: {e}") from None
-    data = data or {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: the top level must be a mapping")
+    data = _read_yaml(path)
     for key, value in (overrides or {}).items():
         node = data
         parts = key.replace("__", ".").split(".")
@@ -352,7 +342,8 @@ def dataclass_from_dict(cls: type, data: dict[str, Any], source: str, section: s
     for k, v in data.items():
         key = f"{section}.{k}" if section else k
         if k not in fields_:
-            raise ConfigError(f"{source}: unknown key '{key}'; allowed: {sorted(fields_)}")
+            where = f" in '{section}'" if section else ""
+            raise ConfigError(f"{source}: unknown key '{key}'; allowed{where}: {sorted(fields_)}")
         tp = hints[k]
         if dataclasses.is_dataclass(tp):
             if not isinstance(v, dict):
