@@ -11,9 +11,15 @@ SUMO's IDM; the EMS vehicle (vClass emergency, desired speed 35 m/s) obeys the s
 changes lanes by SUMO's own lane-change model when a gap opens. The CAV learns to hold back the
 traffic behind it so that the EMS vehicle can move into its lane and pass.
 
-Agents are ``cav_0 .. cav_{n-1}`` (``agents.num_cavs``); each agent's SUMO id is its name and
-the EMS vehicle's is ``ems``. Every slot stays in ``agents`` for the whole episode: a CAV that
-has left the network is inactive (zero observation, zero reward, ``infos[a]["active"] = False``).
+Agents are ``cav_0 .. cav_{n-1}`` (``agents.num_cavs`` slots); the EMS vehicle's SUMO id is
+``ems``, a CAV standing at t0 has its agent's name as SUMO id, and ``infos[a]["sumo_id"]`` says
+which vehicle a slot holds. ``agents.placement`` chooses the CAVs: ``spaced`` (default, the
+paper's: cav_0 at x_a, others ``cav_spacing_slots`` behind), ``placed`` (a list of (lane, x)),
+or ``penetration`` (each queued and each entering vehicle is a CAV with probability
+``agents.penetration``; a new CAV takes the next unused slot, extra ones drive as humans and are
+counted in ``infos[a]["cav_overflow"]``). Every slot stays in ``agents`` for the whole episode:
+a slot without a vehicle (not yet used, or its CAV has left) is inactive: zero observation,
+zero reward, ``infos[a]["active"] = False``; a slot is never reused within an episode.
 
 ## Action space
 
