@@ -148,6 +148,14 @@ def cmd_card(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_timespace(args: argparse.Namespace) -> int:
+    from marl_ems.analysis.report import timespace
+
+    paths = timespace(args.scenario, args.x_a, args.d, args.controllers.split(","), args.out)
+    print("\n".join(str(p) for p in paths))
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from marl_ems.bench import bench_env, bench_sweep, bench_train
 
@@ -234,6 +242,16 @@ def build_parser() -> argparse.ArgumentParser:
     cd.add_argument("--workers", type=int, default=2)
     cd.add_argument("--notes", default=None, help="a text file appended as the card's notes")
     cd.set_defaults(func=cmd_card)
+
+    ts = sub.add_parser(
+        "timespace", help="time-space diagram of one setting, a panel per controller"
+    )
+    ts.add_argument("--scenario", default="paper_1x2")
+    ts.add_argument("--x-a", type=float, required=True)
+    ts.add_argument("--d", type=float, required=True)
+    ts.add_argument("--controllers", default="rl:train/policies/paper_1x2,shockwave,idle")
+    ts.add_argument("--out", default="report/timespace")
+    ts.set_defaults(func=cmd_timespace)
 
     b = sub.add_parser("bench", help="env steps/s vs raw libsumo and reset time; or --sweep")
     b.add_argument("--scenario", default="paper_1x2")

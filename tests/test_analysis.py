@@ -104,3 +104,20 @@ def test_reproduce_quick_end_to_end(tmp_path):
     assert html.count("data:image/png;base64,") == len(links)
     for scen in ("paper_1x1", "paper_1x2"):
         assert (tmp_path / "results" / "quick" / scen / "episodes.csv").exists()
+
+
+def test_timespace_for_a_chosen_setting(tmp_path):
+    from marl_ems.analysis.figures import time_space_data
+    from marl_ems.analysis.report import timespace
+
+    paths = timespace("paper_1x1", 16.0, 46.0, ["shockwave", "idle"], tmp_path, workers=1)
+    assert [p.suffix for p in paths] == [".png", ".svg"]
+    npz = tmp_path / "results" / "paper_1x1" / "trajectories" / "shockwave_set0_seed0.npz"
+    data = time_space_data(npz, [0.0])
+    assert "ems" in data.tracks and "cav_0" in data.tracks
+    t, dist, lane = data.tracks["cav_0"]
+    assert dist[0] == pytest.approx(175.0 - 16.0) and set(lane) == {1}
+    # the shockwave CAV (x_a = 16 <= x_L = 37.4) holds until the EMS vehicle has changed lanes
+    t_ev, _, ems_lane = data.tracks["ems"]
+    change = t_ev[np.argmax(ems_lane == 1)]
+    assert np.all(np.diff(dist[t < change - 0.5]) == 0)

@@ -113,7 +113,7 @@ def scenario_section(
     # heatmaps
     lines += ["### Heatmaps", ""]
     pairs = [(c, "shockwave", m) for c in learned for m in ("T_cav", "T_ev", "q")]
-    pairs += [(c, "oracle", m) for c in [*learned, "shockwave"] for m in ("T_cav", "T_ev")]
+    pairs += [(c, "oracle", m) for c in [*learned, "shockwave", "idle"] for m in ("T_cav", "T_ev")]
     for c, ref, m in pairs:
         data = heatmap_data(rows, c, ref, m)
         name = f"{scen}_heatmap_{short_name(c)}_vs_{ref}_{m}"
@@ -255,6 +255,22 @@ def _html(md: str, out: Path) -> str:
         elif line.strip():
             parts.append(f"<p>{html.escape(line)}</p>")
     return "\n".join(parts) + "\n"
+
+
+def timespace(scenario: str, x_a: float, d: float, controllers: list[str], out: str | os.PathLike,
+              seed: int = 0, workers: int = 2) -> list[Path]:  # fmt: skip
+    """Time-space diagram of one setting, one panel per controller: records the episodes with
+    the sweep evaluator (files under ``out``), then draws from those files."""
+    cfg = load_scenario(scenario)
+    out = Path(out)
+    csv_path = evaluate(scenario, controllers, grid=[(x_a, d)], seeds=seed + 1, workers=workers,
+                        out=out / "results", record=[0])  # fmt: skip
+    traj = csv_path.parent / "trajectories"
+    stop_x = [0.0] + ([-cfg.stop_line_gap] if cfg.network.intersections == 2 else [])
+    panels = [time_space_data(traj / f"{_safe(c)}_set0_seed0.npz", stop_x, cfg.network.approach_length)
+              for c in controllers if c != "oracle"]  # fmt: skip
+    title = f"{scenario}, x_a = {x_a:g} m, d = {d:g} m: left-lane vehicles, CAV and EMS vehicle"
+    return plot_time_space(panels, title, out / f"{scenario}_timespace_{x_a:g}_{d:g}")
 
 
 def reproduce(quick: bool = False, out: str | os.PathLike = "report",
