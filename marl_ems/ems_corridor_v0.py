@@ -260,8 +260,7 @@ class EmsCorridorEnv(ParallelEnv):
         self._t_pass: dict[str, float] = {}
         # not yet past the last intersection
         self._pending = [EMS_ID, *(v for v in self._vid.values() if v is not None)]
-        self._log_time: list[float] = [self._snapshot.time]
-        self._log_signals: list[str] = ["".join(self._snapshot.signals)]
+        self._log_signals: list[tuple[str, ...]] = [self._snapshot.signals]
         self._log_crossings: list[tuple[int, int, str, float]] = []
         obs = {a: self._observe(self._snapshot, a) for a in self.agents}
         return obs, self._infos(self._snapshot)
@@ -315,14 +314,15 @@ class EmsCorridorEnv(ParallelEnv):
             self._collisions += len(snap.collisions)
         if self.record:
             self.episode_snapshots.append(snap)
-        self._log_time.append(snap.time)
-        self._log_signals.append("".join(snap.signals))
+        self._log_signals.append(snap.signals)
         if snap.crossings:
             self._log_crossings.extend(snap.crossings)
         if self._penetration and snap.departed:
             self._assign_inflow_cavs(snap)
         if self._pending:
-            for vid in [v for v in self._pending if self._passed_last(snap, v)]:
+            vehicles, exit_x = snap.vehicles, self._exit_x
+            passed = [v for v in self._pending if (st := vehicles.get(v)) is None or st.x <= exit_x]
+            for vid in passed:
                 self._t_pass[vid] = snap.time
                 self._pending.remove(vid)
         agents = self.agents
@@ -355,12 +355,13 @@ class EmsCorridorEnv(ParallelEnv):
         from marl_ems.records import EpisodeRecord
 
         g = self.files.geometry
+        dt = self.cfg.sim.step_length
         rec = EpisodeRecord(
             step_length=self.cfg.sim.step_length,
             stop_line_x=[it.stop_line_x for it in g.intersections],
             exit_x=[],
-            time=self._log_time,
-            signals=self._log_signals,
+            time=[dt * (k + 1) for k in range(len(self._log_signals))],
+            signals=["".join(sig) for sig in self._log_signals],
             crossings=[tuple(c) for c in self._log_crossings],
         )
         q, _ = throughput(rec, len(g.intersections) - 1)
@@ -389,8 +390,12 @@ class EmsCorridorEnv(ParallelEnv):
         }
         x_a, vids = self._x_a_of, self._vid
         present = snap.vehicles
-        if self._penetration:
-            base["cav_overflow"] = self._overflow
+        if not self._penetration and self._next_slot == len(vids):  # every slot filled
+            return {
+                a: {"active": vids[a] in present, "x_a": x_a[a], "sumo_id": vids[a], **base}
+                for a in self.agents
+            }
+        base["cav_overflow"] = self._overflow
         # Slots no CAV has taken yet share one info dict (with 64 slots this is most of them).
         unused = {"active": False, "x_a": float("nan"), "sumo_id": None, **base}
         return {
