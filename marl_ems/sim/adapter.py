@@ -347,6 +347,12 @@ class SumoSimulation:
         self._get_next_switch = c.trafficlight.getNextSwitch
         self._signal_cache: list[str] = [""] * len(self._tls)
         self._signal_valid_until = [-1.0] * len(self._tls)
+        self._signals_until = -1.0
+        self._signals_now: tuple[str, ...] = ()
+        # Stop-line loops of an intersection red in the previous and this step cannot see a
+        # crossing (vehicles obey red; a bluelight EMS vehicle may not), so they are not read.
+        self._skip_red = self.cfg.vehicles.ems_mode != "bluelight"
+        self._prev_signals: tuple[str, ...] = ()
         self._get_teleports = c.simulation.getStartingTeleportNumber
         self._get_arrived = c.simulation.getArrivedIDList
         self._get_departed = c.simulation.getDepartedIDList
@@ -360,14 +366,18 @@ class SumoSimulation:
         )
         self._tls_pairs = tuple(zip(self._tls, self._tls_link, strict=True))
 
-    def _signals(self, sim_time: float) -> list[str]:
+    def _signals(self, sim_time: float) -> tuple[str, ...]:
         # A fixed-time plan changes state only at its switch times: re-read only then.
+        if sim_time < self._signals_until - 1e-9:
+            return self._signals_now
         cache, until = self._signal_cache, self._signal_valid_until
         for k, (tls, link) in enumerate(self._tls_pairs):
             if sim_time >= until[k] - 1e-9:
                 cache[k] = _SIGNAL.get(self._get_tls(tls)[link], "r")
                 until[k] = self._get_next_switch(tls)
-        return cache
+        self._signals_until = min(until)
+        self._signals_now = tuple(cache)
+        return self._signals_now
 
     def _read(self) -> Snapshot:
         # Per-step hot path (the env's cost next to SUMO's): keep it to plain loops.
@@ -400,12 +410,16 @@ class SumoSimulation:
         # Loops, signals and counters are read by direct getters: in libsumo a getter costs
         # ~0.1-0.2 us, a fifth of reading a subscription result (and loop data subscriptions
         # come back as an opaque TraCIResult). Vehicles, the bulk, come by subscription.
+        signals = self._signals(t0 + now)
+        was = self._prev_signals if self._skip_red else ()
         get_loop = self._get_loop
         for det_id, k, lane in self._loops:
+            if was and was[k] == "r" and signals[k] == "r":
+                continue
             for data in get_loop(det_id):
                 if data[2] > prev:  # entry time within this step: a new crossing
                     crossings.append(Crossing(k, lane, data[0], data[2] - t0))
-        signals = tuple(self._signals(t0 + now))
+        self._prev_signals = signals
         collisions: tuple[Collision, ...] = ()
         if self._get_colliding():
             collisions = tuple(
