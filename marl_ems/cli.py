@@ -52,7 +52,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import time
 
-    from marl_ems.evaluate import evaluate, sweep_summary
+    from marl_ems.evaluate import evaluate, evaluate_penetration, sweep_summary
 
     record: str | list[int] = args.record
     if args.record not in ("none", "all"):
@@ -63,33 +63,20 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 f"--record takes none, all or setting indices like 0,13; got {args.record!r}"
             ) from None
     t = time.perf_counter()
-    if args.penetration:
-        from marl_ems.evaluate import evaluate_penetration
-
-        rates = [float(v) for v in args.penetration.split(",")]
-        for scenario in args.scenario.split(","):
-            for path in evaluate_penetration(
-                scenario, args.controllers.split(","), rates, max_cavs=args.max_cavs,
-                out=args.out, overrides=_overrides(args.set), grid=args.grid, seeds=args.seeds,
-                workers=args.workers, record=record,
-            ):  # fmt: skip
-                print(f"{path}")
-                print(sweep_summary(path))
-        print(f"wall {time.perf_counter() - t:.1f} s")
-        return 0
+    kwargs = dict(grid=args.grid, seeds=args.seeds, workers=args.workers, out=args.out,
+                  record=record, overrides=_overrides(args.set))  # fmt: skip
+    controllers = args.controllers.split(",")
     for scenario in args.scenario.split(","):
-        path = evaluate(
-            scenario,
-            args.controllers.split(","),
-            grid=args.grid,
-            seeds=args.seeds,
-            workers=args.workers,
-            out=args.out,
-            record=record,
-            overrides=_overrides(args.set),
-        )
-        print(f"{path}  ({path.parent / 'manifest.json'})")
-        print(sweep_summary(path))
+        if args.penetration:
+            rates = [float(v) for v in args.penetration.split(",")]
+            paths = evaluate_penetration(
+                scenario, controllers, rates, max_cavs=args.max_cavs, **kwargs
+            )
+        else:
+            paths = [evaluate(scenario, controllers, **kwargs)]
+        for path in paths:
+            print(f"{path}  ({path.parent / 'manifest.json'})")
+            print(sweep_summary(path))
     print(f"wall {time.perf_counter() - t:.1f} s")
     return 0
 

@@ -326,13 +326,18 @@ def dataclass_from_yaml(
     same checks as scenarios: unknown and duplicate keys, types and ranges, file named."""
     path = Path(path)
     data = _read_yaml(path)
+    return dataclass_from_dict(cls, merge_dotted(data, overrides), str(path))
+
+
+def merge_dotted(data: dict[str, Any], overrides: dict[str, Any] | None) -> dict[str, Any]:
+    """Set ``"ppo.n_steps"``-style (or ``ppo__n_steps``) keys into nested mappings, in place."""
     for key, value in (overrides or {}).items():
         node = data
         parts = key.replace("__", ".").split(".")
         for part in parts[:-1]:
             node = node.setdefault(part, {})
         node[parts[-1]] = value
-    return dataclass_from_dict(cls, data, str(path))
+    return data
 
 
 def dataclass_from_dict(cls: type, data: dict[str, Any], source: str, section: str = ""):

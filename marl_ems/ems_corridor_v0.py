@@ -321,6 +321,7 @@ class EmsCorridorEnv(ParallelEnv):
             self._assign_inflow_cavs(snap)
         if self._pending:
             vehicles, exit_x = snap.vehicles, self._exit_x
+            # gone from the network (only possible past the last signal) or on its exit road
             passed = [v for v in self._pending if (st := vehicles.get(v)) is None or st.x <= exit_x]
             for vid in passed:
                 self._t_pass[vid] = snap.time
@@ -374,12 +375,6 @@ class EmsCorridorEnv(ParallelEnv):
             "steps": self._steps,
         }
 
-    def _passed_last(self, snap: Snapshot, vid: str) -> bool:
-        state = snap.vehicles.get(vid)
-        if state is None:  # left the network: only possible past the last intersection
-            return True
-        return state.x <= self._exit_x
-
     def _infos(self, snap: Snapshot) -> dict[str, dict[str, Any]]:
         base = {
             "d": self._plan.d,
@@ -390,12 +385,8 @@ class EmsCorridorEnv(ParallelEnv):
         }
         x_a, vids = self._x_a_of, self._vid
         present = snap.vehicles
-        if not self._penetration and self._next_slot == len(vids):  # every slot filled
-            return {
-                a: {"active": vids[a] in present, "x_a": x_a[a], "sumo_id": vids[a], **base}
-                for a in self.agents
-            }
-        base["cav_overflow"] = self._overflow
+        if self._penetration:
+            base["cav_overflow"] = self._overflow
         # Slots no CAV has taken yet share one info dict (with 64 slots this is most of them).
         unused = {"active": False, "x_a": float("nan"), "sumo_id": None, **base}
         return {

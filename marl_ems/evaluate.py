@@ -232,18 +232,19 @@ def run_task(task: Task) -> dict[str, Any]:
         row.update(penetration=cfg.agents.penetration, cav_overflow=rec.meta["cav_overflow"])
     if task.record:
         traj = corridor_trajectories(env.episode_snapshots)
-        name = f"{_safe(task.controller)}_set{task.setting}_seed{task.seed}.npz"
-        path = _WORKER["out"] / "trajectories" / name
+        path = trajectory_path(_WORKER["out"], task.controller, task.setting, task.seed)
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".npz", dir=path.parent)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
         os.close(fd)
         np.savez_compressed(tmp, x_a=row["x_a"], d=row["d"], controller=task.controller, **traj)
         os.replace(tmp, path)
     return row
 
 
-def _safe(name: str) -> str:
-    return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)
+def trajectory_path(out_dir: Path, controller: str, setting: int, seed: int) -> Path:
+    """Where a sweep saves the corridor trajectories of one (controller, setting, seed)."""
+    safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in controller)
+    return Path(out_dir) / "trajectories" / f"{safe}_set{setting}_seed{seed}.npz"
 
 
 def oracle_row(cfg: ScenarioConfig, task: Task) -> dict[str, Any]:
@@ -331,7 +332,7 @@ def evaluate(
     todo += [
         t for t in tasks
         if t.key(cfg.name) in done and t.record and t.controller not in ANALYTIC
-        and not (out_dir / "trajectories" / f"{_safe(t.controller)}_set{t.setting}_seed{t.seed}.npz").exists()
+        and not trajectory_path(out_dir, t.controller, t.setting, t.seed).exists()
     ]  # fmt: skip
     manifest: dict[str, Any] = {
         "scenario": cfg.name,

@@ -26,6 +26,11 @@ _T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 
          9: 2.262, 10: 2.228, 15: 2.131, 20: 2.086, 30: 2.042}  # fmt: skip
 
 
+def fmt(v: float, spec: str = ".2f") -> str:
+    """A number for a table; "n/a" for a missing one."""
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+
+
 def t975(dof: int) -> float:
     if dof <= 0:
         return math.nan

@@ -31,6 +31,7 @@ import numpy as np
 
 from marl_ems.config import _rng, dataclass_from_yaml, load_scenario
 from marl_ems.evaluate import atomic_write_text, read_rows
+from marl_ems.summary import mean_ci
 from marl_ems.versions import command_line, provenance
 
 CHECKPOINT_FORMAT = 1
@@ -78,18 +79,11 @@ def load_train_config(
     path: str | os.PathLike | None, overrides: dict[str, Any] | None = None
 ) -> TrainConfig:
     if path is None:
-        from marl_ems.config import dataclass_from_dict
+        from marl_ems.config import dataclass_from_dict, merge_dotted
 
-        cfg = dataclass_from_dict(TrainConfig, {}, "<defaults>")
-        if overrides:
-            data = asdict(cfg)
-            for k, v in overrides.items():
-                node = data
-                parts = k.split(".")
-                for p in parts[:-1]:
-                    node = node[p]
-                node[parts[-1]] = v
-            cfg = dataclass_from_dict(TrainConfig, data, "<defaults with overrides>")
+        cfg = dataclass_from_dict(
+            TrainConfig, merge_dotted({}, overrides), "<defaults and overrides>"
+        )
     else:
         cfg = dataclass_from_yaml(TrainConfig, path, overrides)
     # The scenario and its overrides must load: fail now, not in a worker.
@@ -303,8 +297,7 @@ class CsvLog:
 
 
 def _nanmean(vals: list[float]) -> float:
-    v = [x for x in vals if x is not None and not (isinstance(x, float) and math.isnan(x))]
-    return float(np.mean(v)) if v else math.nan
+    return mean_ci(vals)[0]
 
 
 # --- evaluation during training ----------------------------------------------------------

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -194,13 +195,22 @@ def test_bundle_hash_check_and_no_pickled_code(short_run, tmp_path):
 
 
 def test_running_return_norm_hand_computed():
+    # RunningMeanStd starts at mean 0, var 1, count 1e-4; gamma 0.5, rewards 2, 2.
     norm = RunningReturnNorm(n_envs=1, gamma=0.5)
-    r = np.array([[2.0], [2.0]])
-    starts = np.array([[1.0], [0.0]])
-    out = norm(r, starts)
-    # returns 2, 3; running var of {0 (prior, count eps), 2, 3} -> about var([2, 3]) plus mean shift
-    assert out.shape == (2, 1) and np.all(out > 0)
+    out = norm(np.array([[2.0], [2.0]]), np.array([[1.0], [0.0]]))
+    # step 1: return 2 -> mean 2 / 1.0001, var (1e-4 + 4e-4 / 1.0001) / 1.0001 = 4.9995e-4
+    # -> 2 / sqrt(4.9995e-4) = 89.4, clipped to 10
+    assert out[0, 0] == pytest.approx(10.0)
+    # step 2: return 2 * 0.5 + 2 = 3; Welford merge of one more sample
+    mean1, var1, n1 = 2 / 1.0001, (1e-4 + 4e-4 / 1.0001) / 1.0001, 1.0001
+    delta = 3.0 - mean1
+    var2 = (var1 * n1 + delta**2 * n1 / (n1 + 1)) / (n1 + 1)
     assert norm.ret[0] == pytest.approx(3.0)
+    assert out[1, 0] == pytest.approx(2.0 / math.sqrt(var2 + 1e-8))  # var2 = 0.2503
+    assert out[1, 0] == pytest.approx(3.997, abs=1e-3)
+    # a new episode restarts the return
+    norm(np.array([[1.0]]), np.array([[1.0]]))
+    assert norm.ret[0] == pytest.approx(1.0)
 
 
 def test_beats_shockwave_rule():

@@ -13,11 +13,7 @@ from typing import Any
 
 from marl_ems.evaluate import atomic_write_text, evaluate, read_rows
 from marl_ems.policy import load_bundle
-from marl_ems.summary import controller_means, summary_table
-
-
-def _f(v: float, spec: str = ".2f") -> str:
-    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+from marl_ems.summary import controller_means, fmt, summary_table
 
 
 def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2,
@@ -77,7 +73,7 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
         cells = []
         for m in ("T_ev_c", "T_cav_c", "q"):
             mean, ci = controller_means(rows, c, m)
-            cells.append(f"{_f(mean)} +- {_f(ci)}" if not math.isnan(ci) else _f(mean))
+            cells.append(f"{fmt(mean)} +- {fmt(ci)}" if not math.isnan(ci) else fmt(mean))
         mine = [r for r in rows if r["controller"] == c]
         coll = sum(int(r.get("collisions", 0) or 0) for r in mine) if c != "oracle" else "n/a"
         ev = sum(1 for r in mine if not r.get("ems_passed", True))
@@ -90,10 +86,10 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
         "Against the shockwave controller (per-setting % of the seed means, averaged over the grid; "
         "positive = better):",
         "",
-        f"- CAV travel time: {_f(s['T_cav_pct_mean'], '+.1f')} % (better in {s['T_cav_better_settings']} of {s['settings']} settings; "
+        f"- CAV travel time: {fmt(s['T_cav_pct_mean'], '+.1f')} % (better in {s['T_cav_better_settings']} of {s['settings']} settings; "
         f"25 % or more better in {s['T_cav_25pct_settings']})",
-        f"- EMS travel time: {_f(s['T_ev_pct_mean'], '+.1f')} % (better in {s['T_ev_better_settings']} of {s['settings']})",
-        f"- throughput: {_f(s['q_pct_mean'], '+.1f')} % (better in {s['q_better_settings']} of {s['settings']})",
+        f"- EMS travel time: {fmt(s['T_ev_pct_mean'], '+.1f')} % (better in {s['T_ev_better_settings']} of {s['settings']})",
+        f"- throughput: {fmt(s['q_pct_mean'], '+.1f')} % (better in {s['q_better_settings']} of {s['settings']})",
         f"- collisions: {s['collisions']}",
         "",
         "The paper's bar: EMS travel time within a few percent of the shockwave controller while "

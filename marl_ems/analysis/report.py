@@ -24,8 +24,8 @@ from marl_ems.analysis.figures import (
     time_space_data,
 )
 from marl_ems.config import load_scenario
-from marl_ems.evaluate import atomic_write_text, evaluate, read_rows
-from marl_ems.summary import TIME_METRICS, controller_means, summary_table
+from marl_ems.evaluate import atomic_write_text, evaluate, read_rows, trajectory_path
+from marl_ems.summary import TIME_METRICS, controller_means, fmt, summary_table
 from marl_ems.versions import command_line, provenance
 
 SCENARIOS = ("paper_1x1", "paper_1x2")
@@ -68,10 +68,6 @@ def run_sweeps(results: Path, quick: bool, workers: int) -> dict[str, dict[str, 
     return out
 
 
-def _fmt(v: float, spec: str = ".1f") -> str:
-    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
-
-
 def scenario_section(
     scen: str, info: dict[str, Any], fig_dir: Path
 ) -> tuple[list[str], list[Path]]:
@@ -87,7 +83,11 @@ def scenario_section(
         cells = []
         for m in ("T_ev_c", "T_cav_c", "q", "human_delay"):
             mean, ci = controller_means(rows, c, m)
-            cells.append(f"{_fmt(mean)} +- {_fmt(ci)}" if not math.isnan(ci) else _fmt(mean))
+            cells.append(
+                f"{fmt(mean, '.1f')} +- {fmt(ci, '.1f')}"
+                if not math.isnan(ci)
+                else fmt(mean, ".1f")
+            )
         coll = sum(
             int(r.get("collisions", 0) or 0) for r in rows if r["controller"] == c and c != "oracle"
         )
@@ -104,8 +104,8 @@ def scenario_section(
     for c in [*learned, "idle"]:
         s = summary_table(rows, c, "shockwave")
         lines.append(
-            f"| {short_name(c)} | {_fmt(s['T_cav_pct_mean'], '+.1f')} % | {_fmt(s['T_ev_pct_mean'], '+.1f')} % | "
-            f"{_fmt(s['q_pct_mean'], '+.1f')} % | {s['T_cav_25pct_settings']} of {s['settings']} | {s['collisions']} |"
+            f"| {short_name(c)} | {fmt(s['T_cav_pct_mean'], '+.1f')} % | {fmt(s['T_ev_pct_mean'], '+.1f')} % | "
+            f"{fmt(s['q_pct_mean'], '+.1f')} % | {s['T_cav_25pct_settings']} of {s['settings']} | {s['collisions']} |"
         )
     lines += ["", f"*{PAPER_CLAIM}*", ""]
     if not learned:
@@ -123,13 +123,12 @@ def scenario_section(
         figs += paths
         lines += [f"![{title}](figures/{paths[0].name})", ""]
     # time-space diagrams
-    traj = info["csv"].parent / "trajectories"
     grid = info["grid"]
     stop_x = [0.0] + ([-cfg.stop_line_gap] if cfg.network.intersections == 2 else [])
     for idx in named_indices(grid):
         panels = []
         for c in [*learned, "shockwave", "idle"]:
-            p = traj / f"{_safe(c)}_set{idx}_seed0.npz"
+            p = trajectory_path(info["csv"].parent, c, idx, 0)
             if p.exists():
                 panels.append(time_space_data(p, stop_x, cfg.network.approach_length))
         if panels:
@@ -142,10 +141,6 @@ def scenario_section(
 
 
 METRIC_TITLE = {"T_cav": "CAV travel time", "T_ev": "EMS travel time", "q": "throughput"}
-
-
-def _safe(name: str) -> str:
-    return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)
 
 
 PENETRATION_RATES = (0.0, 0.1, 0.25, 0.5, 1.0)
@@ -265,9 +260,8 @@ def timespace(scenario: str, x_a: float, d: float, controllers: list[str], out: 
     out = Path(out)
     csv_path = evaluate(scenario, controllers, grid=[(x_a, d)], seeds=seed + 1, workers=workers,
                         out=out / "results", record=[0])  # fmt: skip
-    traj = csv_path.parent / "trajectories"
     stop_x = [0.0] + ([-cfg.stop_line_gap] if cfg.network.intersections == 2 else [])
-    panels = [time_space_data(traj / f"{_safe(c)}_set0_seed0.npz", stop_x, cfg.network.approach_length)
+    panels = [time_space_data(trajectory_path(csv_path.parent, c, 0, 0), stop_x, cfg.network.approach_length)
               for c in controllers if c != "oracle"]  # fmt: skip
     title = f"{scenario}, x_a = {x_a:g} m, d = {d:g} m: left-lane vehicles, CAV and EMS vehicle"
     return plot_time_space(panels, title, out / f"{scenario}_timespace_{x_a:g}_{d:g}")

@@ -159,6 +159,14 @@ class SumoSimulation:
         self._tls = tuple(it.tls_id for it in files.geometry.intersections)
         self._tls_link = tuple(it.link_indices[0] for it in files.geometry.intersections)
         self._lane_x0 = files.geometry.lane_x0
+        self._corridor_lanes = tuple(self._lane_x0)
+        self._loops = tuple(
+            (d, k, lane) for d, (k, lane) in zip(self._det_ids, self._det_meta, strict=True)
+        )
+        self._tls_pairs = tuple(zip(self._tls, self._tls_link, strict=True))
+        # Stop-line loops of an intersection red in the previous and this step cannot see a
+        # crossing (vehicles obey red; a bluelight EMS vehicle may not), so they are not read.
+        self._skip_red = cfg.vehicles.ems_mode != "bluelight"
 
     # --- lifecycle ----------------------------------------------------------------------
     def _args(self, seed: int) -> list[str]:
@@ -349,22 +357,13 @@ class SumoSimulation:
         self._signal_valid_until = [-1.0] * len(self._tls)
         self._signals_until = -1.0
         self._signals_now: tuple[str, ...] = ()
-        # Stop-line loops of an intersection red in the previous and this step cannot see a
-        # crossing (vehicles obey red; a bluelight EMS vehicle may not), so they are not read.
-        self._skip_red = self.cfg.vehicles.ems_mode != "bluelight"
         self._prev_signals: tuple[str, ...] = ()
         self._get_teleports = c.simulation.getStartingTeleportNumber
         self._get_arrived = c.simulation.getArrivedIDList
         self._get_departed = c.simulation.getDepartedIDList
-        self._corridor_lanes = tuple(self._lane_x0)
         self._get_lane_vehicles = c.lane.getLastStepVehicleIDs
         self._get_lane_pos = c.vehicle.getLanePosition
-        self._get_lane_index = c.vehicle.getLaneIndex
         self._get_colliding = c.simulation.getCollidingVehiclesNumber
-        self._loops = tuple(
-            (d, k, lane) for d, (k, lane) in zip(self._det_ids, self._det_meta, strict=True)
-        )
-        self._tls_pairs = tuple(zip(self._tls, self._tls_link, strict=True))
 
     def _signals(self, sim_time: float) -> tuple[str, ...]:
         # A fixed-time plan changes state only at its switch times: re-read only then.
