@@ -68,8 +68,8 @@ class VehicleConfig:
     speed_dev: float = field(default=0.1, metadata=_rng(0.0, 0.5))  # humans' desired-speed spread
     ems_speed: float = field(default=35.0, metadata=_rng(0.0, 60.0, lo_open=True))  # m/s, desired
     ems_mode: Literal["plain", "bluelight"] = "plain"  # bluelight: SUMO's device, may pass red
-    # LC2013 lcSpeedGain of the EMS vehicle. SUMO's default 1 never takes the gap a holding CAV
-    # opens in these scenarios (SUMO 1.28); 10 does (see scenarios/*.yaml).
+    # LC2013 lcSpeedGain of the EMS vehicle. With SUMO's default 1 it seldom takes the gap a
+    # holding CAV opens (SUMO 1.28); 10 does more often (see README and scenarios/*.yaml).
     ems_lc_speed_gain: float = field(default=10.0, metadata=_rng(0.0, 1000.0))
 
 

@@ -120,6 +120,12 @@ def stops(track: Track, moving: float = 0.1) -> int:
     return n
 
 
+def lane_changes(track: Track) -> int:
+    """Lane changes of a tracked vehicle (consecutive steps in the network, lane index changed)."""
+    seen = [ln for ln in track.lane if ln >= 0]
+    return sum(1 for a, b in zip(seen, seen[1:], strict=False) if a != b)
+
+
 def hard_brakes(rec: EpisodeRecord) -> int:
     """Steps in which a tracked vehicle (EMS vehicle, CAVs) braked harder than the vTypes'
     decel, i.e. SUMO's emergency braking."""
@@ -166,6 +172,7 @@ def episode_metrics(
     row["q"] = row[f"q_{n}"]
     row.update(human_travel(rec, speed_limit))
     row["ems_stops"] = stops(rec.tracks["ems"])
+    row["ems_lane_changes"] = lane_changes(rec.tracks["ems"])
     row["collisions"] = collision_pairs(rec)
     row["hard_brakes"] = hard_brakes(rec)
     row["teleports"] = rec.teleports

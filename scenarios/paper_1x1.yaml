@@ -21,8 +21,8 @@ vehicles:
   ems_speed: 35.0         # m/s, EMS desired speed
   ems_mode: plain         # plain: obeys signals (paper); bluelight: SUMO's bluelight device
   ems_lc_speed_gain: 10.0 # LC2013 lcSpeedGain of the EMS vehicle: with SUMO's default 1 it
-                          # never took the gap a holding CAV opens (6 of 6 settings, SUMO 1.28);
-                          # with 10 it did in 3 of 6 (100 changed nothing more)
+                          # took the gap a holding CAV opens in 1 of 6 1x1 settings (SUMO
+                          # 1.28), with 10 in 3 of 6. The command is in the README.
 demand:
   corridor_inflow: 1000.0 # veh/h entering the corridor, both lanes together
   cross_inflow: 0.0       # veh/h per cross-street direction (0 as in the authors' code)

@@ -80,6 +80,13 @@ def test_human_travel_and_delay():
     assert m["humans_done"] == 2 and m["humans_open"] == 1
 
 
+def test_lane_changes():
+    from marl_ems.metrics import lane_changes
+
+    assert lane_changes(Track(lane=[0, 0, 1, 1, -1, -1])) == 1
+    assert lane_changes(Track(lane=[0, 1, 0, -1])) == 2
+
+
 def test_stops_hard_brakes_and_collision_pairs():
     assert stops(Track(speed=[0.0, 2.0, 5.0, 0.05, 0.0, 3.0, 0.0])) == 2
     rec = record()
