@@ -23,7 +23,9 @@ def _raw_rate(cfg, files, plan, episodes: int, steps: int) -> list[float]:
     rates = []
     try:
         for ep in range(episodes):
-            sim.reset(1000 + ep, plan)
+            sim.reset(
+                1000 + ep, plan, subscribe=False
+            )  # plain SUMO: nothing read, nothing subscribed
             t = time.perf_counter()
             for _ in range(steps):
                 sim.raw_step()
@@ -33,57 +35,65 @@ def _raw_rate(cfg, files, plan, episodes: int, steps: int) -> list[float]:
     return rates
 
 
-def _env_rate(
-    cfg, episodes: int, steps: int, command: float | None
-) -> tuple[list[float], list[float]]:
-    env = EmsCorridorEnv(cfg)
-    rates, resets = [], []
-    act = None if command is None else np.full(1, command, dtype=np.float32)
-    action = dict.fromkeys(env.possible_agents, act)
-    try:
-        env.reset(seed=0)  # the first reset starts SUMO; later ones reload it
-        for ep in range(episodes):
-            t = time.perf_counter()
-            env.reset(seed=1000 + ep)
-            resets.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            n = 0
-            while env.agents and n < steps:
-                env.step(action)
-                n += 1
-            rates.append(n / (time.perf_counter() - t))
-    finally:
-        env.close()
-    return rates, resets
+def bench_env(
+    scenario: str = "paper_1x2", episodes: int = 10, steps: int = 600
+) -> dict[str, float]:
+    """Env steps/s next to raw libsumo stepping, interleaved episode by episode in one process.
 
-
-def bench_env(scenario: str = "paper_1x2", episodes: int = 5, steps: int = 600) -> dict[str, float]:
+    Each round runs the same start state and SUMO seed three ways: raw (plain SUMO stepping,
+    no subscriptions, nothing read), the env with idle actions (None: SUMO's IDM drives the
+    CAV, so exactly the raw run's traffic and the ratio is the env's own cost), and the env
+    commanding a = +1 m/s^2 (adds setSpeed, on slightly different traffic). Interleaving and
+    per-round ratios cancel the slow drifts of a shared machine's speed.
+    """
     # Run the full horizon whatever happens, so both sides step the same 600 steps.
     cfg = load_scenario(scenario, {"sim.end_on_clear": False, "sim.horizon": steps})
-    files = build_scenario(cfg)
-    plan = plan_start(cfg, cfg.start.x_a if isinstance(cfg.start.x_a, float) else 40.0, 60.0)
-    raw1 = _raw_rate(cfg, files, plan, episodes, steps)
-    # Idle actions (None: SUMO's IDM drives the CAV) give exactly the raw run's traffic, so the
-    # ratio is the env's own cost; a commanded run (a = +1 m/s^2, capped by SUMO's safe speed)
-    # adds the cost of setSpeed, on slightly different traffic.
-    env_rates, resets = _env_rate(cfg, episodes, steps, None)
-    cmd_rates, _ = _env_rate(cfg, episodes, steps, 1.0 / 3.0)
-    raw2 = _raw_rate(cfg, files, plan, episodes, steps)
-    raw = statistics.median(raw1 + raw2)
-    env_med = statistics.median(env_rates)
-    cmd_med = statistics.median(cmd_rates)
+    env = EmsCorridorEnv(cfg)
+    idle = dict.fromkeys(env.possible_agents, None)
+    cmd = {a: np.full(1, 1.0 / 3.0, dtype=np.float32) for a in env.possible_agents}
+    raw, env_r, cmd_r, resets = [], [], [], []
+    try:
+        env.reset(seed=0)  # the first reset starts SUMO; later ones reload it
+        sim = env._sim
+        for ep in range(episodes):
+            for kind in ("raw", "idle", "cmd"):
+                t = time.perf_counter()
+                env.reset(seed=1000 + ep)
+                resets.append(time.perf_counter() - t)
+                if kind == "raw":  # the same start state and seed, nothing subscribed
+                    sim.reset(env.sumo_seed, env.start_plan, subscribe=False)
+                    t = time.perf_counter()
+                    for _ in range(steps):
+                        sim.raw_step()
+                    raw.append(steps / (time.perf_counter() - t))
+                    continue
+                action = idle if kind == "idle" else cmd
+                t = time.perf_counter()
+                n = 0
+                while env.agents and n < steps:
+                    env.step(action)
+                    n += 1
+                (env_r if kind == "idle" else cmd_r).append(n / (time.perf_counter() - t))
+    finally:
+        env.close()
+    med = statistics.median
     out = {
-        "raw_steps_per_s": raw,
-        "env_steps_per_s": env_med,
-        "ratio": env_med / raw,
-        "env_commanded_steps_per_s": cmd_med,
-        "reset_ms": 1000 * statistics.median(resets),
+        "raw_steps_per_s": med(raw),
+        "env_steps_per_s": med(env_r),
+        "ratio": med(e / r for e, r in zip(env_r, raw, strict=True)),
+        "env_commanded_steps_per_s": med(cmd_r),
+        "commanded_ratio": med(e / r for e, r in zip(cmd_r, raw, strict=True)),
+        "reset_ms": 1000 * med(resets),
     }
-    print(f"scenario {cfg.name}: {episodes} episodes x {steps} steps, medians")
-    print(f"  raw libsumo stepping            : {raw:8.0f} steps/s")
-    print(f"  env, idle CAV (same traffic)    : {env_med:8.0f} steps/s   ({out['ratio']:.2f}x raw)")
+    print(f"scenario {cfg.name}: {episodes} rounds x {steps} steps, medians (ratios per round)")
+    print(f"  raw libsumo stepping            : {out['raw_steps_per_s']:8.0f} steps/s")
     print(
-        f"  env, commanded CAV              : {cmd_med:8.0f} steps/s   ({cmd_med / raw:.2f}x raw)"
+        f"  env, idle CAV (same traffic)    : {out['env_steps_per_s']:8.0f} steps/s   "
+        f"({out['ratio']:.2f}x raw)"
+    )
+    print(
+        f"  env, commanded CAV              : {out['env_commanded_steps_per_s']:8.0f} steps/s   "
+        f"({out['commanded_ratio']:.2f}x raw)"
     )
     print(f"  env reset                       : {out['reset_ms']:8.1f} ms")
     return out

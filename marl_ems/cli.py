@@ -242,7 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="env steps/s vs raw libsumo and reset time; or --sweep")
     b.add_argument("--scenario", default="paper_1x2")
-    b.add_argument("--episodes", type=int, default=5)
+    b.add_argument(
+        "--episodes", type=int, default=10, help="rounds (raw, idle env, commanded env each)"
+    )
     b.add_argument("--sweep", action="store_true", help="time the default evaluation sweep instead")
     b.add_argument(
         "--train", action="store_true", help="time training instead (vs raw libsumo, SB3+SuperSuit)"

@@ -88,6 +88,7 @@ path, and overrides by dotted (``"sim.horizon"``) or unique bare key (``horizon=
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium
@@ -96,7 +97,7 @@ from pettingzoo import ParallelEnv
 
 from marl_ems.config import ConfigError, ScenarioConfig, load_scenario
 from marl_ems.network import ScenarioFiles, build_scenario
-from marl_ems.observations import OBS_HIGH, OBS_LOW, ZERO_OBS, observe
+from marl_ems.observations import OBS_HIGH, OBS_LOW, ZERO_OBS, make_observer
 from marl_ems.rewards import cav_reward
 from marl_ems.sim import Snapshot, SumoSimulation
 from marl_ems.start_state import EMS_ID, StartPlan, cav_id, plan_start
@@ -172,6 +173,13 @@ class EmsCorridorEnv(ParallelEnv):
         self.possible_agents = [cav_id(i) for i in range(n)]
         self.agents = self.possible_agents[:]
         self._obs_space = gymnasium.spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
+        self._observe_vid = make_observer(self.cfg)
+        # Constants the per-step path reads, bound once.
+        self._max_accel = self.cfg.agents.max_accel
+        self._nu = self.cfg.reward
+        self._v_free = self.cfg.network.speed_limit
+        self._end_on_clear = self.cfg.sim.end_on_clear
+        self._horizon = self.cfg.sim.horizon
         self._act_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self.observation_spaces = dict.fromkeys(self.possible_agents, self._obs_space)
         self.action_spaces = dict.fromkeys(self.possible_agents, self._act_space)
@@ -242,6 +250,7 @@ class EmsCorridorEnv(ParallelEnv):
                 extra_args=self._sumo_args,
             )
         self._sim.record_corridor = self.record_corridor
+        self._sim.read_events = self.record or self._penetration
         self.agents = self.possible_agents[:]
         self._steps = 0
         self._collisions = 0
@@ -253,6 +262,10 @@ class EmsCorridorEnv(ParallelEnv):
         }
         self._next_slot = sum(v is not None for v in self._vid.values())
         self._overflow = self._plan.overflow
+        # Per-episode facts every info dict carries.
+        self._episode_info = {"d": self._plan.d, "sumo_seed": self._sumo_seed}
+        self._info_key: tuple | None = None
+        self._info_cache: dict[str, dict[str, Any]] = {}
         self._snapshot = self._sim.reset(self._sumo_seed, self._plan)
         self.episode_snapshots = [self._snapshot] if self.record else []
         # A light log kept in every episode for the end-of-episode summary (training logs):
@@ -267,7 +280,7 @@ class EmsCorridorEnv(ParallelEnv):
 
     def _observe(self, snap: Snapshot, agent: str) -> np.ndarray:
         vid = self._vid[agent]
-        return observe(snap, vid, self.cfg) if vid is not None else ZERO_OBS
+        return self._observe_vid(snap, vid) if vid is not None else ZERO_OBS
 
     def _assign_inflow_cavs(self, snap: Snapshot) -> None:
         """Penetration mode: each vehicle entering with the inflow is a CAV with probability p
@@ -294,11 +307,13 @@ class EmsCorridorEnv(ParallelEnv):
     def step(self, actions: dict[str, Any]):
         if self._snapshot is None or not self.agents:
             raise RuntimeError("call reset() before step() (the episode has ended)")
-        # Hot path: plain-float clipping, one pass over the agents.
-        limit = self.cfg.agents.max_accel
+        # Hot path (the env's cost next to SUMO's step): constants bound at construction,
+        # plain-float clipping, one pass over the agents.
+        limit = self._max_accel
+        vids = self._vid
         accel: dict[str, float | None] = {}
         for a in self.agents:
-            vid = self._vid[a]
+            vid = vids[a]
             if vid is None:
                 continue
             act = actions.get(a)
@@ -327,26 +342,26 @@ class EmsCorridorEnv(ParallelEnv):
                 self._t_pass[vid] = snap.time
                 self._pending.remove(vid)
         agents = self.agents
-        cfg = self.cfg
+        observe, nu, v_free = self._observe_vid, self._nu, self._v_free
         obs = {}
         rewards = {}
         for a in agents:
-            vid = self._vid[a]
+            vid = vids[a]
             if vid is None:  # a slot no CAV has taken yet
                 obs[a], rewards[a] = ZERO_OBS, 0.0
                 continue
-            obs[a] = observe(snap, vid, cfg)
-            rewards[a] = cav_reward(snap, vid, cfg.reward, cfg.network.speed_limit)
-        cleared = cfg.sim.end_on_clear and not self._pending
-        truncated = self._steps >= cfg.sim.horizon and not cleared
+            obs[a] = observe(snap, vid)
+            rewards[a] = cav_reward(snap, vid, nu, v_free)
+        cleared = self._end_on_clear and not self._pending
+        truncated = self._steps >= self._horizon and not cleared
         terminations = dict.fromkeys(agents, cleared)
         truncations = dict.fromkeys(agents, truncated)
         infos = self._infos(snap)
         if cleared or truncated:
             self.agents = []
             summary = self.episode_summary()
-            for a in infos:
-                infos[a]["episode_summary"] = summary
+            # copies: the cached per-agent dicts were handed out in earlier steps
+            infos = {a: {**info, "episode_summary": summary} for a, info in infos.items()}
         return obs, rewards, terminations, truncations, infos
 
     def episode_summary(self) -> dict[str, float]:
@@ -376,25 +391,37 @@ class EmsCorridorEnv(ParallelEnv):
         }
 
     def _infos(self, snap: Snapshot) -> dict[str, dict[str, Any]]:
-        base = {
-            "d": self._plan.d,
-            "t": snap.time,
-            "ems_passed": EMS_ID in self._t_pass,
-            "collisions": self._collisions,
-            "sumo_seed": self._sumo_seed,
-        }
-        x_a, vids = self._x_a_of, self._vid
+        # Infos change only when a tracked vehicle appears or leaves, the EMS vehicle passes,
+        # a collision happens or a slot fills. Between such events the per-agent dicts of the
+        # last change are handed out again (never mutated after being returned, so a caller
+        # keeping them still sees that step's facts), in a fresh outer dict.
         present = snap.vehicles
+        key = (
+            tuple(present), EMS_ID in self._t_pass, self._collisions, self._next_slot,
+            self._overflow,
+        )  # fmt: skip
+        if key != self._info_key:
+            self._info_key = key
+            self._info_cache = self._build_infos(present, key[1])
+        return dict(self._info_cache)
+
+    def _build_infos(self, present, passed: bool) -> dict[str, dict[str, Any]]:
+        shared = {**self._episode_info, "ems_passed": passed, "collisions": self._collisions}
         if self._penetration:
-            base["cav_overflow"] = self._overflow
-        # Slots no CAV has taken yet share one info dict (with 64 slots this is most of them).
-        unused = {"active": False, "x_a": float("nan"), "sumo_id": None, **base}
-        return {
-            a: {"active": vids[a] in present, "x_a": x_a[a], "sumo_id": vids[a], **base}
-            if vids[a] is not None
-            else unused
-            for a in self.agents
-        }
+            shared["cav_overflow"] = self._overflow
+        infos: dict[str, dict[str, Any]] = {}
+        unused = None
+        vids = self._vid
+        for a in self.possible_agents:
+            vid = vids[a]
+            if vid is None:  # slots no CAV has taken yet share one dict (most of 64 slots)
+                if unused is None:
+                    unused = {"active": False, "x_a": math.nan, "sumo_id": None, **shared}
+                infos[a] = unused
+            else:
+                infos[a] = {"active": vid in present, "x_a": self._x_a_of[a], "sumo_id": vid,
+                            **shared}  # fmt: skip
+        return infos
 
     def render(self) -> None:
         """With render_mode="human" the sumo-gui window shows the simulation as it steps."""

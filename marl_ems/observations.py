@@ -9,6 +9,8 @@ or gone.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from marl_ems.config import ScenarioConfig
@@ -42,36 +44,60 @@ ZERO_OBS = np.zeros(len(OBS_FEATURES), dtype=np.float32)
 ZERO_OBS.flags.writeable = False
 
 
-def _clip(v: float, lo: float, hi: float) -> float:
-    # Also maps nan (a vehicle on a lane outside the corridor map) to lo.
-    return hi if v > hi else (v if v >= lo else lo)
+def make_observer(cfg: ScenarioConfig) -> Callable[[Snapshot, str], np.ndarray]:
+    """``observe`` with the config's constants bound once: the env calls it per CAV per step."""
+    inv_vs = 1.0 / cfg.vehicles.ems_speed
+    inv_rng = 1.0 / cfg.agents.sensor_range
+    inv_lanes = 1.0 / max(cfg.network.lanes - 1, 1)
+    inv_pos = 1.0 / POSITION_SCALE_M
+    v2v = cfg.agents.v2v_range
+    no_lead, no_fol = NO_LEADER, NO_FOLLOWER
+    f32 = np.float32
+    array = np.array
+
+    def obs(snapshot: Snapshot, agent: str) -> np.ndarray:
+        vehicles = snapshot.vehicles
+        me = vehicles.get(agent)
+        if me is None:
+            return ZERO_OBS
+        # Plain floats and inline clips, one array at the end: numpy ops on a 10-vector and
+        # function calls per feature cost more than the rest of the env's step. A clip written
+        # as "hi if v > hi else (v if v >= lo else lo)" also maps nan to lo.
+        if me.leader_gap is None:
+            v_lead, h_lead = no_lead
+        else:
+            v = me.leader_speed * inv_vs
+            h = me.leader_gap * inv_rng
+            v_lead = 1.0 if v > 1.0 else (v if v >= 0.0 else 0.0)
+            h_lead = 1.0 if h > 1.0 else (h if h >= 0.0 else 0.0)
+        if me.follower_gap is None:
+            v_fol, h_fol = no_fol
+        else:
+            v = me.follower_speed * inv_vs
+            h = me.follower_gap * inv_rng
+            v_fol = 1.0 if v > 1.0 else (v if v >= 0.0 else 0.0)
+            h_fol = 1.0 if h > 1.0 else (h if h >= 0.0 else 0.0)
+        x = me.x
+        v = me.speed * inv_vs
+        v_cav = 1.0 if v > 1.0 else (v if v >= 0.0 else 0.0)
+        p = x * inv_pos
+        p_cav = 3.0 if p > 3.0 else (p if p >= -3.0 else -3.0)
+        ems = vehicles.get(EMS_ID)
+        if ems is not None and abs(ems.x - x) < v2v:
+            v = ems.speed * inv_vs
+            v_ev = 1.0 if v > 1.0 else (v if v >= 0.0 else 0.0)
+            v = ems.lane * inv_lanes
+            l_ev = 1.0 if v > 1.0 else (v if v >= 0.0 else 0.0)
+            p = ems.x * inv_pos
+            p_ev = 3.0 if p > 3.0 else (p if p >= -3.0 else -3.0)
+            return array(
+                (v_lead, h_lead, v_fol, h_fol, v_ev, l_ev, p_ev, v_cav, p_cav, 1.0), dtype=f32
+            )
+        return array((v_lead, h_lead, v_fol, h_fol, 0.0, 0.0, 0.0, v_cav, p_cav, 0.0), dtype=f32)
+
+    return obs
 
 
 def observe(snapshot: Snapshot, agent: str, cfg: ScenarioConfig) -> np.ndarray:
     """Observation of CAV ``agent``; all zeros when it is not in the network."""
-    me = snapshot.vehicles.get(agent)
-    if me is None:
-        return ZERO_OBS
-    # Plain floats, one array at the end: ~4x cheaper than numpy ops on a 10-vector.
-    vs = cfg.vehicles.ems_speed
-    rng = cfg.agents.sensor_range
-    if me.leader_gap is None:
-        v_lead, h_lead = NO_LEADER
-    else:
-        v_lead, h_lead = _clip(me.leader_speed / vs, 0, 1), _clip(me.leader_gap / rng, 0, 1)
-    if me.follower_gap is None:
-        v_fol, h_fol = NO_FOLLOWER
-    else:
-        v_fol, h_fol = _clip(me.follower_speed / vs, 0, 1), _clip(me.follower_gap / rng, 0, 1)
-    v_ev = l_ev = p_ev = in_range = 0.0
-    ems = snapshot.vehicles.get(EMS_ID)
-    if ems is not None and abs(ems.x - me.x) < cfg.agents.v2v_range:
-        v_ev = _clip(ems.speed / vs, 0, 1)
-        l_ev = _clip(ems.lane / max(cfg.network.lanes - 1, 1), 0, 1)
-        p_ev = _clip(ems.x / POSITION_SCALE_M, -3, 3)
-        in_range = 1.0
-    return np.array(
-        [v_lead, h_lead, v_fol, h_fol, v_ev, l_ev, p_ev, _clip(me.speed / vs, 0, 1),
-         _clip(me.x / POSITION_SCALE_M, -3, 3), in_range],
-        dtype=np.float32,
-    )  # fmt: skip
+    return make_observer(cfg)(snapshot, agent)

@@ -14,8 +14,7 @@ from marl_ems.start_state import plan_start
 def test_protocol_constants_match_traci():
     import traci.constants as tc
 
-    for name in ("VAR_SPEED", "VAR_LANE_ID", "VAR_LANE_INDEX", "VAR_LANEPOSITION",
-                 "VAR_LEADER", "VAR_FOLLOWER", "VAR_ACCELERATION"):  # fmt: skip
+    for name in ("VAR_SPEED", "VAR_LANE_ID", "VAR_LANEPOSITION", "VAR_LEADER", "VAR_FOLLOWER"):
         assert getattr(adapter_mod, name) == getattr(tc, name), name
 
 
@@ -67,3 +66,38 @@ def test_offset_of_intersection_2():
     # 10 s before its corridor green: the cross street's yellow ends at 10 s ... red until then
     assert state[0.5] == "r" and state[9.5] == "r" and state[10.5] == "G" and state[30.5] == "G"
     assert state[40.5] == "G" and state[41.5] == "y"
+
+
+def test_snapshot_matches_sumo_getters_every_step(sim_1x2):
+    """The lean read (lane index from the lane id, x from the lane table, neighbours from
+    subscriptions) agrees with SUMO's own getters in every step, lane changes included."""
+    import libsumo
+
+    cfg, sim = sim_1x2
+    snaps = [sim.reset(3, plan_start(cfg, 20.0, 60.0))]
+    lanes_seen = set()
+    for k in range(240):
+        snap = sim.step({"cav_0": -3.0 if k < 40 else None})
+        for vid, st in snap.vehicles.items():
+            lane_id = libsumo.vehicle.getLaneID(vid)
+            assert st.lane_id == lane_id
+            assert st.lane == libsumo.vehicle.getLaneIndex(vid)
+            x = sim.geometry.lane_x0[lane_id] - libsumo.vehicle.getLanePosition(vid)
+            assert st.x == pytest.approx(x, abs=1e-9)
+            assert st.speed == pytest.approx(libsumo.vehicle.getSpeed(vid), abs=1e-12)
+            lanes_seen.add((vid, st.lane))
+        cav = snap.vehicles.get("cav_0")
+        if cav is not None:
+            lead = libsumo.vehicle.getLeader("cav_0", cfg.agents.sensor_range)
+            if lead is None or not lead[0]:
+                assert cav.leader_gap is None
+            else:
+                assert cav.leader_gap == pytest.approx(lead[1])
+                assert cav.leader_speed == pytest.approx(libsumo.vehicle.getSpeed(lead[0]))
+            fol = libsumo.vehicle.getFollower("cav_0", cfg.agents.sensor_range)
+            if not fol[0]:
+                assert cav.follower_gap is None
+            else:
+                assert cav.follower_gap == pytest.approx(fol[1])
+        snaps.append(snap)
+    assert ("ems", 1) in lanes_seen  # the EMS vehicle changed lanes: the index followed it

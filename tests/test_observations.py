@@ -15,7 +15,7 @@ def snap(**vehicles: VehicleState) -> Snapshot:
 
 
 def vs(x, speed, lane, lg=None, ls=None, fg=None, fs=None) -> VehicleState:
-    return VehicleState(x, speed, lane, f"e_{lane}", 0.0, lg, ls, fg, fs)
+    return VehicleState(x, speed, lane, f"e_{lane}", lg, ls, fg, fs)
 
 
 def test_hand_computed_observation():

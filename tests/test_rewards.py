@@ -40,7 +40,7 @@ def test_after_exit_reward():
     from marl_ems.rewards import cav_reward
     from marl_ems.sim import Snapshot, VehicleState
 
-    ems = VehicleState(-50.0, 20.0, 0, "e_0", 0.0)
+    ems = VehicleState(-50.0, 20.0, 0, "e_0")
     snap = Snapshot(1.0, {"ems": ems}, ("G",), (), (), 0, (), ())
     assert cav_reward(snap, "cav_0", NU_1X2, 15.0) == 0.0  # the spec's default
     free = RewardConfig(nu1=1.0, nu2=0.6, nu3=1.0, nu4=1.0, after_exit="free_flow")

@@ -27,11 +27,9 @@ Backend = Literal["libsumo", "traci"]
 # at module load. Checked against traci.constants in the tests.
 VAR_SPEED = 0x40
 VAR_LANE_ID = 0x51
-VAR_LANE_INDEX = 0x52
 VAR_LANEPOSITION = 0x56
 VAR_LEADER = 0x68
 VAR_FOLLOWER = 0x78
-VAR_ACCELERATION = 0x72
 
 
 class SimulationError(RuntimeError):
@@ -49,7 +47,6 @@ class VehicleState(NamedTuple):
     speed: float
     lane: int  # lane index, 0 = right
     lane_id: str
-    accel: float  # m/s^2, SUMO's acceleration in the last step
     leader_gap: float | None = None  # bumper-to-bumper gap minus minGap, None: no leader in range
     leader_speed: float | None = None
     follower_gap: float | None = None
@@ -79,15 +76,19 @@ class Snapshot(NamedTuple):
     crossings: tuple[Crossing, ...]  # stop-line crossings during this step
     collisions: tuple[Collision, ...]  # collisions SUMO detected during this step
     teleports: int  # teleports started this step (should stay 0: teleporting is off)
-    arrived: tuple[str, ...]  # every vehicle that left the network this step
-    departed: tuple[str, ...]  # every vehicle inserted this step
+    # Every vehicle that left the network / was inserted this step (read_events only, else ()).
+    arrived: tuple[str, ...]
+    departed: tuple[str, ...]
     # With record_corridor: (veh_id, x, lane index, speed) of every vehicle on a corridor lane.
     corridor: tuple[tuple[str, float, int, float], ...] = ()
 
 
-_OTHER_VARS = [VAR_SPEED, VAR_LANE_ID, VAR_LANE_INDEX, VAR_LANEPOSITION, VAR_ACCELERATION]
+# As few variables as the snapshot needs: each one costs in every step's result conversion.
+# The lane index comes from the lane id (a table built once), not from a variable of its own.
+_OTHER_VARS = [VAR_SPEED, VAR_LANE_ID, VAR_LANEPOSITION]
 _CAV_VARS = [*_OTHER_VARS, VAR_LEADER, VAR_FOLLOWER]
 _LIBSUMO_OWNER: weakref.ref | None = None
+_new = tuple.__new__  # builds a NamedTuple from a tuple without its Python-level __new__
 _SIGNAL = {"G": "G", "g": "G", "y": "y", "Y": "y"}  # anything else stops the corridor: 'r'
 
 
@@ -105,6 +106,11 @@ def _stderr_to(path: Path):
         sys.stderr.flush()
         os.dup2(saved, 2)
         os.close(saved)
+
+
+def _lane_index(lane_id: str) -> int:
+    # SUMO lane ids end in "_<index>", internal junction lanes included.
+    return int(lane_id.rsplit("_", 1)[1])
 
 
 def _sumo_binary(gui: bool) -> str:
@@ -130,6 +136,7 @@ class SumoSimulation:
         gui: bool = False,
         record_corridor: bool = False,
         extra_args: tuple[str, ...] = (),
+        read_events: bool = True,
     ) -> None:
         if backend not in ("libsumo", "traci"):
             raise ValueError(f"backend must be 'libsumo' or 'traci', got {backend!r}")
@@ -141,6 +148,9 @@ class SumoSimulation:
         self.backend = backend
         self.gui = gui
         self.record_corridor = record_corridor
+        # Arrived and departed ids are read only when someone uses them (records, penetration):
+        # two getters and two tuples a step otherwise spent for nothing.
+        self.read_events = read_events
         self.extra_args = tuple(extra_args)  # more SUMO options, e.g. output files
         self._conn: Any = None
         self._label = f"marl_ems_{id(self)}"
@@ -159,9 +169,18 @@ class SumoSimulation:
         self._tls = tuple(it.tls_id for it in files.geometry.intersections)
         self._tls_link = tuple(it.link_indices[0] for it in files.geometry.intersections)
         self._lane_x0 = files.geometry.lane_x0
+        # lane id -> (x of lane position 0, lane index); other lanes are added when first seen.
+        self._lane_info: dict[str, tuple[float, int]] = {
+            lane: (x0, _lane_index(lane)) for lane, x0 in self._lane_x0.items()
+        }
         self._corridor_lanes = tuple(self._lane_x0)
         self._loops = tuple(
             (d, k, lane) for d, (k, lane) in zip(self._det_ids, self._det_meta, strict=True)
+        )
+        # (intersection, ((loop id, lane), ...)): loops grouped by their intersection
+        self._loops_at = tuple(
+            (k, tuple((d, lane) for d, kk, lane in self._loops if kk == k))
+            for k in sorted({kk for _, kk, _ in self._loops})
         )
         self._tls_pairs = tuple(zip(self._tls, self._tls_link, strict=True))
         # Stop-line loops of an intersection red in the previous and this step cannot see a
@@ -238,8 +257,10 @@ class SumoSimulation:
             log = ""
         return f"{what}: {log or e}"
 
-    def reset(self, seed: int, plan: StartPlan) -> Snapshot:
-        """Start a fresh simulation with ``--seed seed`` and the start state ``plan``."""
+    def reset(self, seed: int, plan: StartPlan, subscribe: bool = True) -> Snapshot:
+        """Start a fresh simulation with ``--seed seed`` and the start state ``plan``.
+        ``subscribe=False`` (benchmarks of raw stepping only) leaves out the subscriptions, so
+        SUMO's step does nothing for the env; snapshots then see no tracked vehicles."""
         self._log.write_text("")
         if self._needs_restart:
             self._close_conn()
@@ -259,7 +280,8 @@ class SumoSimulation:
             self._prev_time = self._t0
             self._steps = 0
             c.simulationStep()  # inserts the standing queues; they move from the next step on
-            self._subscribe(plan)
+            if subscribe:
+                self._subscribe(plan)
             self._bind()
             return self._read()
         except self._exc_types as e:
@@ -324,18 +346,19 @@ class SumoSimulation:
         """
         if self._conn is None or self._needs_restart:
             raise SimulationError("the simulation is not running: call reset() first")
-        c = self._conn
         try:
+            last = self._last.vehicles
             for vid, a in accelerations.items():
-                state = self._last.vehicles.get(vid)
+                state = last.get(vid)
                 if state is None:
                     continue
                 if a is None:
                     if vid in self._commanded:
-                        c.vehicle.setSpeed(vid, -1.0)  # hand control back to SUMO's model
+                        self._set_speed(vid, -1.0)  # hand control back to SUMO's model
                         self._commanded.discard(vid)
                     continue
-                c.vehicle.setSpeed(vid, max(0.0, state.speed + a * self._dt))
+                v = state.speed + a * self._dt
+                self._set_speed(vid, v if v > 0.0 else 0.0)
                 self._commanded.add(vid)
             self._advance()
             return self._read()
@@ -350,6 +373,7 @@ class SumoSimulation:
         c = self._conn
         self._get_vehicles = c.vehicle.getAllSubscriptionResults
         self._get_speed = c.vehicle.getSpeed
+        self._set_speed = c.vehicle.setSpeed
         self._get_loop = c.inductionloop.getVehicleData
         self._get_tls = c.trafficlight.getRedYellowGreenState
         self._get_next_switch = c.trafficlight.getNextSwitch
@@ -367,8 +391,6 @@ class SumoSimulation:
 
     def _signals(self, sim_time: float) -> tuple[str, ...]:
         # A fixed-time plan changes state only at its switch times: re-read only then.
-        if sim_time < self._signals_until - 1e-9:
-            return self._signals_now
         cache, until = self._signal_cache, self._signal_valid_until
         for k, (tls, link) in enumerate(self._tls_pairs):
             if sim_time >= until[k] - 1e-9:
@@ -379,45 +401,52 @@ class SumoSimulation:
         return self._signals_now
 
     def _read(self) -> Snapshot:
-        # Per-step hot path (the env's cost next to SUMO's): keep it to plain loops.
+        # Per-step hot path (the env's cost next to SUMO's): plain loops, bound getters, and
+        # tuples built by tuple.__new__ (a NamedTuple's own constructor costs 2.5x as much).
         self._steps += 1
         now = self._steps * self._dt  # s since t0; exact, and saves a call per step
+        t0 = self._t0
         subs = self._get_vehicles()
-        lane_x0 = self._lane_x0
+        lane_info = self._lane_info
         get_speed = self._get_speed
         vehicles: dict[str, VehicleState] = {}
-        for vid in self._tracked:
-            r = subs.get(vid)
-            if r is None:
-                continue
+        # Only tracked vehicles are subscribed, and a vehicle's subscription ends when it
+        # leaves: iterate the results, not the tracked ids (most of which may be gone).
+        for vid, r in subs.items():
             lane_id = r[VAR_LANE_ID]
-            x0 = lane_x0.get(lane_id)
-            x = (x0 - r[VAR_LANEPOSITION]) if x0 is not None else math.nan
+            info = lane_info.get(lane_id)
+            if info is None:  # off the corridor (cannot happen on these grids): x unknown
+                info = lane_info[lane_id] = (math.nan, _lane_index(lane_id))
             lg = ls = fg = fs = None
-            lead = r.get(VAR_LEADER)
-            if lead and lead[0]:  # libsumo: None or ('', -1) when there is no leader
-                lg, ls = lead[1], get_speed(lead[0])
-            fol = r.get(VAR_FOLLOWER)
-            if fol and fol[0]:  # ('', -1.0) when there is no follower
-                fg, fs = fol[1], get_speed(fol[0])
-            vehicles[vid] = VehicleState(
-                x, r[VAR_SPEED], r[VAR_LANE_INDEX], lane_id, r[VAR_ACCELERATION], lg, ls, fg, fs
+            if len(r) > 3:  # a CAV: leader and follower subscribed too
+                lead = r[VAR_LEADER]
+                if lead and lead[0]:  # libsumo: None or ('', -1) when there is no leader
+                    lg, ls = lead[1], get_speed(lead[0])
+                fol = r[VAR_FOLLOWER]
+                if fol and fol[0]:  # ('', -1.0) when there is no follower
+                    fg, fs = fol[1], get_speed(fol[0])
+            vehicles[vid] = _new(
+                VehicleState,
+                (info[0] - r[VAR_LANEPOSITION], r[VAR_SPEED], info[1], lane_id, lg, ls, fg, fs),
             )
-        crossings: list[Crossing] = []
-        prev = self._prev_time + 1e-9
-        t0 = self._t0
         # Loops, signals and counters are read by direct getters: in libsumo a getter costs
         # ~0.1-0.2 us, a fifth of reading a subscription result (and loop data subscriptions
         # come back as an opaque TraCIResult). Vehicles, the bulk, come by subscription.
-        signals = self._signals(t0 + now)
+        sim_time = t0 + now
+        signals = (
+            self._signals_now if sim_time < self._signals_until - 1e-9 else self._signals(sim_time)
+        )
         was = self._prev_signals if self._skip_red else ()
+        crossings: list[Crossing] = []
+        prev = self._prev_time + 1e-9
         get_loop = self._get_loop
-        for det_id, k, lane in self._loops:
+        for k, loops in self._loops_at:
             if was and was[k] == "r" and signals[k] == "r":
                 continue
-            for data in get_loop(det_id):
-                if data[2] > prev:  # entry time within this step: a new crossing
-                    crossings.append(Crossing(k, lane, data[0], data[2] - t0))
+            for det_id, lane in loops:
+                for data in get_loop(det_id):
+                    if data[2] > prev:  # entry time within this step: a new crossing
+                        crossings.append(_new(Crossing, (k, lane, data[0], data[2] - t0)))
         self._prev_signals = signals
         collisions: tuple[Collision, ...] = ()
         if self._get_colliding():
@@ -425,19 +454,21 @@ class SumoSimulation:
                 Collision(col.collider, col.victim, col.type, now)
                 for col in self._conn.simulation.getCollisions()
             )
-        corridor = self._read_corridor() if self.record_corridor else ()
-        snap = Snapshot(
-            now,
-            vehicles,
-            signals,
-            tuple(crossings),
-            collisions,
-            self._get_teleports(),
-            self._get_arrived(),
-            self._get_departed(),
-            corridor,
+        snap = _new(
+            Snapshot,
+            (
+                now,
+                vehicles,
+                signals,
+                tuple(crossings) if crossings else (),
+                collisions,
+                self._get_teleports(),
+                self._get_arrived() if self.read_events else (),
+                self._get_departed() if self.read_events else (),
+                self._read_corridor() if self.record_corridor else (),
+            ),
         )
-        self._prev_time = t0 + now
+        self._prev_time = sim_time
         self._last = snap
         return snap
 
