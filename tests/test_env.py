@@ -72,6 +72,23 @@ def test_left_cav_is_inactive_with_zero_obs_and_reward(make_env):
     assert not obs["cav_0"].any() and rew["cav_0"] == 0.0
 
 
+def test_infos_kept_from_earlier_steps_keep_their_facts(make_env):
+    """Infos are reused between changes; one handed out is never changed afterwards."""
+    env = make_env("paper_1x1", end_on_clear=False, horizon=200)
+    _, first = env.reset(seed=0, options={"x_a": 1.0, "d": 16.0})
+    kept = [first]
+    while env.agents:
+        kept.append(env.step({})[4])
+    flags = [i["cav_0"]["active"] for i in kept]
+    passed = [i["cav_0"]["ems_passed"] for i in kept]
+    assert flags[0] and not flags[-1]  # the CAV left during the episode
+    assert flags == sorted(flags, reverse=True)  # True until it left, then False
+    assert not passed[0] and passed[-1] and passed == sorted(passed)
+    assert "episode_summary" in kept[-1]["cav_0"]
+    assert all("episode_summary" not in i["cav_0"] for i in kept[:-1])
+    assert all(i["cav_0"]["sumo_seed"] == env.sumo_seed and i["cav_0"]["d"] == 16.0 for i in kept)
+
+
 def test_episode_terminates_once_ems_and_cav_passed(make_env):
     env = make_env("paper_1x1")
     env.reset(seed=0, options={"x_a": 1.0, "d": 16.0})
