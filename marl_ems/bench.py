@@ -35,6 +35,28 @@ def _raw_rate(cfg, files, plan, episodes: int, steps: int) -> list[float]:
     return rates
 
 
+def _raw_rate_episodes(cfg, episodes: int) -> float:
+    """Raw libsumo stepping (no subscriptions, nothing read) of ``episodes`` episodes as the
+    env would start them from ``cfg`` (sampled start states, per-episode SUMO seeds), each
+    ``cfg.sim.horizon`` steps; the stepping time only, resets left out."""
+    env = EmsCorridorEnv(cfg)
+    steps, wall = 0, 0.0
+    try:
+        env.reset(seed=0)
+        sim = env._sim
+        for ep in range(episodes):
+            env.reset(seed=10_000 + ep)
+            sim.reset(env.sumo_seed, env.start_plan, subscribe=False)
+            t = time.perf_counter()
+            for _ in range(cfg.sim.horizon):
+                sim.raw_step()
+            wall += time.perf_counter() - t
+            steps += cfg.sim.horizon
+    finally:
+        env.close()
+    return steps / wall
+
+
 def bench_env(
     scenario: str = "paper_1x2", episodes: int = 10, steps: int = 600
 ) -> dict[str, float]:
@@ -141,12 +163,16 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
     cfg = load_scenario(scenario, {"sim.end_on_clear": False, "sim.horizon": 600})
     files = build_scenario(cfg)
     plan = plan_start(cfg, cfg.start.x_a if isinstance(cfg.start.x_a, float) else 40.0, 60.0)
-    raw = statistics.median(_raw_rate(cfg, files, plan, 5, 600))
+    raw_bench = statistics.median(_raw_rate(cfg, files, plan, 5, 600))
     tcfg = load_train_config(
         default_train_config_path(scenario),
         {"scenario": scenario, "total_steps": steps, "workers": workers, "eval_every": 0,
          "checkpoint_every": 10**9},
     )  # fmt: skip
+    # The fair reference: raw stepping of the episodes training runs (its start ranges and
+    # episode length: a queue discharging through both signals, heavier than the env
+    # benchmark's 600-step episode, most of which is light traffic after the queues cleared).
+    raw = _raw_rate_episodes(load_scenario(scenario, tcfg.scenario_overrides or None), 20)
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         train(tcfg, Path(tmp) / "run", progress=False)
@@ -155,9 +181,11 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
             rows = list(csv.DictReader(fh))
     done = int(rows[-1]["steps"])
     loop = statistics.median(float(r["steps_per_s"]) for r in rows[1:])
-    out = {"raw_steps_per_s": raw, "train_steps_per_s": done / wall, "train_loop_steps_per_s": loop}
+    out = {"raw_steps_per_s": raw, "raw_bench_steps_per_s": raw_bench,
+           "train_steps_per_s": done / wall, "train_loop_steps_per_s": loop}  # fmt: skip
     print(f"training benchmark, {scenario}, {workers} workers, {done} steps")
-    print(f"  raw libsumo stepping, one core        : {raw:8.0f} steps/s")
+    print(f"  raw libsumo, env benchmark episode   : {raw_bench:8.0f} steps/s   (for reference)")
+    print(f"  raw libsumo, training's episodes, one core: {raw:8.0f} steps/s   (the 1.00x below)")
     print(
         f"  marl-ems train, end to end           : {done / wall:8.0f} steps/s   ({done / wall / raw:.2f}x raw; start-up included)"
     )

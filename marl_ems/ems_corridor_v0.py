@@ -63,7 +63,10 @@ driving on ahead at the speed limit (used for training: see train/configs).
 options (x_a, d) come from the scenario's ``start`` section (fixed, or sampled uniformly per
 episode from a [low, high] range with the env's seeded RNG). Requested distances snap to the
 nearest queue slot (1 + 7.5 k m); ``infos[a]["x_a"]`` and ``["d"]`` hold the actual ones. Each
-episode runs SUMO with its own explicit ``--seed`` drawn from the env RNG (``infos[a]["sumo_seed"]``).
+episode runs SUMO with its own explicit ``--seed`` drawn from the env RNG (``infos[a]["sumo_seed"]``);
+with ``sim.fast_reset`` (training) a ``reset()`` without a seed reloads SUMO's saved empty state
+instead of restarting SUMO, its random streams running on (``sumo_seed`` -1); a seeded reset
+always restarts.
 
 ## Episode end
 
@@ -263,10 +266,13 @@ class EmsCorridorEnv(ParallelEnv):
         self._next_slot = sum(v is not None for v in self._vid.values())
         self._overflow = self._plan.overflow
         # Per-episode facts every info dict carries.
-        self._episode_info = {"d": self._plan.d, "sumo_seed": self._sumo_seed}
         self._info_key: tuple | None = None
         self._info_cache: dict[str, dict[str, Any]] = {}
-        self._snapshot = self._sim.reset(self._sumo_seed, self._plan)
+        # An explicit seed always restarts SUMO (the episode repeats from the seed alone).
+        self._snapshot = self._sim.reset(self._sumo_seed, self._plan, restart=seed is not None)
+        if not self._sim.last_reset_seeded:  # sim.fast_reset: SUMO did not restart
+            self._sumo_seed = -1
+        self._episode_info = {"d": self._plan.d, "sumo_seed": self._sumo_seed}
         self.episode_snapshots = [self._snapshot] if self.record else []
         # A light log kept in every episode for the end-of-episode summary (training logs):
         # passage times and stop-line crossings are rare events, signals one char a step.

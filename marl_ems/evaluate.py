@@ -193,6 +193,7 @@ def _worker_init(cfg: ScenarioConfig, out_dir: str) -> None:
         record=True,
         end_on_clear=False,
         horizon=cfg.evaluation.episode_steps,
+        fast_reset=False,  # every episode is repeatable from its own SUMO seed
     )
     _WORKER["cfg"] = cfg
     _WORKER["out"] = Path(out_dir)

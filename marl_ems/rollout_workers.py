@@ -58,8 +58,10 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
         rng = np.random.default_rng(noise_seed)
         obs_d, _ = env.reset(seed=env_seed)
         obs = np.stack([obs_d[a] for a in agents])
-        start = np.ones(n, dtype=np.float32)
-        ep_ret = np.zeros(n)
+        is_start = np.ones(n, dtype=np.float32)
+        not_start = np.zeros(n, dtype=np.float32)
+        start = is_start
+        ep_sum = 0.0  # the episode's reward summed over steps and agents
         ep_len = 0
         conn.send(
             ("ok", (n, obs_dim, env.observation_space(agents[0]), env.action_space(agents[0])))
@@ -86,33 +88,44 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
                 last_episode_start=start,
                 episodes=[],
             )
+            # Per step only the action mean is computed (the policy half of the MLP); values,
+            # log-probs and terminal values come from batched passes after the rollout, where
+            # numpy's per-call overhead is paid once. The action noise is drawn up front.
+            noise = rng.standard_normal((n_steps, n, 1), dtype=np.float32)
+            actions = out.actions
+            actions[:] = noise * np.exp(net.log_std)
+            terminal: list[tuple[int, np.ndarray]] = []
+            mean = net.mean
             for t in range(n_steps):
-                act, logp, val = net.sample(obs, rng)
-                out.obs[t], out.actions[t], out.log_probs[t], out.values[t] = obs, act, logp, val
+                out.obs[t] = obs
                 out.episode_starts[t] = start
-                clipped = np.clip(act, -1.0, 1.0)
-                obs_d, rew, term, trunc, infos = env.step(
-                    {a: clipped[i] for i, a in enumerate(agents)}
-                )
-                r = np.array([rew[a] for a in agents], dtype=np.float32)
-                out.rewards[t] = r
-                ep_ret += r
+                act = actions[t]
+                act += mean(obs)
+                # Unclipped samples are stored (PPO's log-probs refer to them); the env clips.
+                obs_d, rew, term, trunc, infos = env.step(dict(zip(agents, act, strict=True)))
+                out.rewards[t] = [rew[a] for a in agents]
+                ep_sum += sum(rew.values())
                 ep_len += 1
                 obs = np.stack([obs_d[a] for a in agents])
                 if env.agents:
-                    start = np.zeros(n, dtype=np.float32)
+                    start = not_start
                     continue
                 # The episode ended. A time-limit end is not a real one: bootstrap from V.
                 if trunc[agents[0]] and not term[agents[0]]:
-                    out.terminal_values[t] = net.value(obs)
+                    terminal.append((t, obs))
                 out.episodes.append(
-                    {"r": float(ep_ret.mean()), "l": ep_len, **infos[agents[0]]["episode_summary"]}
+                    {"r": ep_sum / n, "l": ep_len, **infos[agents[0]]["episode_summary"]}
                 )
                 obs_d, _ = env.reset()
                 obs = np.stack([obs_d[a] for a in agents])
-                start = np.ones(n, dtype=np.float32)
-                ep_ret[:] = 0.0
+                start = is_start
+                ep_sum = 0.0
                 ep_len = 0
+            flat = out.obs.reshape(n_steps * n, obs_dim)
+            out.values[:] = net.value(flat).reshape(n_steps, n)
+            out.log_probs[:] = (-0.5 * noise**2 - net.log_std - 0.5 * np.log(2 * np.pi)).sum(axis=2)
+            for t, term_obs in terminal:
+                out.terminal_values[t] = net.value(term_obs)
             out.last_obs, out.last_episode_start = obs, start
             conn.send(("ok", out))
     except (EOFError, KeyboardInterrupt, BrokenPipeError):

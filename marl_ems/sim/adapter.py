@@ -161,6 +161,8 @@ class SumoSimulation:
         self._prev_time = 0.0
         self._steps = 0
         self._needs_restart = False
+        self._state: Path | None = None  # saved empty start state (sim.fast_reset)
+        self.last_reset_seeded = False  # whether the last reset restarted SUMO with its seed
         fd, log = tempfile.mkstemp(prefix="marl_ems_sumo_", suffix=".log")
         os.close(fd)
         self._log = Path(log)
@@ -257,17 +259,37 @@ class SumoSimulation:
             log = ""
         return f"{what}: {log or e}"
 
-    def reset(self, seed: int, plan: StartPlan, subscribe: bool = True) -> Snapshot:
+    def reset(
+        self, seed: int, plan: StartPlan, subscribe: bool = True, restart: bool = False
+    ) -> Snapshot:
         """Start a fresh simulation with ``--seed seed`` and the start state ``plan``.
+        With ``sim.fast_reset`` a running simulation reloads its saved empty state instead
+        (``seed`` unused) unless ``restart``.
         ``subscribe=False`` (benchmarks of raw stepping only) leaves out the subscriptions, so
         SUMO's step does nothing for the env; snapshots then see no tracked vehicles."""
         self._log.write_text("")
         if self._needs_restart:
             self._close_conn()
             self._needs_restart = False
-        self._start(seed)
+            self._state = None
+        fast = (
+            self.cfg.sim.fast_reset
+            and not restart
+            and self._conn is not None
+            and self._state is not None
+        )
+        if not fast:
+            self._start(seed)
         c = self._conn
         try:
+            if fast:
+                # Empty network at t0, flows and signals as after the first start; SUMO's
+                # random streams go on from the last episode.
+                c.simulation.loadState(str(self._state))
+            elif self.cfg.sim.fast_reset:
+                self._state = self._log.with_suffix(".state.xml")
+                c.simulation.saveState(str(self._state))
+            self.last_reset_seeded = not fast
             self._set_signals_at_t0()
             for s in plan.spawns:
                 c.vehicle.add(
@@ -501,6 +523,9 @@ class SumoSimulation:
     def close(self) -> None:
         self._close_conn()
         self._log.unlink(missing_ok=True)
+        if self._state is not None:
+            self._state.unlink(missing_ok=True)
+            self._state = None
 
     def __del__(self) -> None:
         with contextlib.suppress(Exception):

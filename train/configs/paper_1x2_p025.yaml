@@ -10,6 +10,9 @@ scenario_overrides:
   # passing keeps the episode, and that income, going (seen: T_cav 55-63 s in training).
   sim.end_on_clear: false
   sim.horizon: 240
+  # Reset by reloading SUMO's saved empty state (~2.5 ms instead of ~7 ms a reset; SUMO's
+  # random streams run on across a worker's episodes, the run stays deterministic).
+  sim.fast_reset: true
   # With fixed episodes a CAV that leaves the network would earn 0 from then on while one that
   # waits keeps earning nu * v_ev: the paper's reward pays it for waiting (seen: it held at
   # intersection 2 for 60-75 s where the shockwave controller drives on). So after exit the EMS
