@@ -15,7 +15,7 @@ from marl_ems.config import load_scenario
 from marl_ems.ems_corridor_v0 import EmsCorridorEnv
 from marl_ems.network import build_scenario
 from marl_ems.sim import SumoSimulation
-from marl_ems.start_state import plan_start
+from marl_ems.start_state import EMS_ID, plan_start
 
 
 def _raw_rate(cfg, files, plan, episodes: int, steps: int) -> list[float]:
@@ -223,30 +223,52 @@ def _supersuit_sb3_rate(scenario: str, tcfg, steps: int, workers: int) -> float:
 
 def bench_penetration(scenario: str = "paper_1x2", episodes: int = 5, steps: int = 240,
                       rate: float = 0.5, max_cavs: int = 64) -> dict[str, float]:  # fmt: skip
-    """Env steps/s at penetration ``rate`` next to p = 0 (same slots), in the same run."""
-    out = {}
+    """Env steps/s at penetration ``rate`` next to p = 0 (same slots), in the same run, every
+    CAV commanded (a = +1 m/s^2). SUMO's own step time is measured apart, so the per-step
+    ratio splits into what SUMO itself needs for the extra CAVs (their commands, leader and
+    follower subscriptions, different traffic) and what the env adds."""
+    out: dict[float, dict[str, float]] = {}
+    clock = time.perf_counter
     for p in (0.0, rate):
         env = EmsCorridorEnv(scenario, placement="penetration", penetration=p, num_cavs=max_cavs,
                              end_on_clear=False, horizon=steps)  # fmt: skip
         act = {a: np.full(1, 1 / 3, dtype=np.float32) for a in env.possible_agents}
-        rates = []
+        rates, sumo_us, cavs = [], [], []
         try:
             env.reset(seed=0)
             for ep in range(episodes):
                 env.reset(seed=100 + ep)
-                t, n = time.perf_counter(), 0
+                sim = env._sim
+                advance, spent = sim._advance, [0.0]
+
+                def timed(advance=advance, spent=spent) -> None:
+                    t = clock()
+                    advance()
+                    spent[0] += clock() - t
+
+                sim._advance = timed
+                t, n, present = clock(), 0, 0
                 while env.agents:
                     env.step(act)
                     n += 1
-                rates.append(n / (time.perf_counter() - t))
+                    present += len(env.snapshot.vehicles) - (EMS_ID in env.snapshot.vehicles)
+                rates.append(n / (clock() - t))
+                sumo_us.append(1e6 * spent[0] / n)
+                cavs.append(present / n)
         finally:
             env.close()
-        out[p] = statistics.median(rates)
+        med = statistics.median
+        rate_p = med(rates)
+        out[p] = {"steps_per_s": rate_p, "sumo_us": med(sumo_us), "cavs": med(cavs),
+                  "env_us": 1e6 / rate_p - med(sumo_us)}  # fmt: skip
+    a, b = out[0.0], out[rate]
     print(
         f"penetration benchmark {scenario}, {max_cavs} slots, {episodes} x {steps} steps, medians"
     )
-    print(f"  p = 0    : {out[0.0]:8.0f} steps/s")
-    print(
-        f"  p = {rate:<4g} : {out[rate]:8.0f} steps/s   ({out[0.0] / out[rate]:.2f}x slower per step)"
-    )
-    return out
+    for p, r in out.items():
+        print(f"  p = {p:<4g} : {r['steps_per_s']:8.0f} steps/s   {r['cavs']:5.1f} CAVs present; "
+              f"per step SUMO {r['sumo_us']:6.1f} us + env {r['env_us']:6.1f} us")  # fmt: skip
+    print(f"  per step, p = {rate:g} vs 0: {a['steps_per_s'] / b['steps_per_s']:.2f}x slower "
+          f"(SUMO alone {b['sumo_us'] / a['sumo_us']:.2f}x; env alone {b['env_us'] / a['env_us']:.2f}x, "
+          f"{(b['env_us'] - a['env_us']) / max(b['cavs'], 1e-9):.1f} us per CAV)")  # fmt: skip
+    return {"ratio": a["steps_per_s"] / b["steps_per_s"], "p0": a, "p": b}
