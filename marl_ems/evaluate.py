@@ -184,7 +184,9 @@ def _sort_key(r: dict[str, Any]) -> tuple:
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(cfg: ScenarioConfig, out_dir: str) -> None:
+def _worker_init(
+    cfg: ScenarioConfig, out_dir: str, policies: dict[str, tuple[dict, dict]] | None = None
+) -> None:
     from marl_ems.ems_corridor_v0 import EmsCorridorEnv
 
     # One env (one libsumo) per worker process, reused for all its episodes.
@@ -198,6 +200,7 @@ def _worker_init(cfg: ScenarioConfig, out_dir: str) -> None:
     _WORKER["cfg"] = cfg
     _WORKER["out"] = Path(out_dir)
     _WORKER["controllers"] = {}
+    _WORKER["policies"] = policies or {}
 
 
 def _controller(name: str):
@@ -205,7 +208,13 @@ def _controller(name: str):
 
     cache = _WORKER["controllers"]
     if name not in cache:
-        cache[name] = make_controller(name)
+        loaded = _WORKER.get("policies", {}).get(name)
+        if loaded is not None:  # read and checked by the parent: no torch import here
+            from marl_ems.policy import LearnedController
+
+            cache[name] = LearnedController.from_params(*loaded, name[3:])
+        else:
+            cache[name] = make_controller(name)
     return cache[name]
 
 
@@ -379,11 +388,19 @@ def evaluate(
 
         n_proc = min(workers, len(sim_tasks))
         ctx = mp.get_context("spawn")
+        # Bundles are read (hash-checked, torch.load weights_only) once here and sent to the
+        # workers as numpy arrays, so a worker starts without importing torch.
+        from marl_ems.policy import load_bundle
+
+        policies = {n: load_bundle(n[3:]) for n in {t.controller for t in sim_tasks}
+                    if n.startswith("rl:")}  # fmt: skip
         bar = tqdm(
             total=len(sim_tasks), desc=f"{cfg.name} episodes", unit="ep", disable=not progress
         )
         try:
-            with ctx.Pool(n_proc, initializer=_worker_init, initargs=(cfg, str(out_dir))) as pool:
+            with ctx.Pool(
+                n_proc, initializer=_worker_init, initargs=(cfg, str(out_dir), policies)
+            ) as pool:
                 # Long tasks first keeps both workers busy to the end.
                 for row in pool.imap_unordered(run_task, sim_tasks, chunksize=1):
                     add(row)

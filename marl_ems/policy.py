@@ -201,6 +201,15 @@ class LearnedController(Controller):
         self.net = NumpyActorCritic(params)
         self.name = f"rl:{Path(folder).name}"
 
+    @classmethod
+    def from_params(
+        cls, params: dict[str, np.ndarray], meta: dict[str, Any], folder: str | os.PathLike
+    ) -> LearnedController:
+        """From a bundle already read by ``load_bundle`` (e.g. in a parent process)."""
+        self = cls.__new__(cls)
+        self.meta, self.net, self.name = meta, NumpyActorCritic(params), f"rl:{Path(folder).name}"
+        return self
+
     def act(self, observations: dict[str, np.ndarray]) -> Actions:
         agents = list(observations)
         if not agents:

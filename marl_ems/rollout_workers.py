@@ -17,126 +17,14 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
-import signal
-import traceback
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
+from marl_ems.worker_loop import Rollout, WorkerError, _worker
 
-class WorkerError(RuntimeError):
-    """An env inside a worker process failed; the message carries its traceback."""
-
-
-@dataclass
-class Rollout:
-    obs: np.ndarray  # (n_steps, n_agents, obs_dim)
-    actions: np.ndarray  # (n_steps, n_agents, 1), unclipped samples
-    rewards: np.ndarray  # (n_steps, n_agents), the env's reward
-    terminal_values: np.ndarray  # (n_steps, n_agents): V(terminal obs) where truncated, else 0
-    episode_starts: np.ndarray  # (n_steps, n_agents)
-    values: np.ndarray  # (n_steps, n_agents)
-    log_probs: np.ndarray  # (n_steps, n_agents)
-    last_obs: np.ndarray  # (n_agents, obs_dim)
-    last_episode_start: np.ndarray  # (n_agents,)
-    episodes: list[dict[str, Any]]  # finished episodes: return, length, summary
-
-
-def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[int]) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    env = None
-    try:
-        from marl_ems.ems_corridor_v0 import EmsCorridorEnv
-        from marl_ems.policy import NumpyActorCritic
-
-        env = EmsCorridorEnv(**env_kwargs)
-        agents = env.possible_agents
-        n = len(agents)
-        obs_dim = env.observation_space(agents[0]).shape[0]
-        rng = np.random.default_rng(noise_seed)
-        obs_d, _ = env.reset(seed=env_seed)
-        obs = np.stack([obs_d[a] for a in agents])
-        is_start = np.ones(n, dtype=np.float32)
-        not_start = np.zeros(n, dtype=np.float32)
-        start = is_start
-        ep_sum = 0.0  # the episode's reward summed over steps and agents
-        ep_len = 0
-        conn.send(
-            ("ok", (n, obs_dim, env.observation_space(agents[0]), env.action_space(agents[0])))
-        )
-        while True:
-            cmd, data = conn.recv()
-            if cmd == "close":
-                conn.send(("ok", None))
-                break
-            if cmd != "rollout":
-                conn.send(("error", f"unknown command {cmd!r}"))
-                continue
-            params, n_steps = data
-            net = NumpyActorCritic(params)
-            out = Rollout(
-                obs=np.zeros((n_steps, n, obs_dim), np.float32),
-                actions=np.zeros((n_steps, n, 1), np.float32),
-                rewards=np.zeros((n_steps, n), np.float32),
-                terminal_values=np.zeros((n_steps, n), np.float32),
-                episode_starts=np.zeros((n_steps, n), np.float32),
-                values=np.zeros((n_steps, n), np.float32),
-                log_probs=np.zeros((n_steps, n), np.float32),
-                last_obs=obs,
-                last_episode_start=start,
-                episodes=[],
-            )
-            # Per step only the action mean is computed (the policy half of the MLP); values,
-            # log-probs and terminal values come from batched passes after the rollout, where
-            # numpy's per-call overhead is paid once. The action noise is drawn up front.
-            noise = rng.standard_normal((n_steps, n, 1), dtype=np.float32)
-            actions = out.actions
-            actions[:] = noise * np.exp(net.log_std)
-            terminal: list[tuple[int, np.ndarray]] = []
-            mean = net.mean
-            for t in range(n_steps):
-                out.obs[t] = obs
-                out.episode_starts[t] = start
-                act = actions[t]
-                act += mean(obs)
-                # Unclipped samples are stored (PPO's log-probs refer to them); the env clips.
-                obs_d, rew, term, trunc, infos = env.step(dict(zip(agents, act, strict=True)))
-                out.rewards[t] = [rew[a] for a in agents]
-                ep_sum += sum(rew.values())
-                ep_len += 1
-                obs = np.stack([obs_d[a] for a in agents])
-                if env.agents:
-                    start = not_start
-                    continue
-                # The episode ended. A time-limit end is not a real one: bootstrap from V.
-                if trunc[agents[0]] and not term[agents[0]]:
-                    terminal.append((t, obs))
-                out.episodes.append(
-                    {"r": ep_sum / n, "l": ep_len, **infos[agents[0]]["episode_summary"]}
-                )
-                obs_d, _ = env.reset()
-                obs = np.stack([obs_d[a] for a in agents])
-                start = is_start
-                ep_sum = 0.0
-                ep_len = 0
-            flat = out.obs.reshape(n_steps * n, obs_dim)
-            out.values[:] = net.value(flat).reshape(n_steps, n)
-            out.log_probs[:] = (-0.5 * noise**2 - net.log_std - 0.5 * np.log(2 * np.pi)).sum(axis=2)
-            for t, term_obs in terminal:
-                out.terminal_values[t] = net.value(term_obs)
-            out.last_obs, out.last_episode_start = obs, start
-            conn.send(("ok", out))
-    except (EOFError, KeyboardInterrupt, BrokenPipeError):
-        pass
-    except Exception as e:  # noqa: BLE001 - report anything to the trainer, as text
-        with contextlib.suppress(BrokenPipeError, OSError):
-            conn.send(("error", f"{type(e).__name__}: {e}\n{traceback.format_exc()}"))
-    finally:
-        if env is not None:
-            env.close()
-        conn.close()
+__all__ = ["Rollout", "RolloutWorkers", "WorkerError"]
 
 
 class RolloutWorkers(VecEnv):
