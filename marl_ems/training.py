@@ -111,13 +111,29 @@ class RunningReturnNorm:
         self.gamma, self.clip, self.eps = gamma, clip, eps
 
     def __call__(self, rewards: np.ndarray, starts: np.ndarray) -> np.ndarray:
-        out = np.empty_like(rewards)
-        for t in range(rewards.shape[0]):
-            self.ret = np.where(starts[t] > 0, 0.0, self.ret)  # a new episode restarts it
-            self.ret = self.ret * self.gamma + rewards[t]
-            self.rms.update(self.ret)
-            out[t] = np.clip(rewards[t] / np.sqrt(self.rms.var + self.eps), -self.clip, self.clip)
-        return out
+        # The same numbers as updating RunningMeanStd with each step's returns in turn (a
+        # chain of exact batch merges), but the running sums of a whole rollout at once: the
+        # per-step update cost ~25 us of numpy calls, 25 ms a rollout in the main process.
+        steps, n = rewards.shape
+        rets = np.empty((steps, n))
+        ret, g = self.ret, self.gamma
+        for t in range(steps):
+            ret = np.where(starts[t] > 0, 0.0, ret) * g + rewards[t]  # a new episode restarts
+            rets[t] = ret
+        self.ret = ret
+        c0, m0, v0 = float(self.rms.count), float(self.rms.mean), float(self.rms.var)
+        count = c0 + n * np.arange(1, steps + 1, dtype=np.float64)
+        # Sums of x and of squared deviations from m0 (shifted: no cancellation when m0 is large)
+        d = rets - m0
+        s1 = np.cumsum(d.sum(axis=1))
+        s2 = c0 * v0 + np.cumsum((d * d).sum(axis=1))
+        mean_d = s1 / count
+        var = s2 / count - mean_d * mean_d
+        self.rms.mean = m0 + float(mean_d[-1])
+        self.rms.var = float(var[-1])
+        self.rms.count = float(count[-1])
+        scale = np.sqrt(var + self.eps)[:, None]
+        return np.clip(rewards / scale, -self.clip, self.clip).astype(rewards.dtype, copy=False)
 
     def scale(self) -> float:
         return float(np.sqrt(self.rms.var + self.eps))

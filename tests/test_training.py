@@ -252,3 +252,23 @@ def test_model_card_of_a_shipped_policy(tmp_path):
                    "| oracle |", "25 % or more better in", "collisions: 0"):  # fmt: skip
         assert needle in card, needle
     load_bundle(ROOT / "train" / "policies" / "paper_1x2")  # the other shipped bundle verifies
+
+
+def test_reward_normalization_equals_sb3s_step_by_step_running_std():
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+
+    rng = np.random.default_rng(0)
+    norm = RunningReturnNorm(n_envs=3, gamma=0.99)
+    rms, ret = RunningMeanStd(shape=()), np.zeros(3)
+    for _ in range(3):  # several rollouts: the state carries over
+        rewards = rng.uniform(0.0, 15.0, size=(200, 3)).astype(np.float32)
+        starts = (rng.random((200, 3)) < 0.02).astype(np.float32)
+        out = norm(rewards, starts)
+        for t in range(200):
+            ret = np.where(starts[t] > 0, 0.0, ret) * 0.99 + rewards[t]
+            rms.update(ret)
+            expected = np.clip(rewards[t] / np.sqrt(rms.var + 1e-8), -10, 10)
+            np.testing.assert_allclose(out[t], expected, rtol=1e-5)
+        assert norm.rms.var == pytest.approx(float(rms.var), rel=1e-9)
+        assert norm.rms.mean == pytest.approx(float(rms.mean), rel=1e-9)
+        assert norm.rms.count == pytest.approx(float(rms.count))
