@@ -56,6 +56,12 @@ class PPOConfig:
     log_std_init: float = field(default=0.0, metadata=_rng(-5.0, 2.0))
     net_arch: tuple[int, ...] = (32, 32, 32)  # paper: MLP 3 x 32
     normalize_reward: bool = True  # scale rewards by a running std of the discounted return
+    # Several CAVs: samples of a slot without a vehicle in it (not yet taken, or its CAV has
+    # left) carry zero observations and no decision. With mask_inactive their advantages are
+    # set to 0 (normalized over the active samples only), so they add nothing to the policy
+    # gradient; they still train the value function, whose V(zero observation) is the
+    # bootstrap where a CAV leaves. Off: every sample counts (how the shipped 1x1/1x2 ran).
+    mask_inactive: bool = False
 
 
 @dataclass(frozen=True)
@@ -164,6 +170,7 @@ def make_model(tcfg: TrainConfig, workers):
         learning_rate=p.learning_rate,
         gamma=p.gamma,
         gae_lambda=p.gae_lambda,
+        normalize_advantage=not p.mask_inactive,  # masked: normalized in collect() instead
         clip_range=p.clip_range,
         ent_coef=p.ent_coef,
         vf_coef=p.vf_coef,
@@ -212,6 +219,13 @@ def collect(model, workers, norm: RunningReturnNorm | None) -> tuple[list[dict[s
     with torch.no_grad():
         last_values = model.policy.predict_values(obs_as_tensor(last_obs, model.device))
     buf.compute_returns_and_advantage(last_values=last_values, dones=last_start)
+    if not model.normalize_advantage:  # ppo.mask_inactive
+        active = cat("active")
+        adv = buf.advantages
+        on = adv[active]
+        if on.size > 1:
+            adv[active] = (on - on.mean()) / (on.std() + 1e-8)
+        adv[~active] = 0.0
     model.num_timesteps += model.n_steps * workers.num_envs
     episodes = [e for r in rolls for e in r.episodes]
     return episodes, time.perf_counter() - t

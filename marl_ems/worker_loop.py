@@ -29,6 +29,7 @@ class Rollout:
     episode_starts: np.ndarray  # (n_steps, n_agents)
     values: np.ndarray  # (n_steps, n_agents)
     log_probs: np.ndarray  # (n_steps, n_agents)
+    active: np.ndarray  # (n_steps, n_agents) bool: the slot held a CAV in the network
     last_obs: np.ndarray  # (n_agents, obs_dim)
     last_episode_start: np.ndarray  # (n_agents,)
     episodes: list[dict[str, Any]]  # finished episodes: return, length, summary
@@ -46,7 +47,8 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
         n = len(agents)
         obs_dim = env.observation_space(agents[0]).shape[0]
         rng = np.random.default_rng(noise_seed)
-        obs_d, _ = env.reset(seed=env_seed)
+        obs_d, infos = env.reset(seed=env_seed)
+        active = [infos[a]["active"] for a in agents]
         obs = np.stack([obs_d[a] for a in agents])
         is_start = np.ones(n, dtype=np.float32)
         not_start = np.zeros(n, dtype=np.float32)
@@ -74,6 +76,7 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
                 episode_starts=np.zeros((n_steps, n), np.float32),
                 values=np.zeros((n_steps, n), np.float32),
                 log_probs=np.zeros((n_steps, n), np.float32),
+                active=np.zeros((n_steps, n), bool),
                 last_obs=obs,
                 last_episode_start=start,
                 episodes=[],
@@ -89,11 +92,14 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
             for t in range(n_steps):
                 out.obs[t] = obs
                 out.episode_starts[t] = start
+                out.active[t] = active
                 act = actions[t]
                 act += mean(obs)
                 # Unclipped samples are stored (PPO's log-probs refer to them); the env clips.
                 obs_d, rew, term, trunc, infos = env.step(dict(zip(agents, act, strict=True)))
                 out.rewards[t] = [rew[a] for a in agents]
+                # whether each slot's observation of the next step comes from a CAV
+                active = [infos[a]["active"] for a in agents]
                 ep_sum += sum(rew.values())
                 ep_len += 1
                 obs = np.stack([obs_d[a] for a in agents])
@@ -106,7 +112,8 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
                 out.episodes.append(
                     {"r": ep_sum / n, "l": ep_len, **infos[agents[0]]["episode_summary"]}
                 )
-                obs_d, _ = env.reset()
+                obs_d, infos = env.reset()
+                active = [infos[a]["active"] for a in agents]
                 obs = np.stack([obs_d[a] for a in agents])
                 start = is_start
                 ep_sum = 0.0

@@ -272,3 +272,34 @@ def test_reward_normalization_equals_sb3s_step_by_step_running_std():
         assert norm.rms.var == pytest.approx(float(rms.var), rel=1e-9)
         assert norm.rms.mean == pytest.approx(float(rms.mean), rel=1e-9)
         assert norm.rms.count == pytest.approx(float(rms.count))
+
+
+def test_mask_inactive_zeroes_the_advantage_of_empty_slots():
+    """Penetration slots without a CAV carry no decision: with ppo.mask_inactive their
+    advantages are 0 and the active ones are normalized among themselves."""
+    from marl_ems.config import load_scenario
+    from marl_ems.rollout_workers import RolloutWorkers
+    from marl_ems.training import collect, make_model
+
+    tcfg = load_train_config(
+        default_train_config_path("paper_1x2"),
+        {"ppo.n_steps": 64, "ppo.mask_inactive": True, "workers": 1,
+         "scenario_overrides": {"sim.horizon": 40, "sim.end_on_clear": False,
+                                "agents.placement": "penetration", "agents.penetration": 0.5,
+                                "agents.num_cavs": 16}},
+    )  # fmt: skip
+    scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides)
+    workers = RolloutWorkers({"scenario": scfg}, 1, seed=0)
+    try:
+        model = make_model(tcfg, workers)
+        assert not model.normalize_advantage
+        collect(model, workers, None)
+    finally:
+        workers.close()
+    buf = model.rollout_buffer
+    empty = ~buf.observations.any(axis=2)  # an inactive slot sees the zero observation
+    assert empty.any() and (~empty).any()
+    assert (buf.advantages[empty] == 0).all()
+    on = buf.advantages[~empty]
+    assert abs(on.mean()) < 1e-5 and on.std() == pytest.approx(1.0, abs=1e-3)
+    assert (buf.returns[empty] != 0).any() or (buf.values[empty] != 0).any()  # value still trained
