@@ -80,7 +80,9 @@ corridor's last intersection (``sim.end_on_clear``); truncation at ``sim.horizon
 record=False, record_corridor=False, sumo_args=(), **overrides)``: a scenario name or YAML
 path, and overrides by dotted (``"sim.horizon"``) or unique bare key (``horizon=100``).
 ``backend="traci"`` allows several envs in one process; ``render_mode="human"`` opens sumo-gui
-(traci). ``record`` keeps the episode's snapshots in ``env.episode_snapshots`` (for metrics);
+(traci). ``record`` keeps the episode's snapshots in ``env.episode_snapshots`` (for metrics; without it
+the stop-line loops are read only at the last intersection and only as long as the episode
+summary's throughput can use them, so ``snapshot.crossings`` is partial);
 ``record_corridor`` adds every corridor vehicle to them (for time-space diagrams);
 ``sumo_args`` are extra SUMO options.
 
@@ -273,6 +275,13 @@ class EmsCorridorEnv(ParallelEnv):
         if not self._sim.last_reset_seeded:  # sim.fast_reset: SUMO did not restart
             self._sumo_seed = -1
         self._episode_info = {"d": self._plan.d, "sumo_seed": self._sumo_seed}
+        # Stop-line crossings: a record (metrics) needs every intersection's; otherwise only the
+        # episode summary's throughput reads them, at the last intersection, up to the end of
+        # the green in which the EMS vehicle crossed it (no later crossing can count).
+        self._last_k = len(self.files.geometry.intersections) - 1
+        self._t_ems_cross: float | None = None
+        self._watch_green = not self.record
+        self._sim.read_crossings_at(None if self.record else (self._last_k,))
         self.episode_snapshots = [self._snapshot] if self.record else []
         # A light log kept in every episode for the end-of-episode summary (training logs):
         # passage times and stop-line crossings are rare events, signals one char a step.
@@ -338,6 +347,18 @@ class EmsCorridorEnv(ParallelEnv):
         self._log_signals.append(snap.signals)
         if snap.crossings:
             self._log_crossings.extend(snap.crossings)
+            if self._t_ems_cross is None:
+                for c in snap.crossings:
+                    if c.veh_id == EMS_ID and c.intersection == self._last_k:
+                        self._t_ems_cross = c.time
+        if (
+            self._watch_green
+            and self._t_ems_cross is not None
+            and snap.signals[self._last_k] != "G"
+            and snap.time >= self._t_ems_cross
+        ):
+            self._sim.read_crossings_at(())  # that green has ended: the summary has its data
+            self._watch_green = False
         if self._penetration and snap.departed:
             self._assign_inflow_cavs(snap)
         if self._pending:

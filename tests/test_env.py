@@ -191,3 +191,31 @@ def test_init_does_not_start_sumo():
     EmsCorridorEnv("paper_1x2")  # SuperSuit builds one in the parent just for its spaces
     owner = adapter._LIBSUMO_OWNER() if adapter._LIBSUMO_OWNER else None
     assert owner is None or owner._conn is None
+
+
+@pytest.mark.parametrize("scenario", ["paper_1x1", "paper_1x2"])
+def test_lean_crossing_reads_give_the_recorded_throughput(make_env, scenario):
+    """Without a record the env reads only the last intersection's stop-line loops, and only
+    until the green in which the EMS vehicle crossed it ends: the episode summary's throughput
+    must equal the one from a record with every crossing."""
+    settings = [(1.0, 16.0), (40.0, 60.0), (20.0, 8.5)]
+    if scenario == "paper_1x2":
+        settings.append((-180.0, 31.0))
+    summaries = {}
+    for record in (False, True):
+        env = make_env(scenario, record=record, end_on_clear=False, horizon=400)
+        out = []
+        for ep, (x_a, d) in enumerate(settings):
+            env.reset(seed=ep, options={"x_a": x_a, "d": d})
+            late = 0
+            while env.agents:
+                *_, infos = env.step({"cav_0": np.array([0.3], np.float32)})
+                if env.snapshot.time > 148:  # the third corridor green (148-179 s)
+                    late += len(env.snapshot.crossings)
+            out.append(infos["cav_0"]["episode_summary"]["q"])
+            # the EMS vehicle crossed in the first or second green: reading stopped by 105 s
+            assert (late == 0) if not record else (late > 0)
+        summaries[record] = out
+        env.close()
+    assert all(np.isfinite(summaries[True]))
+    assert summaries[False] == summaries[True]

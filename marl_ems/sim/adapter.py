@@ -73,7 +73,7 @@ class Snapshot(NamedTuple):
     time: float  # s since t0 (the corridor green onset at intersection 1)
     vehicles: Mapping[str, VehicleState]  # tracked vehicles still in the network
     signals: tuple[str, ...]  # corridor through-movement state per intersection: 'G', 'y' or 'r'
-    crossings: tuple[Crossing, ...]  # stop-line crossings during this step
+    crossings: tuple[Crossing, ...]  # stop-line crossings this step (see read_crossings_at)
     collisions: tuple[Collision, ...]  # collisions SUMO detected during this step
     teleports: int  # teleports started this step (should stay 0: teleporting is off)
     # Every vehicle that left the network / was inserted this step (read_events only, else ()).
@@ -184,6 +184,7 @@ class SumoSimulation:
             (k, tuple((d, lane) for d, kk, lane in self._loops if kk == k))
             for k in sorted({kk for _, kk, _ in self._loops})
         )
+        self._loops_read = self._loops_at
         self._tls_pairs = tuple(zip(self._tls, self._tls_link, strict=True))
         # Stop-line loops of an intersection red in the previous and this step cannot see a
         # crossing (vehicles obey red; a bluelight EMS vehicle may not), so they are not read.
@@ -336,6 +337,14 @@ class SumoSimulation:
             else:
                 self._conn.vehicle.subscribe(vid, _OTHER_VARS)
 
+    def read_crossings_at(self, intersections: tuple[int, ...] | None) -> None:
+        """Read the stop-line loops of these corridor intersections only (None: all, the
+        default), from the next step on; ``Snapshot.crossings`` then holds only theirs."""
+        keep = None if intersections is None else set(intersections)
+        self._loops_read = tuple(
+            (k, loops) for k, loops in self._loops_at if keep is None or k in keep
+        )
+
     def promote(self, vid: str) -> None:
         """Make a vehicle already in the network a tracked CAV (penetration studies): the CAV
         type (same dynamics as a human), CAV subscriptions, no lane changes. Seen from the next
@@ -462,7 +471,7 @@ class SumoSimulation:
         crossings: list[Crossing] = []
         prev = self._prev_time + 1e-9
         get_loop = self._get_loop
-        for k, loops in self._loops_at:
+        for k, loops in self._loops_read:
             if was and was[k] == "r" and signals[k] == "r":
                 continue
             for det_id, lane in loops:
