@@ -35,26 +35,25 @@ def _raw_rate(cfg, files, plan, episodes: int, steps: int) -> list[float]:
     return rates
 
 
-def _raw_rate_episodes(cfg, episodes: int) -> float:
+def _raw_rate_episodes(cfg, episodes: int) -> list[float]:
     """Raw libsumo stepping (no subscriptions, nothing read) of ``episodes`` episodes as the
     env would start them from ``cfg`` (sampled start states, per-episode SUMO seeds), each
-    ``cfg.sim.horizon`` steps; the stepping time only, resets left out."""
+    ``cfg.sim.horizon`` steps: steps/s of each, the stepping time only, resets left out."""
     env = EmsCorridorEnv(cfg)
-    steps, wall = 0, 0.0
+    rates = []
     try:
         env.reset(seed=0)
         sim = env._sim
         for ep in range(episodes):
-            env.reset(seed=10_000 + ep)
-            sim.reset(env.sumo_seed, env.start_plan, subscribe=False)
+            env.reset(seed=10_000 + ep)  # a seeded reset: SUMO restarts with this episode's seed
+            sim.reset(env.sumo_seed, env.start_plan, subscribe=False, restart=True)
             t = time.perf_counter()
             for _ in range(cfg.sim.horizon):
                 sim.raw_step()
-            wall += time.perf_counter() - t
-            steps += cfg.sim.horizon
+            rates.append(cfg.sim.horizon / (time.perf_counter() - t))
     finally:
         env.close()
-    return steps / wall
+    return rates
 
 
 def bench_env(
@@ -172,20 +171,28 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
     # The fair reference: raw stepping of the episodes training runs (its start ranges and
     # episode length: a queue discharging through both signals, heavier than the env
     # benchmark's 600-step episode, most of which is light traffic after the queues cleared).
-    raw = _raw_rate_episodes(load_scenario(scenario, tcfg.scenario_overrides or None), 20)
+    # Measured before and after training (the pooled median): this shared machine's speed
+    # drifts over tens of seconds.
+    train_scfg = load_scenario(scenario, tcfg.scenario_overrides or None)
+    raw_before = _raw_rate_episodes(train_scfg, 10)
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         train(tcfg, Path(tmp) / "run", progress=False)
         wall = time.perf_counter() - t
         with open(Path(tmp) / "run" / "progress.csv", newline="") as fh:
             rows = list(csv.DictReader(fh))
+    raw_after = _raw_rate_episodes(train_scfg, 10)
+    raw = statistics.median(raw_before + raw_after)
     done = int(rows[-1]["steps"])
     loop = statistics.median(float(r["steps_per_s"]) for r in rows[1:])
     out = {"raw_steps_per_s": raw, "raw_bench_steps_per_s": raw_bench,
            "train_steps_per_s": done / wall, "train_loop_steps_per_s": loop}  # fmt: skip
     print(f"training benchmark, {scenario}, {workers} workers, {done} steps")
     print(f"  raw libsumo, env benchmark episode   : {raw_bench:8.0f} steps/s   (for reference)")
-    print(f"  raw libsumo, training's episodes, one core: {raw:8.0f} steps/s   (the 1.00x below)")
+    print(
+        f"  raw libsumo, training's episodes, one core: {raw:8.0f} steps/s   (the 1.00x below; "
+        f"before {statistics.median(raw_before):.0f}, after {statistics.median(raw_after):.0f})"
+    )
     print(
         f"  marl-ems train, end to end           : {done / wall:8.0f} steps/s   ({done / wall / raw:.2f}x raw; start-up included)"
     )
