@@ -182,6 +182,7 @@ class EmsCorridorEnv(ParallelEnv):
         # Constants the per-step path reads, bound once.
         self._max_accel = self.cfg.agents.max_accel
         self._nu = self.cfg.reward
+        self._zero_after_exit = self.cfg.reward.after_exit == "zero"
         self._v_free = self.cfg.network.speed_limit
         self._end_on_clear = self.cfg.sim.end_on_clear
         self._horizon = self.cfg.sim.horizon
@@ -372,10 +373,11 @@ class EmsCorridorEnv(ParallelEnv):
         observe, nu, v_free = self._observe_vid, self._nu, self._v_free
         obs = {}
         rewards = {}
+        vehicles = snap.vehicles
         for a in agents:
             vid = vids[a]
-            if vid is None:  # a slot no CAV has taken yet
-                obs[a], rewards[a] = ZERO_OBS, 0.0
+            if vid is None or (vid not in vehicles and self._zero_after_exit):
+                obs[a], rewards[a] = ZERO_OBS, 0.0  # no CAV (yet, or any more): nothing to do
                 continue
             obs[a] = observe(snap, vid)
             rewards[a] = cav_reward(snap, vid, nu, v_free)
@@ -419,9 +421,9 @@ class EmsCorridorEnv(ParallelEnv):
 
     def _infos(self, snap: Snapshot) -> dict[str, dict[str, Any]]:
         # Infos change only when a tracked vehicle appears or leaves, the EMS vehicle passes,
-        # a collision happens or a slot fills. Between such events the per-agent dicts of the
-        # last change are handed out again (never mutated after being returned, so a caller
-        # keeping them still sees that step's facts), in a fresh outer dict.
+        # a collision happens or a slot fills. Between such events the dicts of the last change
+        # are handed out again; they are never mutated once returned (a change builds new
+        # ones), so a caller keeping them still sees that step's facts.
         present = snap.vehicles
         key = (
             tuple(present), EMS_ID in self._t_pass, self._collisions, self._next_slot,
@@ -430,7 +432,7 @@ class EmsCorridorEnv(ParallelEnv):
         if key != self._info_key:
             self._info_key = key
             self._info_cache = self._build_infos(present, key[1])
-        return dict(self._info_cache)
+        return self._info_cache
 
     def _build_infos(self, present, passed: bool) -> dict[str, dict[str, Any]]:
         shared = {**self._episode_info, "ems_passed": passed, "collisions": self._collisions}

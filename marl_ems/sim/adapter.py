@@ -75,7 +75,8 @@ class Snapshot(NamedTuple):
     signals: tuple[str, ...]  # corridor through-movement state per intersection: 'G', 'y' or 'r'
     crossings: tuple[Crossing, ...]  # stop-line crossings this step (see read_crossings_at)
     collisions: tuple[Collision, ...]  # collisions SUMO detected during this step
-    teleports: int  # teleports started this step (should stay 0: teleporting is off)
+    # Teleports started this step (read_events only, else 0; stays 0 with teleporting off).
+    teleports: int
     # Every vehicle that left the network / was inserted this step (read_events only, else ()).
     arrived: tuple[str, ...]
     departed: tuple[str, ...]
@@ -148,8 +149,8 @@ class SumoSimulation:
         self.backend = backend
         self.gui = gui
         self.record_corridor = record_corridor
-        # Arrived and departed ids are read only when someone uses them (records, penetration):
-        # two getters and two tuples a step otherwise spent for nothing.
+        # Arrived and departed ids and the teleport counter are read only when someone uses
+        # them (records, penetration): three getters a step otherwise spent for nothing.
         self.read_events = read_events
         self.extra_args = tuple(extra_args)  # more SUMO options, e.g. output files
         self._conn: Any = None
@@ -306,7 +307,12 @@ class SumoSimulation:
             if subscribe:
                 self._subscribe(plan)
             self._bind()
-            return self._read()
+            self._tracked_alive = True
+            self._all_seen = False
+            snap = self._read()
+            # Only if every tracked vehicle was inserted at t0 can an empty read mean "all gone".
+            self._all_seen = subscribe and len(snap.vehicles) == len(self._tracked)
+            return snap
         except self._exc_types as e:
             self._needs_restart = True
             raise SimulationError(
@@ -357,6 +363,7 @@ class SumoSimulation:
             self._needs_restart = True
             raise SimulationError(self._explain(f"SUMO failed to make {vid} a CAV", e)) from None
         self._tracked += (vid,)
+        self._tracked_alive = True
 
     def _subscribe_cav(self, vid: str) -> None:
         r = self.cfg.agents.sensor_range
@@ -437,7 +444,11 @@ class SumoSimulation:
         self._steps += 1
         now = self._steps * self._dt  # s since t0; exact, and saves a call per step
         t0 = self._t0
-        subs = self._get_vehicles()
+        # Once every tracked vehicle has left, nothing is subscribed until promote(): skip the
+        # call (tracked vehicles do not come back; all of them were in the first read).
+        subs = self._get_vehicles() if self._tracked_alive else {}
+        if not subs and self._all_seen:
+            self._tracked_alive = False
         lane_info = self._lane_info
         get_speed = self._get_speed
         vehicles: dict[str, VehicleState] = {}
@@ -493,7 +504,7 @@ class SumoSimulation:
                 signals,
                 tuple(crossings) if crossings else (),
                 collisions,
-                self._get_teleports(),
+                self._get_teleports() if self.read_events else 0,
                 self._get_arrived() if self.read_events else (),
                 self._get_departed() if self.read_events else (),
                 self._read_corridor() if self.record_corridor else (),
