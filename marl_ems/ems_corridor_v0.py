@@ -425,10 +425,10 @@ class EmsCorridorEnv(ParallelEnv):
         # are handed out again; they are never mutated once returned (a change builds new
         # ones), so a caller keeping them still sees that step's facts.
         present = snap.vehicles
-        key = (
-            tuple(present), EMS_ID in self._t_pass, self._collisions, self._next_slot,
-            self._overflow,
-        )  # fmt: skip
+        # Which tracked vehicles are present: their count says it while the set can only
+        # shrink (every CAV there from t0), else the ids themselves.
+        who = len(present) if self._sim.tracked_complete else tuple(present)
+        key = (who, EMS_ID in self._t_pass, self._collisions, self._next_slot, self._overflow)
         if key != self._info_key:
             self._info_key = key
             self._info_cache = self._build_infos(present, key[1])

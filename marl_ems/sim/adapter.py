@@ -312,6 +312,7 @@ class SumoSimulation:
             snap = self._read()
             # Only if every tracked vehicle was inserted at t0 can an empty read mean "all gone".
             self._all_seen = subscribe and len(snap.vehicles) == len(self._tracked)
+            self._n_tracked_t0 = len(self._tracked)
             return snap
         except self._exc_types as e:
             self._needs_restart = True
@@ -342,6 +343,12 @@ class SumoSimulation:
                 self._subscribe_cav(vid)
             else:
                 self._conn.vehicle.subscribe(vid, _OTHER_VARS)
+
+    @property
+    def tracked_complete(self) -> bool:
+        """Every tracked vehicle of the start state was in the network from t0 on and none was
+        added since (promote): the tracked set can then only shrink."""
+        return self._all_seen and len(self._tracked) == self._n_tracked_t0
 
     def read_crossings_at(self, intersections: tuple[int, ...] | None) -> None:
         """Read the stop-line loops of these corridor intersections only (None: all, the
@@ -438,20 +445,9 @@ class SumoSimulation:
         self._signals_now = tuple(cache)
         return self._signals_now
 
-    def _read(self) -> Snapshot:
-        # Per-step hot path (the env's cost next to SUMO's): plain loops, bound getters, and
-        # tuples built by tuple.__new__ (a NamedTuple's own constructor costs 2.5x as much).
-        self._steps += 1
-        now = self._steps * self._dt  # s since t0; exact, and saves a call per step
-        t0 = self._t0
-        # Once every tracked vehicle has left, nothing is subscribed until promote(): skip the
-        # call (tracked vehicles do not come back; all of them were in the first read).
-        subs = self._get_vehicles() if self._tracked_alive else {}
-        if not subs and self._all_seen:
-            self._tracked_alive = False
+    def _read_vehicles(self, subs: dict, vehicles: dict[str, VehicleState]) -> None:
         lane_info = self._lane_info
         get_speed = self._get_speed
-        vehicles: dict[str, VehicleState] = {}
         # Only tracked vehicles are subscribed, and a vehicle's subscription ends when it
         # leaves: iterate the results, not the tracked ids (most of which may be gone).
         for vid, r in subs.items():
@@ -471,13 +467,8 @@ class SumoSimulation:
                 VehicleState,
                 (info[0] - r[VAR_LANEPOSITION], r[VAR_SPEED], info[1], lane_id, lg, ls, fg, fs),
             )
-        # Loops, signals and counters are read by direct getters: in libsumo a getter costs
-        # ~0.1-0.2 us, a fifth of reading a subscription result (and loop data subscriptions
-        # come back as an opaque TraCIResult). Vehicles, the bulk, come by subscription.
-        sim_time = t0 + now
-        signals = (
-            self._signals_now if sim_time < self._signals_until - 1e-9 else self._signals(sim_time)
-        )
+
+    def _read_crossings(self, signals: tuple[str, ...], t0: float) -> tuple[Crossing, ...]:
         was = self._prev_signals if self._skip_red else ()
         crossings: list[Crossing] = []
         prev = self._prev_time + 1e-9
@@ -489,6 +480,30 @@ class SumoSimulation:
                 for data in get_loop(det_id):
                     if data[2] > prev:  # entry time within this step: a new crossing
                         crossings.append(_new(Crossing, (k, lane, data[0], data[2] - t0)))
+        return tuple(crossings) if crossings else ()
+
+    def _read(self) -> Snapshot:
+        # Per-step hot path (the env's cost next to SUMO's): plain loops, bound getters, and
+        # tuples built by tuple.__new__ (a NamedTuple's own constructor costs 2.5x as much).
+        self._steps += 1
+        now = self._steps * self._dt  # s since t0; exact, and saves a call per step
+        t0 = self._t0
+        # Once every tracked vehicle has left, nothing is subscribed until promote(): skip the
+        # call (tracked vehicles do not come back; all of them were in the first read).
+        subs = self._get_vehicles() if self._tracked_alive else {}
+        if not subs and self._all_seen:
+            self._tracked_alive = False
+        vehicles: dict[str, VehicleState] = {}
+        if subs:
+            self._read_vehicles(subs, vehicles)
+        # Loops, signals and counters are read by direct getters: in libsumo a getter costs
+        # ~0.1-0.2 us, a fifth of reading a subscription result (and loop data subscriptions
+        # come back as an opaque TraCIResult). Vehicles, the bulk, come by subscription.
+        sim_time = t0 + now
+        signals = (
+            self._signals_now if sim_time < self._signals_until - 1e-9 else self._signals(sim_time)
+        )
+        crossings = self._read_crossings(signals, t0) if self._loops_read else ()
         self._prev_signals = signals
         collisions: tuple[Collision, ...] = ()
         if self._get_colliding():
@@ -502,7 +517,7 @@ class SumoSimulation:
                 now,
                 vehicles,
                 signals,
-                tuple(crossings) if crossings else (),
+                crossings,
                 collisions,
                 self._get_teleports() if self.read_events else 0,
                 self._get_arrived() if self.read_events else (),
