@@ -20,6 +20,9 @@ or ``penetration`` (each queued and each entering vehicle is a CAV with probabil
 counted in ``infos[a]["cav_overflow"]``). Every slot stays in ``agents`` for the whole episode:
 a slot without a vehicle (not yet used, or its CAV has left) is inactive: zero observation,
 zero reward, ``infos[a]["active"] = False``; a slot is never reused within an episode.
+Infos (``active``, ``x_a``, ``sumo_id``, ``d``, ``sumo_seed``, ``ems_passed``, ``collisions``,
+``cav_overflow``; ``episode_summary`` at the end) are handed out again, unchanged, until one of
+their facts changes: treat them as read-only (the env never alters one it has returned).
 
 ## Action space
 
