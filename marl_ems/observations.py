@@ -55,6 +55,14 @@ def make_observer(cfg: ScenarioConfig) -> Callable[[Snapshot, str], np.ndarray]:
     f32 = np.float32
     array = np.array
 
+    def neighbour(gap: float | None, speed: float, absent: tuple[float, float]):
+        if gap is None:  # none within sensor range: the documented constants
+            return absent
+        v, h = speed * inv_vs, gap * inv_rng
+        return (1.0 if v > 1.0 else (v if v >= 0.0 else 0.0)), (
+            1.0 if h > 1.0 else (h if h >= 0.0 else 0.0)
+        )
+
     def obs(snapshot: Snapshot, agent: str) -> np.ndarray:
         vehicles = snapshot.vehicles
         me = vehicles.get(agent)
@@ -63,20 +71,8 @@ def make_observer(cfg: ScenarioConfig) -> Callable[[Snapshot, str], np.ndarray]:
         # Plain floats and inline clips, one array at the end: numpy ops on a 10-vector and
         # function calls per feature cost more than the rest of the env's step. A clip written
         # as "hi if v > hi else (v if v >= lo else lo)" also maps nan to lo.
-        if me.leader_gap is None:
-            v_lead, h_lead = no_lead
-        else:
-            v = me.leader_speed * inv_vs
-            h = me.leader_gap * inv_rng
-            v_lead = 1.0 if v > 1.0 else (v if v >= 0.0 else 0.0)
-            h_lead = 1.0 if h > 1.0 else (h if h >= 0.0 else 0.0)
-        if me.follower_gap is None:
-            v_fol, h_fol = no_fol
-        else:
-            v = me.follower_speed * inv_vs
-            h = me.follower_gap * inv_rng
-            v_fol = 1.0 if v > 1.0 else (v if v >= 0.0 else 0.0)
-            h_fol = 1.0 if h > 1.0 else (h if h >= 0.0 else 0.0)
+        v_lead, h_lead = neighbour(me.leader_gap, me.leader_speed, no_lead)
+        v_fol, h_fol = neighbour(me.follower_gap, me.follower_speed, no_fol)
         x = me.x
         v = me.speed * inv_vs
         v_cav = 1.0 if v > 1.0 else (v if v >= 0.0 else 0.0)
