@@ -97,8 +97,10 @@ def bench_env(
                 (env_r if kind == "idle" else cmd_r).append(n / (time.perf_counter() - t))
     finally:
         env.close()
+    fast = _fast_reset_ms(cfg, episodes)
     med = statistics.median
     out = {
+        "fast_reset_ms": fast,
         "raw_steps_per_s": med(raw),
         "env_steps_per_s": med(env_r),
         "ratio": med(e / r for e, r in zip(env_r, raw, strict=True)),
@@ -116,8 +118,28 @@ def bench_env(
         f"  env, commanded CAV              : {out['env_commanded_steps_per_s']:8.0f} steps/s   "
         f"({out['commanded_ratio']:.2f}x raw)"
     )
-    print(f"  env reset                       : {out['reset_ms']:8.1f} ms")
+    print(f"  env reset (SUMO restarts, seeded): {out['reset_ms']:8.1f} ms")
+    print(f"  env reset (sim.fast_reset reload): {fast:8.1f} ms")
     return out
+
+
+def _fast_reset_ms(cfg, episodes: int) -> float:
+    """Median time of an unseeded reset with sim.fast_reset (SUMO's saved empty state is
+    reloaded), each after a 240-step episode."""
+    env = EmsCorridorEnv(cfg, fast_reset=True)
+    idle = dict.fromkeys(env.possible_agents, None)
+    times = []
+    try:
+        env.reset(seed=0)
+        for _ in range(episodes):
+            for _ in range(240):
+                env.step(idle)
+            t = time.perf_counter()
+            env.reset()
+            times.append(time.perf_counter() - t)
+    finally:
+        env.close()
+    return 1000 * statistics.median(times)
 
 
 def bench_sweep(scenario: str = "paper_1x2", seeds: int = 5, workers: int = 2) -> dict[str, float]:

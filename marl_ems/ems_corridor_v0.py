@@ -346,6 +346,7 @@ class EmsCorridorEnv(ParallelEnv):
         self._steps += 1
         if snap.collisions:
             self._collisions += len(snap.collisions)
+            self._info_dirty = True
         if self.record:
             self.episode_snapshots.append(snap)
         self._log_signals.append(snap.signals)
@@ -372,6 +373,7 @@ class EmsCorridorEnv(ParallelEnv):
             for vid in passed:
                 self._t_pass[vid] = snap.time
                 self._pending.remove(vid)
+                self._info_dirty = True
         agents = self.agents
         observe, nu, v_free = self._observe_vid, self._nu, self._v_free
         obs = {}
@@ -388,7 +390,10 @@ class EmsCorridorEnv(ParallelEnv):
         truncated = self._steps >= self._horizon and not cleared
         terminations = dict.fromkeys(agents, cleared)
         truncations = dict.fromkeys(agents, truncated)
-        infos = self._infos(snap)
+        if self._info_fast and len(snap.vehicles) == self._info_n and not self._info_dirty:
+            infos = self._info_cache  # nothing an info holds has changed
+        else:
+            infos = self._infos(snap)
         if cleared or truncated:
             self.agents = []
             summary = self.episode_summary()
@@ -435,6 +440,11 @@ class EmsCorridorEnv(ParallelEnv):
         if key != self._info_key:
             self._info_key = key
             self._info_cache = self._build_infos(present, key[1])
+        # The step's shortcut (placed CAVs, all there from t0): infos can change only when the
+        # count of tracked vehicles present does, or at a passage or collision (dirty).
+        self._info_fast = not self._penetration and self._sim.tracked_complete
+        self._info_n = len(present)
+        self._info_dirty = False
         return self._info_cache
 
     def _build_infos(self, present, passed: bool) -> dict[str, dict[str, Any]]:
