@@ -271,14 +271,14 @@ class EmsCorridorEnv(ParallelEnv):
         }
         self._next_slot = sum(v is not None for v in self._vid.values())
         self._overflow = self._plan.overflow
-        # Per-episode facts every info dict carries.
+        # Infos are rebuilt only when a fact in them changes (see _infos).
         self._info_key: tuple | None = None
         self._info_cache: dict[str, dict[str, Any]] = {}
         # An explicit seed always restarts SUMO (the episode repeats from the seed alone).
         self._snapshot = self._sim.reset(self._sumo_seed, self._plan, restart=seed is not None)
         if not self._sim.last_reset_seeded:  # sim.fast_reset: SUMO did not restart
             self._sumo_seed = -1
-        self._episode_info = {"d": self._plan.d, "sumo_seed": self._sumo_seed}
+        self._episode_info = {"d": self._plan.d, "sumo_seed": self._sumo_seed}  # in every info
         # Stop-line crossings: a record (metrics) needs every intersection's; otherwise only the
         # episode summary's throughput reads them, at the last intersection, up to the end of
         # the green in which the EMS vehicle crossed it (no later crossing can count).
