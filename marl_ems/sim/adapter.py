@@ -309,6 +309,7 @@ class SumoSimulation:
             self._bind()
             self._tracked_alive = True
             self._all_seen = False
+            self._loops_read = self._loops_at  # every loop until read_crossings_at says less
             snap = self._read()
             # Only if every tracked vehicle was inserted at t0 can an empty read mean "all gone".
             self._all_seen = subscribe and len(snap.vehicles) == len(self._tracked)
