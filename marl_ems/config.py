@@ -114,6 +114,9 @@ class AgentConfig:
     penetration: float = field(default=0.0, metadata=_rng(0.0, 1.0))
 
 
+NO_EMS_RANGE = 1e6  # m: reward.ems_range that cuts nothing
+
+
 @dataclass(frozen=True)
 class RewardConfig:
     nu1: float = 0.1  # EMS speed weight, CAV ahead of the EMS vehicle in the other lane
@@ -125,6 +128,12 @@ class RewardConfig:
     # nu * v_ev), i.e. for waiting: "ems_only" keeps paying the EMS term nu1 * v_ev (the CAV's
     # own speed term stops), "free_flow" pays as if it drove on ahead at the speed limit.
     after_exit: Literal["zero", "ems_only", "free_flow"] = "zero"
+    # m. The EMS speed terms (nu1, nu3) count only for a CAV within this distance of the EMS
+    # vehicle; farther, and after the CAV has left, it earns as with no EMS vehicle (v_cav; 0,
+    # or free_speed with "free_flow", once gone). The default, NO_EMS_RANGE, cuts nothing: the
+    # paper's, every CAV shares v_ev. With several CAVs a short range credits the EMS
+    # vehicle's speed to the CAVs that can affect it.
+    ems_range: float = field(default=1e6, metadata=_rng(0.0, 1e6, lo_open=True))
 
 
 # A start coordinate is a fixed value (m) or a [low, high] range sampled uniformly per episode.

@@ -10,7 +10,7 @@ of p_cav - p_ev says the opposite and contradicts those explanations.
 
 from __future__ import annotations
 
-from marl_ems.config import RewardConfig
+from marl_ems.config import NO_EMS_RANGE, RewardConfig
 from marl_ems.sim import Snapshot
 from marl_ems.start_state import EMS_ID
 
@@ -41,11 +41,19 @@ def paper_reward(
 def cav_reward(snapshot: Snapshot, agent: str, nu: RewardConfig, free_speed: float = 0.0) -> float:
     """Reward of CAV ``agent`` in ``snapshot``. The EMS vehicle counts while it is in the
     network (the reward is the trainer's, not the CAV's sensor, so it is not cut at the V2V
-    range). A CAV not in the network (it left) gets 0; with ``nu.after_exit == "ems_only"``
-    nu1 * v_ev while the EMS vehicle is in the network; with ``"free_flow"`` the reward of
-    driving on far ahead in the left lane at ``free_speed``."""
+    range), and within ``nu.ems_range`` of the CAV if that is set. A CAV not in the network
+    (it left) gets 0; with ``nu.after_exit == "ems_only"`` nu1 * v_ev while the EMS vehicle is
+    in the network (and ems_range is not set); with ``"free_flow"`` the reward of driving on
+    far ahead in the left lane at ``free_speed``."""
     me = snapshot.vehicles.get(agent)
     ems = snapshot.vehicles.get(EMS_ID)
+    # reward.ems_range: beyond it (and once gone) the CAV earns as with no EMS vehicle
+    if (
+        ems is not None
+        and nu.ems_range < NO_EMS_RANGE
+        and (me is None or abs(me.x - ems.x) >= nu.ems_range)
+    ):
+        ems = None
     if me is None:
         if nu.after_exit == "zero" or (ems is None and nu.after_exit == "ems_only"):
             return 0.0

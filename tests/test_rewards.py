@@ -51,3 +51,20 @@ def test_after_exit_reward():
     ems_only = RewardConfig(nu1=1.0, nu2=0.6, nu3=1.0, nu4=1.0, after_exit="ems_only")
     assert cav_reward(snap, "cav_0", ems_only, 15.0) == pytest.approx(20.0)  # nu1 * v_ev
     assert cav_reward(gone, "cav_0", ems_only, 15.0) == 0.0
+
+
+def test_ems_range_credits_the_ems_speed_to_nearby_cavs_only():
+    from marl_ems.rewards import cav_reward
+    from marl_ems.sim import Snapshot, VehicleState
+
+    ems = VehicleState(60.0, 20.0, 0, "e_0")
+    near = VehicleState(20.0, 5.0, 1, "e_1")  # 40 m ahead of the EMS vehicle, other lane
+    far = VehicleState(-150.0, 10.0, 1, "e_1")  # 210 m ahead
+    snap = Snapshot(1.0, {"ems": ems, "cav_0": near, "cav_1": far}, ("G",), (), (), 0, (), ())
+    local = RewardConfig(nu1=1.0, nu2=0.6, nu3=1.0, nu4=1.0, after_exit="ems_only",
+                         ems_range=100.0)  # fmt: skip
+    assert cav_reward(snap, "cav_0", local) == pytest.approx(20.0 + 0.6 * 5.0)  # nu1 v_ev + nu2 v
+    assert cav_reward(snap, "cav_1", local) == pytest.approx(10.0)  # out of range: v_cav only
+    assert cav_reward(snap, "cav_2", local) == 0.0  # gone: out of range, no EMS term
+    paper = RewardConfig(nu1=1.0, nu2=0.6, nu3=1.0, nu4=1.0)
+    assert cav_reward(snap, "cav_1", paper) == pytest.approx(20.0 + 0.6 * 10.0)  # paper: shared
