@@ -1,0 +1,61 @@
+# PPO shared by every CAV at penetration rate 0.25 on the two-intersection scenario, with the
+# EMS speed credited only to CAVs near the EMS vehicle and empty slots kept out of the policy
+# gradient (marl-ems train --config train/configs/paper_1x2_p025_local.yaml). Tried, not
+# shipped: like paper_1x2_p025.yaml it learned to drive like a human (notes of
+# train/policies/paper_1x2_p025).
+scenario: paper_1x2
+scenario_overrides:
+  start.x_a: [-195.0, 50.0]  # m: every left-lane queue slot of both queues, one per episode
+  start.d: [8.5, 61.0]       # m: right-lane slots 1..8
+  # Fixed 120 s episodes (the evaluation window), as Flow ran them. Ending an episode once the
+  # EMS vehicle and the CAV have passed rewards dawdling: the paper's reward pays the EMS
+  # vehicle's speed every step while it is still in the network, so a CAV that delays its own
+  # passing keeps the episode, and that income, going (seen: T_cav 55-63 s in training).
+  sim.end_on_clear: false
+  sim.horizon: 240
+  # Reset by reloading SUMO's saved empty state (~2.5 ms instead of ~7 ms a reset; SUMO's
+  # random streams run on across a worker's episodes, the run stays deterministic).
+  sim.fast_reset: true
+  # With fixed episodes a CAV that leaves the network would earn 0 from then on while one that
+  # waits keeps earning nu * v_ev: the paper's reward pays it for waiting (seen: it held at
+  # intersection 2 for 60-75 s where the shockwave controller drives on). So after exit the EMS
+  # term nu1 * v_ev goes on ("free_flow", paying the speed limit too, taught it to ignore the
+  # EMS vehicle: T_ev 35.4 s vs 26.7 s on the held-out settings).
+  reward.after_exit: ems_only
+  # Every vehicle of the standing queues and the inflow is a CAV with probability 0.25;
+  # 24 slots leave overflow rare (about 8 queued and 8 entering CAVs in 120 s on average).
+  agents.placement: penetration
+  agents.penetration: 0.25
+  agents.num_cavs: 24
+  # The EMS speed terms of the paper's reward only for a CAV within 100 m of the EMS vehicle:
+  # every CAV sharing v_ev (the paper's, one CAV) gave the one CAV that matters no signal of
+  # its own; the rest drive on for their own speed.
+  reward.ems_range: 100.0
+total_steps: 4000000         # CAV-row steps: 24 rows per env step
+workers: 2                   # processes, one SUMO each (2 cores)
+seed: 0
+torch_threads: 1             # one torch thread is as fast as two here
+checkpoint_every: 500000
+keep_checkpoints: 2
+eval_every: 400000            # held-out settings (scenario evaluation.held_out) vs shockwave
+eval_seeds: 3
+eval_workers: 2
+ppo:
+  n_steps: 256               # per row per rollout: 2 workers x 24 rows x 256 = 12288 samples
+  batch_size: 512
+  n_epochs: 5
+  # The paper's 1e-3 and 0.999 are the defaults of PPOConfig. Tried here on 1x2 (900k steps
+  # each, marl-ems model cards on the default grid): with 0.999 the CAV waits for the EMS
+  # vehicle far too long (the undiscounted sum of v_cav is just distance, so waiting is almost
+  # free); 0.99 makes its own speed count. 3e-4 was steadier than 1e-3 (both peaked early).
+  learning_rate: 0.0003
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.0
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+  log_std_init: 0.0
+  net_arch: [32, 32, 32]     # paper: MLP 3 x 32
+  normalize_reward: true
+  mask_inactive: true        # empty slots (zero observations) add nothing to the policy gradient
