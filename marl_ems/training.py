@@ -79,6 +79,9 @@ class TrainConfig:
     eval_seeds: int = field(default=2, metadata=_rng(1, 100))
     eval_workers: int = field(default=2, metadata=_rng(1, 64))
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    # A policy bundle whose weights start the training (same architecture), e.g. a single-CAV
+    # policy to start a several-CAV run from; "" starts from scratch. Not used on --resume.
+    init_policy: str = ""
 
 
 def load_train_config(
@@ -451,6 +454,22 @@ def train(
     eval_rows: list[dict[str, Any]] = []
     best_score = math.inf
     first_beat: float | None = None
+    if state is None and tcfg.init_policy:
+        from marl_ems.policy import load_bundle
+
+        try:
+            params, _ = load_bundle(tcfg.init_policy)
+        except Exception:
+            workers.close()
+            raise
+        try:
+            model.policy.load_state_dict({k: torch.as_tensor(v) for k, v in params.items()})
+        except RuntimeError as e:
+            workers.close()
+            raise ValueError(
+                f"init_policy {tcfg.init_policy}: its weights do not fit this policy "
+                f"(net_arch {list(tcfg.ppo.net_arch)}): {e}"
+            ) from None
     if state is not None:
         model.policy.load_state_dict(state["policy"])
         model.policy.optimizer.load_state_dict(state["optimizer"])

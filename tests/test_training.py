@@ -303,3 +303,19 @@ def test_mask_inactive_zeroes_the_advantage_of_empty_slots():
     on = buf.advantages[~empty]
     assert abs(on.mean()) < 1e-5 and on.std() == pytest.approx(1.0, abs=1e-3)
     assert (buf.returns[empty] != 0).any() or (buf.values[empty] != 0).any()  # value still trained
+
+
+def test_init_policy_starts_from_a_bundle(tmp_path):
+    from marl_ems.policy import load_bundle
+
+    shipped = str(Path(__file__).resolve().parents[1] / "train" / "policies" / "paper_1x2")
+    cfg = short_cfg(scenario="paper_1x2", total_steps=1024, checkpoint_every=10**6,
+                    init_policy=shipped, **{"ppo.learning_rate": 1e-12, "ppo.n_epochs": 1})  # fmt: skip
+    bundle = train(cfg, tmp_path / "init", progress=False)
+    start, _ = load_bundle(shipped)
+    end, _ = load_bundle(bundle)
+    for k, v in start.items():  # a learning rate of 1e-12 leaves the start weights in place
+        np.testing.assert_allclose(end[k], v, atol=1e-6)
+    wrong = short_cfg(init_policy=shipped, **{"ppo.net_arch": [16, 16]})
+    with pytest.raises(ValueError, match="do not fit"):
+        train(wrong, tmp_path / "wrong", progress=False)
