@@ -256,16 +256,18 @@ def bench_penetration(scenario: str = "paper_1x2", episodes: int = 5, steps: int
     CAV commanded (a = +1 m/s^2). SUMO's own step time is measured apart, so the per-step
     ratio splits into what SUMO itself needs for the extra CAVs (their commands, leader and
     follower subscriptions, different traffic) and what the env adds."""
-    out: dict[float, dict[str, float]] = {}
     clock = time.perf_counter
-    for p in (0.0, rate):
-        env = EmsCorridorEnv(scenario, placement="penetration", penetration=p, num_cavs=max_cavs,
-                             end_on_clear=False, horizon=steps)  # fmt: skip
-        act = {a: np.full(1, 1 / 3, dtype=np.float32) for a in env.possible_agents}
-        rates, sumo_us, cavs = [], [], []
-        try:
-            env.reset(seed=0)
-            for ep in range(episodes):
+    per: dict[float, dict[str, list[float]]] = {
+        p: {"rates": [], "sumo_us": [], "cavs": []} for p in (0.0, rate)
+    }
+    # Rounds of one episode at each rate, interleaved (the machine's speed drifts); one
+    # libsumo per process, so each episode gets a fresh env (its start-up is not timed).
+    for ep in range(episodes):
+        for p in (0.0, rate):
+            env = EmsCorridorEnv(scenario, placement="penetration", penetration=p,
+                                 num_cavs=max_cavs, end_on_clear=False, horizon=steps)  # fmt: skip
+            act = {a: np.full(1, 1 / 3, dtype=np.float32) for a in env.possible_agents}
+            try:
                 env.reset(seed=100 + ep)
                 sim = env._sim
                 advance, spent = sim._advance, [0.0]
@@ -281,15 +283,17 @@ def bench_penetration(scenario: str = "paper_1x2", episodes: int = 5, steps: int
                     env.step(act)
                     n += 1
                     present += len(env.snapshot.vehicles) - (EMS_ID in env.snapshot.vehicles)
-                rates.append(n / (clock() - t))
-                sumo_us.append(1e6 * spent[0] / n)
-                cavs.append(present / n)
-        finally:
-            env.close()
-        med = statistics.median
-        rate_p = med(rates)
-        out[p] = {"steps_per_s": rate_p, "sumo_us": med(sumo_us), "cavs": med(cavs),
-                  "env_us": 1e6 / rate_p - med(sumo_us)}  # fmt: skip
+                per[p]["rates"].append(n / (clock() - t))
+                per[p]["sumo_us"].append(1e6 * spent[0] / n)
+                per[p]["cavs"].append(present / n)
+            finally:
+                env.close()
+    med = statistics.median
+    out: dict[float, dict[str, float]] = {}
+    for p, r in per.items():
+        rate_p = med(r["rates"])
+        out[p] = {"steps_per_s": rate_p, "sumo_us": med(r["sumo_us"]), "cavs": med(r["cavs"]),
+                  "env_us": 1e6 / rate_p - med(r["sumo_us"])}  # fmt: skip
     a, b = out[0.0], out[rate]
     print(
         f"penetration benchmark {scenario}, {max_cavs} slots, {episodes} x {steps} steps, medians"

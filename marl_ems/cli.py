@@ -149,7 +149,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.penetration:
         from marl_ems.bench import bench_penetration
 
-        bench_penetration(args.scenario, rate=args.penetration)
+        bench_penetration(args.scenario, rate=args.penetration, episodes=args.episodes)
     elif args.train:
         bench_train(args.scenario, steps=args.steps, workers=args.workers)
     elif args.sweep:
