@@ -38,6 +38,11 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
     csv_path = evaluate(scen, [rl, *others], seeds=seeds, workers=workers, out=out_dir,
                         overrides=agents_over or None, progress=False)  # fmt: skip
     wall_eval = time.perf_counter() - t
+    manifest = json.loads((Path(csv_path).parent / "manifest.json").read_text())
+    # A folder already holding every row is reused, not rerun: say so rather than "(0 s)".
+    took = (
+        f"{wall_eval:.0f} s" if manifest.get("rows_run", 1) else "rows reused from an earlier run"
+    )
     rows = read_rows(csv_path)
     lines = [f"# Model card: `{policy.name}` ({scen})", ""]
     lines += [
@@ -62,7 +67,7 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
         f"## Evaluation on the default grid ({len({r['setting'] for r in rows})} settings x {seeds} seeds"
         + (f", {json.dumps(agents_over)}" if agents_over else "") + ")",
         "",
-        f"Command: `marl-ems card --policy {policy} --seeds {seeds}` ({wall_eval:.0f} s). "
+        f"Command: `marl-ems card --policy {policy} --seeds {seeds}` ({took}). "
         "Means over the grid with 95 % intervals over seeds; travel times censored at the 120 s "
         "window for a vehicle that never passed.",
         "",
