@@ -104,7 +104,8 @@ class AgentConfig:
     v2v_range: float = field(default=300.0, metadata=_rng(0.0, 2000.0, lo_open=True))  # m, r
     sensor_range: float = field(default=100.0, metadata=_rng(1.0, 1000.0))  # m, leader/follower
     max_accel: float = field(default=3.0, metadata=_rng(0.0, 10.0, lo_open=True))  # m/s^2, |action|
-    # How CAVs appear. "spaced": cav_0 at x_a, the others cav_spacing_slots behind it (left lane).
+    # How CAVs appear. "spaced": cav_0 at x_a, the others cav_spacing_slots behind it (left lane;
+    # those the queue cannot hold drive as humans, their slots empty all episode).
     # "placed": at the (lane, x) pairs of `placed`. "penetration": every vehicle of the standing
     # queues and of the inflow is a CAV with probability `penetration` (the env's seeded RNG);
     # num_cavs is then the number of agent slots (max_cavs): a CAV takes the next unused slot, a

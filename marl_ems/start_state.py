@@ -102,13 +102,12 @@ def plan_start(
     if ag.placement == "spaced":
         q, k_a = _queue_position(cfg, x_a, "x_a")
         n_slots = dict(queues)[q]
+        # cav_0 at x_a, the others behind it; those the queue cannot hold (the 4-slot queue
+        # before intersection 2) drive as humans: their slots stay empty, counted as overflow.
         ks = [k_a + i * ag.cav_spacing_slots for i in range(ag.num_cavs)]
-        if ks[-1] >= n_slots:
-            raise ConfigError(
-                f"{ag.num_cavs} CAVs from slot {k_a} every {ag.cav_spacing_slots} slots need slot "
-                f"{ks[-1]}, but the queue has {n_slots} slots"
-            )
-        cav_at = {(q, 1, k): i for i, k in enumerate(ks)}
+        kept = [k for k in ks if k < n_slots]
+        overflow = len(ks) - len(kept)
+        cav_at = {(q, 1, k): i for i, k in enumerate(kept)}
     elif ag.placement == "placed":
         for i, (lane, x) in enumerate(ag.placed):
             q, k = _queue_position(cfg, x, f"agents.placed[{i}] x")

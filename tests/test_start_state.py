@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from marl_ems.config import ConfigError, load_scenario
@@ -42,6 +44,14 @@ def test_several_cavs_are_spaced():
     cfg = load_scenario("paper_1x2", {"num_cavs": 3, "cav_spacing_slots": 2})
     plan = plan_start(cfg, 1.0, 16.0)
     assert plan.x_a == (1.0, 16.0, 31.0)
+
+
+def test_spaced_cavs_beyond_the_queue_stay_out_and_are_counted():
+    cfg = load_scenario("paper_1x2", {"num_cavs": 3, "cav_spacing_slots": 2})
+    plan = plan_start(cfg, -194.8, 16.0)  # the front slot of the 4-slot queue before int. 2
+    assert plan.x_a[0] == pytest.approx(-194.8) and plan.x_a[1] == pytest.approx(-179.8)
+    assert math.isnan(plan.x_a[2]) and plan.overflow == 1
+    assert sum(s.vtype == "cav" for s in plan.spawns) == 2
 
 
 @pytest.mark.parametrize(("x_a", "d"), [(1.0, 200.0), (100.0, -5.0), (-400.0, 10.0)])
