@@ -14,7 +14,7 @@ traffic behind it so that the EMS vehicle can move into its lane and pass.
 Agents are ``cav_0 .. cav_{n-1}`` (``agents.num_cavs`` slots); the EMS vehicle's SUMO id is
 ``ems``, a CAV standing at t0 has its agent's name as SUMO id, and ``infos[a]["sumo_id"]`` says
 which vehicle a slot holds. ``agents.placement`` chooses the CAVs: ``spaced`` (default, the
-paper's: cav_0 at x_a, others ``cav_spacing_slots`` behind), ``placed`` (a list of (lane, x)),
+paper's: cav_0 at x_a, others ``cav_spacing_slots`` behind as far as the queue reaches), ``placed`` (a list of (lane, x)),
 or ``penetration`` (each queued and each entering vehicle is a CAV with probability
 ``agents.penetration``; a new CAV takes the next unused slot, extra ones drive as humans and are
 counted in ``infos[a]["cav_overflow"]``). Every slot stays in ``agents`` for the whole episode:
