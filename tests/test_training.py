@@ -251,7 +251,8 @@ def test_model_card_of_a_shipped_policy(tmp_path):
     for needle in ("## Training", "total steps", "| DRL (this policy) |", "| shockwave |",
                    "| oracle |", "25 % or more better in", "collisions: 0"):  # fmt: skip
         assert needle in card, needle
-    load_bundle(ROOT / "train" / "policies" / "paper_1x2")  # the other shipped bundle verifies
+    for other in ("paper_1x2", "paper_1x2_p025", "paper_1x2_2cav"):  # every shipped bundle
+        load_bundle(ROOT / "train" / "policies" / other)
 
 
 def test_reward_normalization_equals_sb3s_step_by_step_running_std():
