@@ -13,47 +13,32 @@ import numpy as np
 
 from marl_ems.config import load_scenario
 from marl_ems.ems_corridor_v0 import EmsCorridorEnv
-from marl_ems.network import build_scenario
-from marl_ems.sim import SumoSimulation
-from marl_ems.start_state import EMS_ID, plan_start
+from marl_ems.start_state import EMS_ID
 
 
-def _raw_rate(cfg, files, plan, episodes: int, steps: int) -> list[float]:
-    sim = SumoSimulation(cfg, files)
-    rates = []
-    try:
-        for ep in range(episodes):
-            sim.reset(
-                1000 + ep, plan, subscribe=False
-            )  # plain SUMO: nothing read, nothing subscribed
-            t = time.perf_counter()
-            for _ in range(steps):
-                sim.raw_step()
-            rates.append(steps / (time.perf_counter() - t))
-    finally:
-        sim.close()
-    return rates
+def _raw_episode(sim, seed: int, plan, steps: int) -> float:
+    """Steps/s of plain SUMO stepping (nothing subscribed or read) of one episode: SUMO
+    restarted with ``--seed seed`` and the start state ``plan``; the stepping time only."""
+    sim.reset(seed, plan, subscribe=False, restart=True)
+    t = time.perf_counter()
+    for _ in range(steps):
+        sim.raw_step()
+    return steps / (time.perf_counter() - t)
 
 
-def _raw_rate_episodes(cfg, episodes: int) -> list[float]:
-    """Raw libsumo stepping (no subscriptions, nothing read) of ``episodes`` episodes as the
-    env would start them from ``cfg`` (sampled start states, per-episode SUMO seeds), each
-    ``cfg.sim.horizon`` steps: steps/s of each, the stepping time only, resets left out."""
+def _raw_rates(cfg, episodes: int) -> list[float]:
+    """Raw stepping of ``episodes`` episodes as the env would start them from ``cfg`` (its
+    start states, per-episode SUMO seeds), each ``cfg.sim.horizon`` steps."""
     env = EmsCorridorEnv(cfg)
-    rates = []
     try:
-        env.reset(seed=0)
-        sim = env._sim
+        rates = []
         for ep in range(episodes):
             env.reset(seed=10_000 + ep)  # a seeded reset: SUMO restarts with this episode's seed
-            sim.reset(env.sumo_seed, env.start_plan, subscribe=False, restart=True)
-            t = time.perf_counter()
-            for _ in range(cfg.sim.horizon):
-                sim.raw_step()
-            rates.append(cfg.sim.horizon / (time.perf_counter() - t))
+            rates.append(_raw_episode(env.simulation, env.sumo_seed, env.start_plan,
+                                      cfg.sim.horizon))  # fmt: skip
+        return rates
     finally:
         env.close()
-    return rates
 
 
 def bench_env(
@@ -75,18 +60,13 @@ def bench_env(
     raw, env_r, cmd_r, resets = [], [], [], []
     try:
         env.reset(seed=0)  # the first reset starts SUMO; later ones reload it
-        sim = env._sim
         for ep in range(episodes):
             for kind in ("raw", "idle", "cmd"):
                 t = time.perf_counter()
                 env.reset(seed=1000 + ep)
                 resets.append(time.perf_counter() - t)
                 if kind == "raw":  # the same start state and seed, nothing subscribed
-                    sim.reset(env.sumo_seed, env.start_plan, subscribe=False)
-                    t = time.perf_counter()
-                    for _ in range(steps):
-                        sim.raw_step()
-                    raw.append(steps / (time.perf_counter() - t))
+                    raw.append(_raw_episode(env.simulation, env.sumo_seed, env.start_plan, steps))
                     continue
                 action = idle if kind == "idle" else cmd
                 t = time.perf_counter()
@@ -181,10 +161,9 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
 
     from marl_ems.training import default_train_config_path, load_train_config, train
 
+    # the env benchmark's episode (the scenario's own start state, 600 steps), for reference
     cfg = load_scenario(scenario, {"sim.end_on_clear": False, "sim.horizon": 600})
-    files = build_scenario(cfg)
-    plan = plan_start(cfg, cfg.start.x_a if isinstance(cfg.start.x_a, float) else 40.0, 60.0)
-    raw_bench = statistics.median(_raw_rate(cfg, files, plan, 5, 600))
+    raw_bench = statistics.median(_raw_rates(cfg, 5))
     tcfg = load_train_config(
         default_train_config_path(scenario),
         {"scenario": scenario, "total_steps": steps, "workers": workers, "eval_every": 0,
@@ -196,14 +175,14 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
     # Measured before and after training (the pooled median): this shared machine's speed
     # drifts over tens of seconds.
     train_scfg = load_scenario(scenario, tcfg.scenario_overrides or None)
-    raw_before = _raw_rate_episodes(train_scfg, 10)
+    raw_before = _raw_rates(train_scfg, 10)
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         train(tcfg, Path(tmp) / "run", progress=False)
         wall = time.perf_counter() - t
         with open(Path(tmp) / "run" / "progress.csv", newline="") as fh:
             rows = list(csv.DictReader(fh))
-    raw_after = _raw_rate_episodes(train_scfg, 10)
+    raw_after = _raw_rates(train_scfg, 10)
     raw = statistics.median(raw_before + raw_after)
     done = int(rows[-1]["steps"])
     loop = statistics.median(float(r["steps_per_s"]) for r in rows[1:])
@@ -269,22 +248,15 @@ def bench_penetration(scenario: str = "paper_1x2", episodes: int = 5, steps: int
             act = {a: np.full(1, 1 / 3, dtype=np.float32) for a in env.possible_agents}
             try:
                 env.reset(seed=100 + ep)
-                sim = env._sim
-                advance, spent = sim._advance, [0.0]
-
-                def timed(advance=advance, spent=spent) -> None:
-                    t = clock()
-                    advance()
-                    spent[0] += clock() - t
-
-                sim._advance = timed
+                sim = env.simulation
+                sim.sumo_seconds = 0.0  # the adapter times SUMO's own steps
                 t, n, present = clock(), 0, 0
                 while env.agents:
                     env.step(act)
                     n += 1
                     present += len(env.snapshot.vehicles) - (EMS_ID in env.snapshot.vehicles)
                 per[p]["rates"].append(n / (clock() - t))
-                per[p]["sumo_us"].append(1e6 * spent[0] / n)
+                per[p]["sumo_us"].append(1e6 * sim.sumo_seconds / n)
                 per[p]["cavs"].append(present / n)
             finally:
                 env.close()

@@ -134,7 +134,7 @@ class RewardConfig:
     # or free_speed with "free_flow", once gone). The default, NO_EMS_RANGE, cuts nothing: the
     # paper's, every CAV shares v_ev. With several CAVs a short range credits the EMS
     # vehicle's speed to the CAVs that can affect it.
-    ems_range: float = field(default=1e6, metadata=_rng(0.0, 1e6, lo_open=True))
+    ems_range: float = field(default=NO_EMS_RANGE, metadata=_rng(0.0, NO_EMS_RANGE, lo_open=True))
 
 
 # A start coordinate is a fixed value (m) or a [low, high] range sampled uniformly per episode.

@@ -221,6 +221,12 @@ class EmsCorridorEnv(ParallelEnv):
         return self._files
 
     @property
+    def simulation(self) -> SumoSimulation | None:
+        """The simulation adapter (None before the first reset), for benchmarks and tools that
+        drive SUMO around the env; stepping it directly puts the env's episode out of step."""
+        return self._sim
+
+    @property
     def snapshot(self) -> Snapshot | None:
         """The latest snapshot (read-only facts of the current step)."""
         return self._snapshot
@@ -346,7 +352,6 @@ class EmsCorridorEnv(ParallelEnv):
         self._steps += 1
         if snap.collisions:
             self._collisions += len(snap.collisions)
-            self._info_dirty = True
         if self.record:
             self.episode_snapshots.append(snap)
         self._log_signals.append(snap.signals)
@@ -373,7 +378,6 @@ class EmsCorridorEnv(ParallelEnv):
             for vid in passed:
                 self._t_pass[vid] = snap.time
                 self._pending.remove(vid)
-                self._info_dirty = True
         agents = self.agents
         observe, nu, v_free = self._observe_vid, self._nu, self._v_free
         obs = {}
@@ -390,10 +394,7 @@ class EmsCorridorEnv(ParallelEnv):
         truncated = self._steps >= self._horizon and not cleared
         terminations = dict.fromkeys(agents, cleared)
         truncations = dict.fromkeys(agents, truncated)
-        if self._info_fast and len(snap.vehicles) == self._info_n and not self._info_dirty:
-            infos = self._info_cache  # nothing an info holds has changed
-        else:
-            infos = self._infos(snap)
+        infos = self._infos(snap)
         if cleared or truncated:
             self.agents = []
             summary = self.episode_summary()
@@ -440,11 +441,6 @@ class EmsCorridorEnv(ParallelEnv):
         if key != self._info_key:
             self._info_key = key
             self._info_cache = self._build_infos(present, key[1])
-        # The step's shortcut (placed CAVs, all there from t0): infos can change only when the
-        # count of tracked vehicles present does, or at a passage or collision (dirty).
-        self._info_fast = not self._penetration and self._sim.tracked_complete
-        self._info_n = len(present)
-        self._info_dirty = False
         return self._info_cache
 
     def _build_infos(self, present, passed: bool) -> dict[str, dict[str, Any]]:

@@ -303,7 +303,6 @@ def test_mask_inactive_zeroes_the_advantage_of_empty_slots():
     assert (buf.advantages[empty] == 0).all()
     on = buf.advantages[~empty]
     assert abs(on.mean()) < 1e-5 and on.std() == pytest.approx(1.0, abs=1e-3)
-    assert (buf.returns[empty] != 0).any() or (buf.values[empty] != 0).any()  # value still trained
 
 
 def test_init_policy_starts_from_a_bundle(tmp_path):

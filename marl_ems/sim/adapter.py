@@ -12,6 +12,7 @@ import math
 import os
 import sys
 import tempfile
+import time
 import weakref
 from collections.abc import Mapping
 from pathlib import Path
@@ -164,29 +165,28 @@ class SumoSimulation:
         self._needs_restart = False
         self._state: Path | None = None  # saved empty start state (sim.fast_reset)
         self.last_reset_seeded = False  # whether the last reset restarted SUMO with its seed
+        # Benchmarks: set to 0.0 and step() adds SUMO's own step time to it (s); None: off.
+        self.sumo_seconds: float | None = None
         fd, log = tempfile.mkstemp(prefix="marl_ems_sumo_", suffix=".log")
         os.close(fd)
         self._log = Path(log)
-        self._det_ids = tuple(files.geometry.detectors)
-        self._det_meta = tuple(files.geometry.detectors[d] for d in self._det_ids)
-        self._tls = tuple(it.tls_id for it in files.geometry.intersections)
-        self._tls_link = tuple(it.link_indices[0] for it in files.geometry.intersections)
-        self._lane_x0 = files.geometry.lane_x0
-        # lane id -> (x of lane position 0, lane index); other lanes are added when first seen.
+        # Corridor lane id -> (x of lane position 0, lane index); others added when first seen.
         self._lane_info: dict[str, tuple[float, int]] = {
-            lane: (x0, _lane_index(lane)) for lane, x0 in self._lane_x0.items()
+            lane: (x0, _lane_index(lane)) for lane, x0 in files.geometry.lane_x0.items()
         }
-        self._corridor_lanes = tuple(self._lane_x0)
-        self._loops = tuple(
-            (d, k, lane) for d, (k, lane) in zip(self._det_ids, self._det_meta, strict=True)
-        )
-        # (intersection, ((loop id, lane), ...)): loops grouped by their intersection
+        self._corridor_lanes = tuple(self._lane_info)
+        # (intersection, ((loop id, lane), ...)): the stop-line loops grouped by intersection
+        dets = files.geometry.detectors  # loop id -> (intersection, lane)
         self._loops_at = tuple(
-            (k, tuple((d, lane) for d, kk, lane in self._loops if kk == k))
-            for k in sorted({kk for _, kk, _ in self._loops})
+            (k, tuple((d, lane) for d, (kk, lane) in dets.items() if kk == k))
+            for k in sorted({k for k, _ in dets.values()})
         )
         self._loops_read = self._loops_at
-        self._tls_pairs = tuple(zip(self._tls, self._tls_link, strict=True))
+        # (signal id, link index of the corridor's through movement) per intersection
+        self._tls_pairs = tuple(
+            (it.tls_id, it.link_indices[0]) for it in files.geometry.intersections
+        )
+        self._tls_phases: dict[str, list[float]] = {}  # phase durations, read at the first start
         # Stop-line loops of an intersection red in the previous and this step cannot see a
         # crossing (vehicles obey red; a bluelight EMS vehicle may not), so they are not read.
         self._skip_red = cfg.vehicles.ems_mode != "bluelight"
@@ -305,15 +305,22 @@ class SumoSimulation:
             self._steps = 0
             c.simulationStep()  # inserts the standing queues; they move from the next step on
             if subscribe:
-                self._subscribe(plan)
+                self._subscribe()
             self._bind()
+            # Per-episode read state: signals re-read at their switch times, every loop until
+            # read_crossings_at says less, subscriptions read while a tracked vehicle is about.
+            n_tls = len(self._tls_pairs)
+            self._signal_cache: list[str] = [""] * n_tls
+            self._signal_valid_until = [-1.0] * n_tls
+            self._signals_until = -1.0
+            self._signals_now: tuple[str, ...] = ()
+            self._prev_signals: tuple[str, ...] = ()
+            self._loops_read = self._loops_at
             self._tracked_alive = True
             self._all_seen = False
-            self._loops_read = self._loops_at  # every loop until read_crossings_at says less
             snap = self._read()
             # Only if every tracked vehicle was inserted at t0 can an empty read mean "all gone".
             self._all_seen = subscribe and len(snap.vehicles) == len(self._tracked)
-            self._n_tracked_t0 = len(self._tracked)
             return snap
         except self._exc_types as e:
             self._needs_restart = True
@@ -326,8 +333,10 @@ class SumoSimulation:
         c = self._conn
         for k, it in enumerate(self.geometry.intersections):
             offset = self.cfg.signals.offset_2 if k == 1 else 0.0
-            phases = c.trafficlight.getAllProgramLogics(it.tls_id)[0].phases
-            durations = [p.duration for p in phases]
+            durations = self._tls_phases.get(it.tls_id)
+            if durations is None:  # fixed-time plans: the same in every episode
+                phases = c.trafficlight.getAllProgramLogics(it.tls_id)[0].phases
+                durations = self._tls_phases[it.tls_id] = [p.duration for p in phases]
             cycle = sum(durations)
             # Time into the cycle (counted from the corridor green onset) at t0.
             into = (-offset) % cycle
@@ -338,7 +347,7 @@ class SumoSimulation:
             c.trafficlight.setPhase(it.tls_id, p)
             c.trafficlight.setPhaseDuration(it.tls_id, durations[p] - into)
 
-    def _subscribe(self, plan: StartPlan) -> None:
+    def _subscribe(self) -> None:
         for vid in self._tracked:
             if vid.startswith("cav_"):
                 self._subscribe_cav(vid)
@@ -349,7 +358,7 @@ class SumoSimulation:
     def tracked_complete(self) -> bool:
         """Every tracked vehicle of the start state was in the network from t0 on and none was
         added since (promote): the tracked set can then only shrink."""
-        return self._all_seen and len(self._tracked) == self._n_tracked_t0
+        return self._all_seen
 
     def read_crossings_at(self, intersections: tuple[int, ...] | None) -> None:
         """Read the stop-line loops of these corridor intersections only (None: all, the
@@ -372,6 +381,7 @@ class SumoSimulation:
             raise SimulationError(self._explain(f"SUMO failed to make {vid} a CAV", e)) from None
         self._tracked += (vid,)
         self._tracked_alive = True
+        self._all_seen = False  # the tracked set grew: an empty read no longer means "all gone"
 
     def _subscribe_cav(self, vid: str) -> None:
         r = self.cfg.agents.sensor_range
@@ -406,7 +416,12 @@ class SumoSimulation:
                 v = state.speed + a * self._dt
                 self._set_speed(vid, v if v > 0.0 else 0.0)
                 self._commanded.add(vid)
-            self._advance()
+            if self.sumo_seconds is None:
+                self._advance()
+            else:
+                t = time.perf_counter()
+                self._advance()
+                self.sumo_seconds += time.perf_counter() - t
             return self._read()
         except self._exc_types as e:
             self._needs_restart = True
@@ -423,11 +438,6 @@ class SumoSimulation:
         self._get_loop = c.inductionloop.getVehicleData
         self._get_tls = c.trafficlight.getRedYellowGreenState
         self._get_next_switch = c.trafficlight.getNextSwitch
-        self._signal_cache: list[str] = [""] * len(self._tls)
-        self._signal_valid_until = [-1.0] * len(self._tls)
-        self._signals_until = -1.0
-        self._signals_now: tuple[str, ...] = ()
-        self._prev_signals: tuple[str, ...] = ()
         self._get_teleports = c.simulation.getStartingTeleportNumber
         self._get_arrived = c.simulation.getArrivedIDList
         self._get_departed = c.simulation.getDepartedIDList
@@ -535,8 +545,7 @@ class SumoSimulation:
         out = []
         speed, pos = self._get_speed, self._get_lane_pos
         for lane_id in self._corridor_lanes:
-            x0 = self._lane_x0[lane_id]
-            lane = int(lane_id.rsplit("_", 1)[1])
+            x0, lane = self._lane_info[lane_id]
             for vid in self._get_lane_vehicles(lane_id):
                 out.append((vid, x0 - pos(vid), lane, speed(vid)))
         return tuple(out)
