@@ -88,10 +88,11 @@ class SimConfig:
     step_length: float = field(default=0.5, metadata=_rng(0.0, 5.0, lo_open=True))  # s
     horizon: int = field(default=600, metadata=_rng(1, 100000))  # steps
     end_on_clear: bool = True  # terminate once the EMS vehicle and every CAV have passed
-    # Reset by reloading a state saved right after SUMO's first start (~1.5 ms) instead of
-    # restarting SUMO with a new --seed (~6 ms). SUMO's random streams then run on across
-    # episodes, so an episode can be repeated only as part of its run (infos sumo_seed = -1);
-    # the run as a whole stays deterministic. For training; evaluation always restarts.
+    # Reset by reloading a state saved right after SUMO's first start (~3 ms a reset in
+    # marl-ems bench) instead of restarting SUMO with a new --seed (8-9 ms). SUMO's random
+    # streams then run on across episodes, so an episode can be repeated only as part of its
+    # run (infos sumo_seed = -1); the run as a whole stays deterministic. For training;
+    # seeded resets and evaluation always restart.
     fast_reset: bool = False
 
 

@@ -10,7 +10,7 @@ scenario_overrides:
   # passing keeps the episode, and that income, going (seen: T_cav 55-63 s in training).
   sim.end_on_clear: false
   sim.horizon: 240
-  # Reset by reloading SUMO's saved empty state (~2.5 ms instead of ~7 ms a reset; SUMO's
+  # Reset by reloading SUMO's saved empty state (~3 ms instead of 8-9 ms, marl-ems bench; SUMO's
   # random streams run on across a worker's episodes, the run stays deterministic).
   sim.fast_reset: true
   # With fixed episodes a CAV that leaves the network would earn 0 from then on while one that
