@@ -41,12 +41,9 @@ def _layers(params: dict[str, np.ndarray], prefix: str) -> list[tuple[np.ndarray
 
 
 class NumpyActorCritic:
-    """The SB3 MlpPolicy forward pass (tanh hidden layers) in float32 numpy.
-
-    The policy and value MLPs are fused into one network with block-diagonal weights, so a
-    step costs 4 matrix products instead of 8 (numpy's per-call overhead dominates at this
-    size): hidden state [pi | vf], heads [mean | value].
-    """
+    """The SB3 MlpPolicy forward pass (tanh hidden layers, diagonal Gaussian) in float32 numpy:
+    the action mean per step in rollout workers and evaluation, values and log-probabilities
+    batched over a rollout."""
 
     def __init__(self, params: dict[str, np.ndarray]):
         p = {k: np.asarray(v, dtype=np.float32) for k, v in params.items()}
@@ -55,23 +52,6 @@ class NumpyActorCritic:
         self.action_w, self.action_b = p["action_net.weight"], p["action_net.bias"]
         self.value_w, self.value_b = p["value_net.weight"], p["value_net.bias"]
         self.log_std = p["log_std"]
-        self.fused = len(self.pi) == len(self.vf)
-        if self.fused:
-            self.layers = []
-            for i, ((wp, bp), (wv, bv)) in enumerate(zip(self.pi, self.vf, strict=True)):
-                if i == 0:
-                    w = np.concatenate([wp, wv], axis=0)  # both read the observation
-                else:
-                    w = np.zeros((wp.shape[0] + wv.shape[0], wp.shape[1] + wv.shape[1]), np.float32)
-                    w[: wp.shape[0], : wp.shape[1]] = wp
-                    w[wp.shape[0] :, wp.shape[1] :] = wv
-                self.layers.append((np.ascontiguousarray(w.T), np.concatenate([bp, bv])))
-            n_pi, n_a = self.pi[-1][0].shape[0], self.action_w.shape[0]
-            head = np.zeros((n_pi + self.vf[-1][0].shape[0], n_a + 1), np.float32)
-            head[:n_pi, :n_a] = self.action_w.T
-            head[n_pi:, n_a:] = self.value_w.T
-            self.head = (head, np.concatenate([self.action_b, self.value_b]))
-            self.n_actions = n_a
 
     @staticmethod
     def _mlp(x: np.ndarray, layers) -> np.ndarray:
@@ -85,24 +65,10 @@ class NumpyActorCritic:
     def value(self, obs: np.ndarray) -> np.ndarray:
         return (self._mlp(obs, self.vf) @ self.value_w.T + self.value_b)[:, 0]
 
-    def mean_and_value(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        if not self.fused:
-            return self.mean(obs), self.value(obs)
-        x = obs
-        for w_t, b in self.layers:
-            x = np.tanh(x @ w_t + b)
-        out = x @ self.head[0] + self.head[1]
-        return out[:, : self.n_actions], out[:, self.n_actions]
-
-    def sample(
-        self, obs: np.ndarray, rng: np.random.Generator
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(actions, log-probs, values) as SB3's DiagGaussian policy would give them."""
-        mean, value = self.mean_and_value(obs)
-        noise = rng.standard_normal(mean.shape, dtype=np.float32)
-        actions = mean + np.exp(self.log_std) * noise
-        log_prob = (-0.5 * noise**2 - self.log_std - 0.5 * np.log(2 * np.pi)).sum(axis=1)
-        return actions.astype(np.float32), log_prob.astype(np.float32), value.astype(np.float32)
+    def log_prob(self, noise: np.ndarray) -> np.ndarray:
+        """Log-probability of the actions mean + exp(log_std) * noise, summed over the last
+        (action) axis, as SB3's DiagGaussianDistribution gives it."""
+        return (-0.5 * noise**2 - self.log_std - 0.5 * np.log(2 * np.pi)).sum(axis=-1)
 
 
 # --- bundles -------------------------------------------------------------------------------

@@ -47,9 +47,12 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
         n = len(agents)
         obs_dim = env.observation_space(agents[0]).shape[0]
         rng = np.random.default_rng(noise_seed)
-        obs_d, infos = env.reset(seed=env_seed)
-        active = [infos[a]["active"] for a in agents]
-        obs = np.stack([obs_d[a] for a in agents])
+
+        def new_episode(seed: int | None = None) -> tuple[np.ndarray, list[bool]]:
+            obs_d, infos = env.reset(seed=seed)
+            return np.stack([obs_d[a] for a in agents]), [infos[a]["active"] for a in agents]
+
+        obs, active = new_episode(env_seed)
         is_start = np.ones(n, dtype=np.float32)
         not_start = np.zeros(n, dtype=np.float32)
         start = is_start
@@ -112,15 +115,13 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
                 out.episodes.append(
                     {"r": ep_sum / n, "l": ep_len, **infos[agents[0]]["episode_summary"]}
                 )
-                obs_d, infos = env.reset()
-                active = [infos[a]["active"] for a in agents]
-                obs = np.stack([obs_d[a] for a in agents])
+                obs, active = new_episode()
                 start = is_start
                 ep_sum = 0.0
                 ep_len = 0
             flat = out.obs.reshape(n_steps * n, obs_dim)
             out.values[:] = net.value(flat).reshape(n_steps, n)
-            out.log_probs[:] = (-0.5 * noise**2 - net.log_std - 0.5 * np.log(2 * np.pi)).sum(axis=2)
+            out.log_probs[:] = net.log_prob(noise)
             for t, term_obs in terminal:
                 out.terminal_values[t] = net.value(term_obs)
             out.last_obs, out.last_episode_start = obs, start

@@ -319,3 +319,28 @@ def test_init_policy_starts_from_a_bundle(tmp_path):
     wrong = short_cfg(init_policy=shipped, **{"ppo.net_arch": [16, 16]})
     with pytest.raises(ValueError, match="do not fit"):
         train(wrong, tmp_path / "wrong", progress=False)
+
+
+def test_numpy_policy_matches_sb3s_torch_policy():
+    """Rollout workers act, and values and log-probs are computed, with the numpy copy: it must
+    give what SB3's own policy gives for the same weights."""
+    import gymnasium
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    from marl_ems.policy import NumpyActorCritic
+
+    torch.manual_seed(0)
+    box = gymnasium.spaces.Box(-3.0, 3.0, (10,), np.float32)
+    act = gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    pol = ActorCriticPolicy(box, act, lambda _: 3e-4, net_arch={"pi": [32, 32, 32], "vf": [32, 32, 32]},
+                            activation_fn=torch.nn.Tanh, log_std_init=-0.3)  # fmt: skip
+    net = NumpyActorCritic({k: v.detach().numpy() for k, v in pol.state_dict().items()})
+    obs = np.random.default_rng(1).uniform(-1, 1, (64, 10)).astype(np.float32)
+    noise = np.random.default_rng(2).standard_normal((64, 1)).astype(np.float32)
+    actions = net.mean(obs) + np.exp(net.log_std) * noise
+    with torch.no_grad():
+        values, log_prob, _ = pol.evaluate_actions(torch.as_tensor(obs), torch.as_tensor(actions))
+        mean = pol.get_distribution(torch.as_tensor(obs)).distribution.mean
+    np.testing.assert_allclose(net.mean(obs), mean.numpy(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(net.value(obs), values.numpy()[:, 0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(net.log_prob(noise), log_prob.numpy(), rtol=1e-5, atol=1e-5)
