@@ -190,8 +190,11 @@ def make_model(tcfg: TrainConfig, workers):
     return model
 
 
-def collect(model, workers, norm: RunningReturnNorm | None) -> tuple[list[dict[str, Any]], float]:
-    """Fill the model's rollout buffer from the workers and compute advantages."""
+def collect(
+    model, workers, norm: RunningReturnNorm | None, mask_inactive: bool = False
+) -> tuple[list[dict[str, Any]], float]:
+    """Fill the model's rollout buffer from the workers and compute advantages (with
+    ``mask_inactive``, normalized here over the active samples, empty slots' set to 0)."""
     import torch
     from stable_baselines3.common.utils import obs_as_tensor
 
@@ -222,7 +225,7 @@ def collect(model, workers, norm: RunningReturnNorm | None) -> tuple[list[dict[s
     with torch.no_grad():
         last_values = model.policy.predict_values(obs_as_tensor(last_obs, model.device))
     buf.compute_returns_and_advantage(last_values=last_values, dones=last_start)
-    if not model.normalize_advantage:  # ppo.mask_inactive
+    if mask_inactive:  # the model was built with normalize_advantage=False for this
         active = cat("active")
         adv = buf.advantages
         on = adv[active]
@@ -516,7 +519,7 @@ def train(
             sw_means = _shockwave_reference(scfg, tcfg, run)
         while model.num_timesteps < tcfg.total_steps:
             steps_before = model.num_timesteps
-            episodes, t_collect = collect(model, workers, norm)
+            episodes, t_collect = collect(model, workers, norm, tcfg.ppo.mask_inactive)
             model._update_current_progress_remaining(model.num_timesteps, tcfg.total_steps)
             t_train = time.perf_counter()
             model.train()

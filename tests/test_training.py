@@ -294,7 +294,7 @@ def test_mask_inactive_zeroes_the_advantage_of_empty_slots():
     try:
         model = make_model(tcfg, workers)
         assert not model.normalize_advantage
-        collect(model, workers, None)
+        collect(model, workers, None, mask_inactive=True)
     finally:
         workers.close()
     buf = model.rollout_buffer
