@@ -207,14 +207,8 @@ def _controller(name: str):
     from marl_ems.controllers import make_controller
 
     cache = _WORKER["controllers"]
-    if name not in cache:
-        loaded = _WORKER.get("policies", {}).get(name)
-        if loaded is not None:  # read and checked by the parent: no torch import here
-            from marl_ems.policy import LearnedController
-
-            cache[name] = LearnedController.from_params(*loaded, name[3:])
-        else:
-            cache[name] = make_controller(name)
+    if name not in cache:  # bundles come read and checked by the parent: no torch here
+        cache[name] = make_controller(name, _WORKER["policies"])
     return cache[name]
 
 

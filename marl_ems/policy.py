@@ -162,19 +162,16 @@ class LearnedController(Controller):
     """A bundle behind the Controller interface: the deterministic action (the Gaussian's
     mean) for every CAV slot, one batched forward pass per step."""
 
-    def __init__(self, folder: str | os.PathLike):
-        params, self.meta = load_bundle(folder)
+    def __init__(
+        self,
+        folder: str | os.PathLike,
+        loaded: tuple[dict[str, np.ndarray], dict[str, Any]] | None = None,
+    ):
+        """``loaded``: the bundle as ``load_bundle(folder)`` returned it, when it was already
+        read (e.g. by a parent process, so a worker needs no torch)."""
+        params, self.meta = loaded if loaded is not None else load_bundle(folder)
         self.net = NumpyActorCritic(params)
         self.name = f"rl:{Path(folder).name}"
-
-    @classmethod
-    def from_params(
-        cls, params: dict[str, np.ndarray], meta: dict[str, Any], folder: str | os.PathLike
-    ) -> LearnedController:
-        """From a bundle already read by ``load_bundle`` (e.g. in a parent process)."""
-        self = cls.__new__(cls)
-        self.meta, self.net, self.name = meta, NumpyActorCritic(params), f"rl:{Path(folder).name}"
-        return self
 
     def act(self, observations: dict[str, np.ndarray]) -> Actions:
         agents = list(observations)

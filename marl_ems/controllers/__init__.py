@@ -21,8 +21,9 @@ SIMULATED = (
 )  # plus rl:PATH; "oracle" is analytic (marl_ems.oracle)
 
 
-def make_controller(name: str) -> Controller:
-    """A controller by name: ``idle``, ``shockwave`` or ``rl:PATH`` (a policy bundle)."""
+def make_controller(name: str, policies: dict[str, tuple] | None = None) -> Controller:
+    """A controller by name: ``idle``, ``shockwave`` or ``rl:PATH`` (a policy bundle;
+    ``policies`` may hold it already read by ``load_bundle``, keyed by name)."""
     if name == "idle":
         return IdleController()
     if name == "shockwave":
@@ -32,7 +33,7 @@ def make_controller(name: str) -> Controller:
     if name.startswith("rl:"):
         from marl_ems.policy import LearnedController  # torch only when a policy is used
 
-        return LearnedController(name[3:])
+        return LearnedController(name[3:], (policies or {}).get(name))
     raise ValueError(
         f"unknown controller '{name}'; known: idle, shockwave, platoon_split, oracle, rl:PATH"
     )
