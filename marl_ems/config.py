@@ -114,6 +114,10 @@ class AgentConfig:
     placement: Literal["spaced", "placed", "penetration"] = "spaced"
     placed: tuple[Setting, ...] = ()  # (lane, x) pairs: lane 0 right, 1 left; x in m
     penetration: float = field(default=0.0, metadata=_rng(0.0, 1.0))
+    # Append a one-hot of the agent slot (num_cavs features) to every observation, so a shared
+    # policy can tell placed CAVs apart (off: the paper's observation; measured in
+    # train/policies/paper_1x2_2cav.notes.md).
+    slot_indicator: bool = False
 
 
 NO_EMS_RANGE = 1e6  # m: reward.ems_range that cuts nothing

@@ -50,6 +50,9 @@ of stop line 1 (negative: downstream of it), the same coordinate as x_a and d.
 | 9   | ems_in_range | 1 if abs(p_cav - p_ev) < v2v_range, else 0      |                  | {0, 1} |
 
 No leader within sensor range reads as (v_lead, h_lead) = (1, 1); no follower as (0, 1).
+With ``agents.slot_indicator`` a one-hot of the agent slot follows (``slot_0 .. slot_{n-1}``,
+{0, 1}; ``env.observation_features`` names them all), zero like the rest while a slot is
+inactive. Off by default (the paper's observation).
 
 ## Rewards
 
@@ -105,7 +108,13 @@ from pettingzoo import ParallelEnv
 
 from marl_ems.config import ConfigError, ScenarioConfig, load_scenario
 from marl_ems.network import ScenarioFiles, build_scenario
-from marl_ems.observations import OBS_HIGH, OBS_LOW, ZERO_OBS, make_observer
+from marl_ems.observations import (
+    OBS_HIGH,
+    OBS_LOW,
+    ZERO_OBS,
+    make_observer,
+    observation_features,
+)
 from marl_ems.rewards import cav_reward
 from marl_ems.sim import Snapshot, SumoSimulation
 from marl_ems.start_state import EMS_ID, StartPlan, cav_id, plan_start
@@ -180,8 +189,21 @@ class EmsCorridorEnv(ParallelEnv):
         n = self.cfg.agents.num_cavs
         self.possible_agents = [cav_id(i) for i in range(n)]
         self.agents = self.possible_agents[:]
-        self._obs_space = gymnasium.spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
         self._observe_vid = make_observer(self.cfg)
+        self._zero_obs = ZERO_OBS
+        self._onehot: dict[str, np.ndarray] | None = None
+        if self.cfg.agents.slot_indicator:
+            # one-hot slot features after the paper's ten (zero, like the rest, while inactive)
+            low = np.concatenate((OBS_LOW, np.zeros(n, np.float32)))
+            high = np.concatenate((OBS_HIGH, np.ones(n, np.float32)))
+            self._obs_space = gymnasium.spaces.Box(low, high, dtype=np.float32)
+            eye = np.eye(n, dtype=np.float32)
+            self._onehot = {a: eye[i] for i, a in enumerate(self.possible_agents)}
+            self._zero_obs = np.zeros(len(OBS_LOW) + n, dtype=np.float32)
+            self._zero_obs.flags.writeable = False
+        else:
+            self._obs_space = gymnasium.spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
+        self.observation_features = observation_features(self.cfg)
         # Constants the per-step path reads, bound once.
         self._max_accel = self.cfg.agents.max_accel
         self._nu = self.cfg.reward
@@ -305,7 +327,12 @@ class EmsCorridorEnv(ParallelEnv):
 
     def _observe(self, snap: Snapshot, agent: str) -> np.ndarray:
         vid = self._vid[agent]
-        return self._observe_vid(snap, vid) if vid is not None else ZERO_OBS
+        if vid is None:
+            return self._zero_obs
+        o = self._observe_vid(snap, vid)
+        if o is ZERO_OBS:
+            return self._zero_obs
+        return o if self._onehot is None else np.concatenate((o, self._onehot[agent]))
 
     def _assign_inflow_cavs(self, snap: Snapshot) -> None:
         """Penetration mode: each vehicle entering with the inflow is a CAV with probability p
@@ -380,15 +407,19 @@ class EmsCorridorEnv(ParallelEnv):
                 self._pending.remove(vid)
         agents = self.agents
         observe, nu, v_free = self._observe_vid, self._nu, self._v_free
+        zero_obs, onehot = self._zero_obs, self._onehot
         obs = {}
         rewards = {}
         vehicles = snap.vehicles
         for a in agents:
             vid = vids[a]
             if vid is None or (vid not in vehicles and self._zero_after_exit):
-                obs[a], rewards[a] = ZERO_OBS, 0.0  # no CAV (yet, or any more): nothing to do
+                obs[a], rewards[a] = zero_obs, 0.0  # no CAV (yet, or any more): nothing to do
                 continue
-            obs[a] = observe(snap, vid)
+            o = observe(snap, vid)
+            if onehot is not None:
+                o = zero_obs if o is ZERO_OBS else np.concatenate((o, onehot[a]))
+            obs[a] = o
             rewards[a] = cav_reward(snap, vid, nu, v_free)
         cleared = self._end_on_clear and not self._pending
         truncated = self._steps >= self._horizon and not cleared

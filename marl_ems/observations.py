@@ -44,6 +44,15 @@ ZERO_OBS = np.zeros(len(OBS_FEATURES), dtype=np.float32)
 ZERO_OBS.flags.writeable = False
 
 
+def observation_features(cfg: ScenarioConfig) -> tuple[str, ...]:
+    """The env's observation features in order: the ten above, then with
+    ``agents.slot_indicator`` a one-hot of the agent slot (``slot_0 .. slot_{n-1}``)."""
+    n = cfg.agents.num_cavs
+    return OBS_FEATURES + (
+        tuple(f"slot_{i}" for i in range(n)) if cfg.agents.slot_indicator else ()
+    )
+
+
 def make_observer(cfg: ScenarioConfig) -> Callable[[Snapshot, str], np.ndarray]:
     """``observe`` with the config's constants bound once: the env calls it per CAV per step."""
     inv_vs = 1.0 / cfg.vehicles.ems_speed

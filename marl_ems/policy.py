@@ -83,9 +83,13 @@ def _sha256(path: Path) -> str:
 
 
 def export_bundle(
-    state_dict: dict[str, Any], folder: str | os.PathLike, meta: dict[str, Any]
+    state_dict: dict[str, Any],
+    folder: str | os.PathLike,
+    meta: dict[str, Any],
+    features: tuple[str, ...] = OBS_FEATURES,
 ) -> Path:
-    """Write a bundle atomically (a temp folder renamed into place)."""
+    """Write a bundle atomically (a temp folder renamed into place). ``features``: the env's
+    observation features (``observation_features(cfg)``), the paper's ten by default."""
     import torch
 
     folder = Path(folder)
@@ -107,9 +111,9 @@ def export_bundle(
             "action": "mean of a diagonal Gaussian, clipped to [-1, 1] x agents.max_accel",
         },
         "observation": {
-            "features": list(OBS_FEATURES),
-            "low": OBS_LOW.tolist(),
-            "high": OBS_HIGH.tolist(),
+            "features": list(features),
+            "low": OBS_LOW.tolist() + [0.0] * (len(features) - len(OBS_LOW)),
+            "high": OBS_HIGH.tolist() + [1.0] * (len(features) - len(OBS_HIGH)),
             "scaling": f"speeds / vehicles.ems_speed, gaps / agents.sensor_range, x / {POSITION_SCALE_M} m",
             "normalization": "none beyond the env's fixed scaling",
         },
@@ -172,11 +176,20 @@ class LearnedController(Controller):
         params, self.meta = loaded if loaded is not None else load_bundle(folder)
         self.net = NumpyActorCritic(params)
         self.name = f"rl:{Path(folder).name}"
+        self._in_dim = int(self.net.pi[0][0].shape[1])
 
     def act(self, observations: dict[str, np.ndarray]) -> Actions:
         agents = list(observations)
         if not agents:
             return {}
-        mean = self.net.mean(np.stack([observations[a] for a in agents]))
+        x = np.stack([observations[a] for a in agents])
+        if x.shape[1] != self._in_dim:
+            feats = self.meta.get("observation", {}).get("features", [])
+            raise ValueError(
+                f"{self.name} takes {self._in_dim} observation features ({', '.join(feats)}), "
+                f"the env gives {x.shape[1]}: evaluate it on the scenario settings it was trained "
+                "with (agents.slot_indicator, agents.num_cavs)"
+            )
+        mean = self.net.mean(x)
         mean = np.clip(mean, -1.0, 1.0).astype(np.float32)
         return {a: mean[i] for i, a in enumerate(agents)}

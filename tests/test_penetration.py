@@ -124,3 +124,26 @@ def test_penetration_with_sampled_start_ranges(make_env):
                    x_a=[-195.0, 50.0], d=[8.5, 61.0])  # fmt: skip
     _, infos = env.reset(seed=0)
     assert 8.5 <= infos["cav_0"]["d"] <= 61.0
+
+
+def test_slot_indicator_appends_a_one_hot_of_the_slot(make_env):
+    start = {"x_a": 23.5, "d": 16.0}
+    plain = make_env("paper_1x2", num_cavs=2, end_on_clear=False, horizon=400)
+    plain_obs, _ = plain.reset(seed=3, options=start)
+    plain.close()  # one libsumo per process
+    env = make_env("paper_1x2", num_cavs=2, slot_indicator=True, end_on_clear=False, horizon=400)
+    assert env.observation_features[-2:] == ("slot_0", "slot_1")
+    assert env.observation_space("cav_0").shape == (12,)
+    obs, _ = env.reset(seed=3, options=start)
+    assert obs["cav_0"][10:].tolist() == [1.0, 0.0] and obs["cav_1"][10:].tolist() == [0.0, 1.0]
+    for a in env.possible_agents:  # the paper's ten features are unchanged
+        assert np.array_equal(obs[a][:10], plain_obs[a])
+        assert env.observation_space(a).contains(obs[a])
+    gone = False
+    while env.agents:
+        obs, rew, _, _, infos = env.step(dict.fromkeys(env.agents))
+        for a, info in infos.items():
+            if not info["active"]:  # a CAV that has left: all twelve features zero
+                gone = True
+                assert obs[a].shape == (12,) and not obs[a].any() and rew[a] == 0.0
+    assert gone

@@ -86,6 +86,14 @@ def test_bundle_loads_and_evaluates(short_run, tmp_path):
     assert all(np.isfinite(r["T_ev"]) for r in rows)
 
 
+def test_bundle_on_an_env_with_other_features_is_a_clear_error(short_run):
+    _, bundle = short_run
+    ctrl = LearnedController(bundle)
+    with pytest.raises(ValueError, match="takes 10 observation features"):
+        ctrl.act({"cav_0": np.zeros(12, dtype=np.float32)})
+    assert ctrl.act({"cav_0": np.zeros(10, dtype=np.float32)})["cav_0"].shape == (1,)
+
+
 def test_same_seed_same_weights(tmp_path):
     a = train(short_cfg(total_steps=2048), tmp_path / "a", progress=False)
     b = train(short_cfg(total_steps=2048), tmp_path / "b", progress=False)
