@@ -298,6 +298,9 @@ class EmsCorridorEnv(ParallelEnv):
             a: (a if not np.isnan(x) else None) for a, x in self._x_a_of.items()
         }
         self._next_slot = sum(v is not None for v in self._vid.values())
+        # (slot, SUMO id) of every slot that holds a vehicle, in slot order: the per-step loops
+        # visit these, not all slots (most of 64 penetration slots are empty or done).
+        self._assigned: list[tuple[str, str]] = [(a, v) for a, v in self._vid.items() if v]
         self._overflow = self._plan.overflow
         # Infos are rebuilt only when a fact in them changes (see _infos).
         self._info_key: tuple | None = None
@@ -348,6 +351,7 @@ class EmsCorridorEnv(ParallelEnv):
             agent = self.possible_agents[self._next_slot]
             self._next_slot += 1
             self._vid[agent] = vid
+            self._assigned.append((agent, vid))
             self._pending.append(vid)
             self._sim.promote(vid)
 
@@ -362,12 +366,8 @@ class EmsCorridorEnv(ParallelEnv):
         # Hot path (the env's cost next to SUMO's step): constants bound at construction,
         # plain-float clipping, one pass over the agents.
         limit = self._max_accel
-        vids = self._vid
         accel: dict[str, float | None] = {}
-        for a in self.agents:
-            vid = vids[a]
-            if vid is None:
-                continue
+        for a, vid in self._assigned:
             act = actions.get(a)
             if act is None:
                 accel[vid] = None
@@ -408,14 +408,14 @@ class EmsCorridorEnv(ParallelEnv):
         agents = self.agents
         observe, nu, v_free = self._observe_vid, self._nu, self._v_free
         zero_obs, onehot = self._zero_obs, self._onehot
-        obs = {}
-        rewards = {}
+        # Empty slots (no CAV yet, or any more): zero observation and reward.
+        obs = dict.fromkeys(agents, zero_obs)
+        rewards = dict.fromkeys(agents, 0.0)
         vehicles = snap.vehicles
-        for a in agents:
-            vid = vids[a]
-            if vid is None or (vid not in vehicles and self._zero_after_exit):
-                obs[a], rewards[a] = zero_obs, 0.0  # no CAV (yet, or any more): nothing to do
-                continue
+        skip_absent = self._zero_after_exit
+        for a, vid in self._assigned:
+            if skip_absent and vid not in vehicles:
+                continue  # left the network (or enters it next step): nothing to do
             o = observe(snap, vid)
             if onehot is not None:
                 o = zero_obs if o is ZERO_OBS else np.concatenate((o, onehot[a]))
@@ -468,28 +468,38 @@ class EmsCorridorEnv(ParallelEnv):
         # Which tracked vehicles are present: their count says it while the set can only
         # shrink (every CAV there from t0), else the ids themselves.
         who = len(present) if self._sim.tracked_complete else tuple(present)
-        key = (who, EMS_ID in self._t_pass, self._collisions, self._next_slot, self._overflow)
-        if key != self._info_key:
-            self._info_key = key
-            self._info_cache = self._build_infos(present, key[1])
+        shared_key = (EMS_ID in self._t_pass, self._collisions, self._overflow)
+        key = (who, shared_key, self._next_slot)
+        if key == self._info_key:
+            return self._info_cache
+        if self._info_key is None or shared_key != self._info_key[1]:
+            self._info_cache = self._build_infos(present, shared_key[0])
+        else:
+            # Only which vehicles are present (or a slot's vehicle) changed: a new outer dict
+            # with new dicts for the slots that changed; the others' dicts are the same objects.
+            infos = dict(self._info_cache)
+            shared = self._info_shared
+            for a, vid in self._assigned:
+                active = vid in present
+                old = infos[a]
+                if old["active"] is not active or old["sumo_id"] != vid:
+                    infos[a] = {"active": active, "x_a": self._x_a_of[a], "sumo_id": vid,
+                                **shared}  # fmt: skip
+            self._info_cache = infos
+        self._info_key = key
         return self._info_cache
 
     def _build_infos(self, present, passed: bool) -> dict[str, dict[str, Any]]:
         shared = {**self._episode_info, "ems_passed": passed, "collisions": self._collisions}
         if self._penetration:
             shared["cav_overflow"] = self._overflow
-        infos: dict[str, dict[str, Any]] = {}
-        unused = None
-        vids = self._vid
-        for a in self.possible_agents:
-            vid = vids[a]
-            if vid is None:  # slots no CAV has taken yet share one dict (most of 64 slots)
-                if unused is None:
-                    unused = {"active": False, "x_a": math.nan, "sumo_id": None, **shared}
-                infos[a] = unused
-            else:
-                infos[a] = {"active": vid in present, "x_a": self._x_a_of[a], "sumo_id": vid,
-                            **shared}  # fmt: skip
+        self._info_shared = shared
+        unused = {"active": False, "x_a": math.nan, "sumo_id": None, **shared}
+        # slots no CAV has taken yet share one dict (most of 64 slots)
+        infos: dict[str, dict[str, Any]] = dict.fromkeys(self.possible_agents, unused)
+        for a, vid in self._assigned:
+            infos[a] = {"active": vid in present, "x_a": self._x_a_of[a], "sumo_id": vid,
+                        **shared}  # fmt: skip
         return infos
 
     def render(self) -> None:
