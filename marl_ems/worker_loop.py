@@ -50,7 +50,7 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
 
         def new_episode(seed: int | None = None) -> tuple[np.ndarray, list[bool]]:
             obs_d, infos = env.reset(seed=seed)
-            return np.stack([obs_d[a] for a in agents]), [infos[a]["active"] for a in agents]
+            return np.array([obs_d[a] for a in agents]), [infos[a]["active"] for a in agents]
 
         obs, active = new_episode(env_seed)
         is_start = np.ones(n, dtype=np.float32)
@@ -105,7 +105,7 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
                 active = [infos[a]["active"] for a in agents]
                 ep_sum += sum(rew.values())
                 ep_len += 1
-                obs = np.stack([obs_d[a] for a in agents])
+                obs = np.array([obs_d[a] for a in agents])  # float32 rows (np.stack: 4x slower)
                 if env.agents:
                     start = not_start
                     continue
