@@ -26,19 +26,45 @@ def _raw_episode(sim, seed: int, plan, steps: int) -> float:
     return steps / (time.perf_counter() - t)
 
 
-def _raw_rates(cfg, episodes: int) -> list[float]:
+def _raw_rates(cfg, episodes: int, first_seed: int = 10_000) -> list[float]:
     """Raw stepping of ``episodes`` episodes as the env would start them from ``cfg`` (its
     start states, per-episode SUMO seeds), each ``cfg.sim.horizon`` steps."""
     env = EmsCorridorEnv(cfg)
     try:
         rates = []
         for ep in range(episodes):
-            env.reset(seed=10_000 + ep)  # a seeded reset: SUMO restarts with this episode's seed
+            env.reset(seed=first_seed + ep)  # a seeded reset: SUMO restarts with this seed
             rates.append(_raw_episode(env.simulation, env.sumo_seed, env.start_plan,
                                       cfg.sim.horizon))  # fmt: skip
         return rates
     finally:
         env.close()
+
+
+def _raw_rates_child(cfg, episodes: int, first_seed: int, barrier, queue) -> None:
+    barrier.wait()  # every process steps at the same time
+    queue.put(statistics.median(_raw_rates(cfg, episodes, first_seed)))
+
+
+def _raw_parallel_rate(cfg, processes: int, episodes: int) -> float:
+    """Total raw steps/s of ``processes`` SUMOs stepping at once, one per process (as the
+    rollout workers run): what the cores give SUMO alone, without env, policy or update."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    barrier, queue = ctx.Barrier(processes), ctx.Queue()
+    procs = [
+        ctx.Process(
+            target=_raw_rates_child, args=(cfg, episodes, 20_000 + 1000 * i, barrier, queue)
+        )
+        for i in range(processes)
+    ]
+    for p in procs:
+        p.start()
+    rates = [queue.get(timeout=600) for _ in procs]
+    for p in procs:
+        p.join()
+    return sum(rates)
 
 
 def bench_env(
@@ -184,10 +210,19 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
             rows = list(csv.DictReader(fh))
     raw_after = _raw_rates(train_scfg, 10)
     raw = statistics.median(raw_before + raw_after)
+    raw_par = _raw_parallel_rate(train_scfg, workers, 10)
     done = int(rows[-1]["steps"])
     loop = statistics.median(float(r["steps_per_s"]) for r in rows[1:])
+    update = statistics.median(float(r["update_s"]) for r in rows[1:])
+    collect = statistics.median(float(r["collect_s"]) for r in rows[1:])
+    # What sync PPO could reach here if env, policy and resets cost nothing: the workers'
+    # SUMOs at the parallel raw rate, then the measured update while they wait.
+    per_rollout = tcfg.ppo.n_steps * workers  # env steps (one CAV row each in these scenarios)
+    ceiling = per_rollout / (per_rollout / raw_par + update)
     out = {"raw_steps_per_s": raw, "raw_bench_steps_per_s": raw_bench,
-           "train_steps_per_s": done / wall, "train_loop_steps_per_s": loop}  # fmt: skip
+           "raw_parallel_steps_per_s": raw_par, "train_steps_per_s": done / wall,
+           "train_loop_steps_per_s": loop, "update_s": update, "collect_s": collect,
+           "ceiling_steps_per_s": ceiling}  # fmt: skip
     print(f"training benchmark, {scenario}, {workers} workers, {done} steps")
     print(f"  raw libsumo, env benchmark episode   : {raw_bench:8.0f} steps/s   (for reference)")
     print(
@@ -198,6 +233,12 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
         f"  marl-ems train, end to end           : {done / wall:8.0f} steps/s   ({done / wall / raw:.2f}x raw; start-up included)"
     )
     print(f"  marl-ems train, rollout + update loop: {loop:8.0f} steps/s   ({loop / raw:.2f}x raw)")
+    print(f"    per {per_rollout}-step rollout: collect {collect:.3f} s, SB3 update {update:.3f} s "
+          f"(medians over {len(rows) - 1} rollouts)")  # fmt: skip
+    print(f"  raw libsumo, {workers} processes at once   : {raw_par:8.0f} steps/s   "
+          f"({raw_par / raw:.2f}x one core)")  # fmt: skip
+    print(f"  ceiling: those SUMOs + the update    : {ceiling:8.0f} steps/s   ({ceiling / raw:.2f}x raw; "
+          "env, policy and resets free)")  # fmt: skip
     if baseline:
         rate = _supersuit_sb3_rate(scenario, tcfg, min(steps, 20_000), workers)
         out["supersuit_sb3_steps_per_s"] = rate
