@@ -364,7 +364,7 @@ class EmsCorridorEnv(ParallelEnv):
         if self._snapshot is None or not self.agents:
             raise RuntimeError("call reset() before step() (the episode has ended)")
         # Hot path (the env's cost next to SUMO's step): constants bound at construction,
-        # plain-float clipping, one pass over the agents.
+        # plain-float clipping, loops over the slots that hold a vehicle only.
         limit = self._max_accel
         accel: dict[str, float | None] = {}
         for a, vid in self._assigned:
