@@ -147,3 +147,28 @@ def test_slot_indicator_appends_a_one_hot_of_the_slot(make_env):
                 gone = True
                 assert obs[a].shape == (12,) and not obs[a].any() and rew[a] == 0.0
     assert gone
+
+
+def test_infos_handed_out_at_half_penetration_are_never_changed(make_env):
+    """Slots' infos are rebuilt piecewise as CAVs come and go; none returned earlier changes."""
+    import copy
+
+    env = make_env("paper_1x2", placement="penetration", penetration=0.5, num_cavs=20,
+                   end_on_clear=False, horizon=240)  # fmt: skip
+    _, infos = env.reset(seed=2)
+    kept = [(infos, copy.deepcopy(infos))]
+    act = {a: np.array([0.2], dtype=np.float32) for a in env.possible_agents}
+    while env.agents:
+        *_, infos = env.step(act)
+        present = env.snapshot.vehicles
+        for info in infos.values():  # each step's facts, whether rebuilt or handed out again
+            assert info["active"] == (info["sumo_id"] in present)
+        kept.append((infos, copy.deepcopy(infos)))
+    assert len({id(i) for i, _ in kept}) > 10  # presence changed many times
+    for given, as_given in kept:
+        assert given.keys() == as_given.keys()
+        for a in given:
+            g, c = given[a], as_given[a]
+            assert g.keys() == c.keys() and all(
+                g[k] == c[k] or (g[k] != g[k] and c[k] != c[k]) for k in g
+            )  # nan-safe equality (x_a of inflow CAVs)
