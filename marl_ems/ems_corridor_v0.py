@@ -292,15 +292,14 @@ class EmsCorridorEnv(ParallelEnv):
         self._steps = 0
         self._collisions = 0
         self._x_a_of = dict(zip(self.possible_agents, self._plan.x_a, strict=True))
-        # Agent slot -> SUMO id of the vehicle in it (None: not used yet). CAVs standing at t0
-        # have SUMO ids equal to their agent ids; inflow CAVs keep theirs ("inflow.N").
-        self._vid: dict[str, str | None] = {
-            a: (a if not np.isnan(x) else None) for a, x in self._x_a_of.items()
-        }
-        self._next_slot = sum(v is not None for v in self._vid.values())
-        # (slot, SUMO id) of every slot that holds a vehicle, in slot order: the per-step loops
-        # visit these, not all slots (most of 64 penetration slots are empty or done).
-        self._assigned: list[tuple[str, str]] = [(a, v) for a, v in self._vid.items() if v]
+        # (slot, SUMO id) of every slot that holds a vehicle, in slot order; slots fill from
+        # cav_0 up and are never reused. CAVs standing at t0 have SUMO ids equal to their agent
+        # ids; inflow CAVs keep theirs ("inflow.N"). The per-step loops visit these, not all
+        # slots (most of 64 penetration slots are empty or done).
+        self._assigned: list[tuple[str, str]] = [
+            (a, a) for a, x in self._x_a_of.items() if not math.isnan(x)
+        ]
+        self._next_slot = len(self._assigned)
         self._overflow = self._plan.overflow
         # Infos are rebuilt only when a fact in them changes (see _infos).
         self._info_key: tuple | None = None
@@ -322,20 +321,21 @@ class EmsCorridorEnv(ParallelEnv):
         # passage times and stop-line crossings are rare events, signals one char a step.
         self._t_pass: dict[str, float] = {}
         # not yet past the last intersection
-        self._pending = [EMS_ID, *(v for v in self._vid.values() if v is not None)]
+        self._pending = [EMS_ID, *(v for _, v in self._assigned)]
         self._log_signals: list[tuple[str, ...]] = [self._snapshot.signals]
         self._log_crossings: list[tuple[int, int, str, float]] = []
-        obs = {a: self._observe(self._snapshot, a) for a in self.agents}
-        return obs, self._infos(self._snapshot)
+        return self._observations(self._snapshot), self._infos(self._snapshot)
 
-    def _observe(self, snap: Snapshot, agent: str) -> np.ndarray:
-        vid = self._vid[agent]
-        if vid is None:
-            return self._zero_obs
-        o = self._observe_vid(snap, vid)
-        if o is ZERO_OBS:
-            return self._zero_obs
-        return o if self._onehot is None else np.concatenate((o, self._onehot[agent]))
+    def _observations(self, snap: Snapshot) -> dict[str, np.ndarray]:
+        # Slots without a vehicle in the network (none yet, left, or entering next step) share
+        # the read-only zero observation; the others get theirs (and their one-hot, if set).
+        obs = dict.fromkeys(self.possible_agents, self._zero_obs)
+        observe, onehot, vehicles = self._observe_vid, self._onehot, snap.vehicles
+        for a, vid in self._assigned:
+            if vid in vehicles:
+                o = observe(snap, vid)
+                obs[a] = o if onehot is None else np.concatenate((o, onehot[a]))
+        return obs
 
     def _assign_inflow_cavs(self, snap: Snapshot) -> None:
         """Penetration mode: each vehicle entering with the inflow is a CAV with probability p
@@ -350,7 +350,6 @@ class EmsCorridorEnv(ParallelEnv):
                 continue
             agent = self.possible_agents[self._next_slot]
             self._next_slot += 1
-            self._vid[agent] = vid
             self._assigned.append((agent, vid))
             self._pending.append(vid)
             self._sim.promote(vid)
@@ -406,21 +405,18 @@ class EmsCorridorEnv(ParallelEnv):
                 self._t_pass[vid] = snap.time
                 self._pending.remove(vid)
         agents = self.agents
-        observe, nu, v_free = self._observe_vid, self._nu, self._v_free
-        zero_obs, onehot = self._zero_obs, self._onehot
-        # Empty slots (no CAV yet, or any more): zero observation and reward.
-        obs = dict.fromkeys(agents, zero_obs)
+        obs = self._observations(snap)
+        # Empty slots: reward 0; a CAV that has left earns by reward.after_exit.
         rewards = dict.fromkeys(agents, 0.0)
-        vehicles = snap.vehicles
-        skip_absent = self._zero_after_exit
+        nu, v_free, vehicles, skip_absent = (
+            self._nu,
+            self._v_free,
+            snap.vehicles,
+            self._zero_after_exit,
+        )
         for a, vid in self._assigned:
-            if skip_absent and vid not in vehicles:
-                continue  # left the network (or enters it next step): nothing to do
-            o = observe(snap, vid)
-            if onehot is not None:
-                o = zero_obs if o is ZERO_OBS else np.concatenate((o, onehot[a]))
-            obs[a] = o
-            rewards[a] = cav_reward(snap, vid, nu, v_free)
+            if not (skip_absent and vid not in vehicles):
+                rewards[a] = cav_reward(snap, vid, nu, v_free)
         cleared = self._end_on_clear and not self._pending
         truncated = self._steps >= self._horizon and not cleared
         terminations = dict.fromkeys(agents, cleared)
@@ -453,7 +449,8 @@ class EmsCorridorEnv(ParallelEnv):
         nan = float("nan")
         return {
             "T_ev": self._t_pass.get(EMS_ID, nan),
-            "T_cav": self._t_pass.get(self._vid[self.possible_agents[0]] or "", nan),
+            # cav_0's vehicle: the first assigned slot, if any (slots fill from cav_0 up)
+            "T_cav": self._t_pass.get(self._assigned[0][1] if self._assigned else "", nan),
             "q": q,
             "collisions": self._collisions,
             "steps": self._steps,
