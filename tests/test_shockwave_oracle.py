@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from marl_ems.config import load_scenario
@@ -80,3 +81,19 @@ def test_oracle_two_intersections():
     # s = 1 m: it drives on (special case)
     r = oracle_times(cfg, -194.8, 8.5)
     assert r["T_cav"] == pytest.approx(0.1 + 1 / 15 + c / 15)
+
+
+def test_ems_went_by_from_an_observation():
+    from marl_ems.controllers.shockwave import ems_went_by
+
+    def obs(p_cav_m, p_ev_m, l_ev, in_range=1.0):
+        o = np.zeros(10, dtype=np.float32)
+        o[8], o[6], o[5], o[9] = p_cav_m / 200.0, p_ev_m / 200.0, l_ev, in_range
+        return o
+
+    assert ems_went_by(obs(40.0, 20.0, 1.0), 0.0)  # ahead in the CAV's (left) lane
+    assert not ems_went_by(obs(40.0, 20.0, 0.0), 0.0)  # ahead, still in the right lane
+    assert ems_went_by(obs(40.0, -2.0, 0.0), 0.0)  # past stop line 1 in its own lane
+    assert not ems_went_by(obs(-100.0, -150.0, 0.0), -180.0)  # not yet past stop line 2
+    assert not ems_went_by(obs(20.0, 40.0, 1.0), 0.0)  # still behind the CAV
+    assert not ems_went_by(obs(40.0, 20.0, 1.0, in_range=0.0), 0.0)  # out of V2V range

@@ -14,8 +14,7 @@ import math
 import numpy as np
 
 from marl_ems.controllers.base import Actions, Controller, EpisodeContext
-from marl_ems.controllers.shockwave import splitting_point
-from marl_ems.observations import POSITION_SCALE_M
+from marl_ems.controllers.shockwave import ems_went_by, splitting_point
 
 
 class PlatoonSplitController(Controller):
@@ -38,9 +37,8 @@ class PlatoonSplitController(Controller):
             if obs is None or not obs.any():
                 self._holding.discard(a)
                 continue
-            p_cav, p_ev = float(obs[8]) * POSITION_SCALE_M, float(obs[6]) * POSITION_SCALE_M
-            if obs[9] > 0.5 and p_ev < p_cav and (abs(float(obs[5]) - 1.0) < 1e-6 or p_ev < 0.0):
-                self._holding.discard(a)  # the EMS vehicle is ahead in this lane: drive on
+            if ems_went_by(obs, 0.0):  # holding CAVs stand before stop line 1 (x >= x_L >= 0)
+                self._holding.discard(a)  # drive on
                 continue
             actions[a] = self._hold
         return actions

@@ -57,6 +57,18 @@ def max_cav_speed(x_a: float, d: float, U: float, V: float, w: float) -> float:
     return (x_a - t.x_L) / slack
 
 
+LEFT = 1.0  # observation l_ev of the CAVs' lane (left, lane index 1, of two)
+
+
+def ems_went_by(obs: np.ndarray, stop_x: float) -> bool:
+    """From a CAV's observation: the EMS vehicle is ahead of it in its (left) lane, or has
+    crossed the stop line at ``stop_x`` (m) in its own; either way holding can no longer help."""
+    if obs[9] <= 0.5:  # out of V2V range: unknown
+        return False
+    p_cav, p_ev = float(obs[8]) * POSITION_SCALE_M, float(obs[6]) * POSITION_SCALE_M
+    return p_ev < p_cav and (abs(float(obs[5]) - LEFT) < 1e-6 or p_ev < stop_x)
+
+
 def downstream_cav_need_not_wait(s: float, d: float, U: float, V: float, w: float) -> bool:
     """Two intersections, CAV downstream (the appendix's special case): with s = z - |x_a| the
     CAV's distance to stop line 2, it drives on if s/w + s/U <= d/w + d/V, i.e. it clears
@@ -91,7 +103,6 @@ class ShockwaveController(Controller):
         self._dt = cfg.sim.step_length
         self._amax = cfg.agents.max_accel
         self._speed_scale = cfg.vehicles.ems_speed  # observations divide speeds by it
-        self._left = 1.0  # observation l_ev of the CAV's lane (left, lane index 1)
         d = context.d
         x_L = splitting_point(d, sw.U, sw.V, sw.w)
         # The CAV in the EMS vehicle's adjacent lane (left, 1) nearest the splitting point is
@@ -131,13 +142,10 @@ class ShockwaveController(Controller):
         obs = observations.get(self._active) if self._active else None
         if obs is None or self._released or not obs.any():
             return actions
+        if ems_went_by(obs, self._stop_x):
+            self._released = True  # drive on
+            return actions
         p_cav = float(obs[8]) * POSITION_SCALE_M
-        p_ev = float(obs[6]) * POSITION_SCALE_M
-        if obs[9] > 0.5 and p_ev < p_cav:
-            in_my_lane = abs(float(obs[5]) - self._left) < 1e-6
-            if in_my_lane or p_ev < self._stop_x:
-                self._released = True  # the EMS vehicle is ahead in the CAV's lane (or gone
-                return actions  # through the intersection in its own): drive on
         if self.mode == "hold" or (self._hold_at is not None and p_cav <= self._hold_at):
             actions[self._active] = np.array([-1.0], dtype=np.float32)
             return actions
