@@ -253,12 +253,12 @@ def _html(md: str, out: Path) -> str:
 
 
 def timespace(scenario: str, x_a: float, d: float, controllers: list[str], out: str | os.PathLike,
-              seed: int = 0, workers: int = 2) -> list[Path]:  # fmt: skip
-    """Time-space diagram of one setting, one panel per controller: records the episodes with
-    the sweep evaluator (files under ``out``), then draws from those files."""
+              workers: int = 2) -> list[Path]:  # fmt: skip
+    """Time-space diagram of one setting (seed 0), one panel per controller: records the
+    episodes with the sweep evaluator (files under ``out``), then draws from those files."""
     cfg = load_scenario(scenario)
     out = Path(out)
-    csv_path = evaluate(scenario, controllers, grid=[(x_a, d)], seeds=seed + 1, workers=workers,
+    csv_path = evaluate(scenario, controllers, grid=[(x_a, d)], seeds=1, workers=workers,
                         out=out / "results", record=[0])  # fmt: skip
     stop_x = [0.0] + ([-cfg.stop_line_gap] if cfg.network.intersections == 2 else [])
     panels = [time_space_data(trajectory_path(csv_path.parent, c, 0, 0), stop_x, cfg.network.approach_length)
