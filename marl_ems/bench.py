@@ -43,7 +43,10 @@ def _raw_rates(cfg, episodes: int, first_seed: int = 10_000) -> list[float]:
 
 def _raw_rates_child(cfg, episodes: int, first_seed: int, barrier, queue) -> None:
     barrier.wait()  # every process steps at the same time
-    queue.put(statistics.median(_raw_rates(cfg, episodes, first_seed)))
+    try:
+        queue.put(statistics.median(_raw_rates(cfg, episodes, first_seed)))
+    except Exception as e:  # noqa: BLE001 - reported to the parent, which would wait otherwise
+        queue.put(f"{type(e).__name__}: {e}")
 
 
 def _raw_parallel_rate(cfg, processes: int, episodes: int) -> float:
@@ -64,6 +67,9 @@ def _raw_parallel_rate(cfg, processes: int, episodes: int) -> float:
     rates = [queue.get(timeout=600) for _ in procs]
     for p in procs:
         p.join()
+    failed = [r for r in rates if isinstance(r, str)]
+    if failed:
+        raise RuntimeError(f"raw stepping failed in a benchmark process: {failed[0]}")
     return sum(rates)
 
 
