@@ -5,7 +5,7 @@ than SUMO's own step), and SB3's rollout loop adds a torch forward pass per step
 holds a numpy copy of the policy (a 3x32 MLP: microseconds per forward pass), collects a whole
 rollout of ``n_steps`` on its own, and sends it back in one message: one round trip per rollout
 instead of one per step. This is the rollout-worker design of RLlib; the PPO update itself stays
-stable-baselines3's (``FastPPO`` in ``marl_ems.training``).
+stable-baselines3's (its ``PPO.train()``, called by ``marl_ems.training``).
 
 Every worker runs one env (all CAV slots, one row each, one shared policy) and is seeded
 explicitly: env seed ``seed * 1000 + i`` (its env then draws a distinct SUMO ``--seed`` per

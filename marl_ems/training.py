@@ -15,6 +15,7 @@ rollout); the update is stable-baselines3's PPO ``train()`` unchanged. A run fol
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -125,11 +126,17 @@ class RunningReturnNorm:
         # per-step update cost ~25 us of numpy calls, 25 ms a rollout in the main process.
         steps, n = rewards.shape
         rets = np.empty((steps, n))
-        ret, g = self.ret, self.gamma
-        for t in range(steps):
-            ret = np.where(starts[t] > 0, 0.0, ret) * g + rewards[t]  # a new episode restarts
-            rets[t] = ret
-        self.ret = ret
+        g = self.gamma
+        # One env row at a time over Python floats: the same float64 arithmetic as numpy's
+        # per-step array ops, bit for bit, at a tenth of their call overhead.
+        for e in range(n):
+            ret = float(self.ret[e])
+            col = []
+            for r, s in zip(rewards[:, e].tolist(), starts[:, e].tolist(), strict=True):
+                ret = (0.0 if s > 0 else ret) * g + r  # a new episode restarts the return
+                col.append(ret)
+            rets[:, e] = col
+        self.ret = rets[-1].copy()
         c0, m0, v0 = float(self.rms.count), float(self.rms.mean), float(self.rms.var)
         count = c0 + n * np.arange(1, steps + 1, dtype=np.float64)
         # Sums of x and of squared deviations from m0 (shifted: no cancellation when m0 is large)
@@ -194,6 +201,41 @@ def make_model(tcfg: TrainConfig, workers):
     return model
 
 
+def gae_advantages(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    starts: np.ndarray,
+    last_values: np.ndarray,
+    last_starts: np.ndarray,
+    gamma: float,
+    lam: float,
+) -> np.ndarray:
+    """GAE(lambda) advantages of a (steps, envs) float32 rollout: stable-baselines3's
+    ``RolloutBuffer.compute_returns_and_advantage`` bit for bit (float32 arithmetic in its
+    order of operations), one env column at a time over numpy float32 scalars instead of
+    numpy calls on whole rows per step (4 ms a rollout in the trainer, while workers wait).
+    ``starts[t]``: step t began an episode; ``last_*``: the value and start flag after the
+    last step."""
+    steps, n = rewards.shape
+    adv = np.empty_like(rewards)
+    gl = gamma * lam
+    for e in range(n):
+        # list() of a float32 column gives numpy float32 scalars: float32 arithmetic below
+        r, v, st = list(rewards[:, e]), list(values[:, e]), list(starts[:, e])
+        col: list[Any] = [None] * steps
+        next_v = last_values[e]
+        next_live = 1.0 - np.float32(last_starts[e])
+        last: Any = 0
+        for t in range(steps - 1, -1, -1):
+            v_t = v[t]
+            # delta_t + gamma * lambda * (1 - done) * A_{t+1}, grouped exactly as SB3 does
+            last = r[t] + gamma * next_v * next_live - v_t + gl * next_live * last
+            col[t] = last
+            next_v, next_live = v_t, 1.0 - st[t]
+        adv[:, e] = col
+    return adv
+
+
 def collect(
     model, workers, norm: RunningReturnNorm | None, mask_inactive: bool = False
 ) -> tuple[list[dict[str, Any]], float]:
@@ -228,7 +270,11 @@ def collect(
     last_start = np.concatenate([r.last_episode_start for r in rolls])
     with torch.no_grad():
         last_values = model.policy.predict_values(obs_as_tensor(last_obs, model.device))
-    buf.compute_returns_and_advantage(last_values=last_values, dones=last_start)
+    buf.advantages[:] = gae_advantages(
+        buf.rewards, buf.values, buf.episode_starts, last_values.numpy().ravel(), last_start,
+        model.gamma, model.gae_lambda,
+    )  # fmt: skip
+    buf.returns = buf.advantages + buf.values  # TD(lambda) targets, as SB3 sets them
     if mask_inactive:  # the model was built with normalize_advantage=False for this
         active = cat("active")
         adv = buf.advantages
@@ -399,6 +445,21 @@ def _bundle_meta(tcfg: TrainConfig, scfg, steps: int, wall: float, run: Path) ->
     }
 
 
+@contextlib.contextmanager
+def _unchecked_distributions():
+    """torch.distributions without argument validation for the block: SB3 builds a Normal per
+    minibatch and validating its (finite, positive) parameters costs a few ms a rollout; the
+    arithmetic, and so the weights, are the same bit for bit."""
+    from torch.distributions import Distribution
+
+    saved = Distribution._validate_args
+    Distribution.set_default_validate_args(False)
+    try:
+        yield
+    finally:
+        Distribution.set_default_validate_args(saved)
+
+
 def train(
     tcfg: TrainConfig | None,
     out: str | os.PathLike,
@@ -526,7 +587,8 @@ def train(
             episodes, t_collect = collect(model, workers, norm, tcfg.ppo.mask_inactive)
             model._update_current_progress_remaining(model.num_timesteps, tcfg.total_steps)
             t_train = time.perf_counter()
-            model.train()
+            with _unchecked_distributions():
+                model.train()
             t_train = time.perf_counter() - t_train
             n_new = model.num_timesteps - steps_before
             row = {

@@ -22,6 +22,7 @@ from marl_ems.training import (
     RunningReturnNorm,
     beats_shockwave,
     default_train_config_path,
+    gae_advantages,
     load_train_config,
     train,
 )
@@ -281,6 +282,38 @@ def test_reward_normalization_equals_sb3s_step_by_step_running_std():
         assert norm.rms.var == pytest.approx(float(rms.var), rel=1e-9)
         assert norm.rms.mean == pytest.approx(float(rms.mean), rel=1e-9)
         assert norm.rms.count == pytest.approx(float(rms.count))
+        np.testing.assert_array_equal(norm.ret, ret)  # the running returns, bit for bit
+
+
+def test_gae_hand_computed():
+    # gamma = lambda = 0.5; step 2 starts a new episode, so step 1 does not look past it.
+    adv = gae_advantages(
+        np.array([[1.0], [2.0], [3.0]], np.float32), np.ones((3, 1), np.float32),
+        np.array([[1.0], [0.0], [1.0]], np.float32), np.array([2.0], np.float32),
+        np.array([0.0], np.float32), 0.5, 0.5,
+    )  # fmt: skip
+    # t=2: 3 + 0.5 * 2 - 1 = 3; t=1: 2 - 1 = 1 (episode ends); t=0: 1 + 0.5 * 1 - 1 + 0.25 * 1
+    np.testing.assert_array_equal(adv, np.array([[0.75], [1.0], [3.0]], np.float32))
+    assert adv.dtype == np.float32
+
+
+def test_gae_equals_sb3s_rollout_buffer_bit_for_bit():
+    import gymnasium as gym
+    from stable_baselines3.common.buffers import RolloutBuffer
+
+    rng = np.random.default_rng(1)
+    for last_start in ([0.0, 1.0], [1.0, 0.0]):
+        buf = RolloutBuffer(300, gym.spaces.Box(-1, 1, (9,)), gym.spaces.Box(-1, 1, (1,)),
+                            "cpu", gae_lambda=0.95, gamma=0.99, n_envs=2)  # fmt: skip
+        buf.rewards[:] = rng.normal(0.0, 3.0, (300, 2))
+        buf.values[:] = rng.normal(0.0, 5.0, (300, 2))
+        buf.episode_starts[:] = rng.random((300, 2)) < 0.02
+        last_v = torch.tensor(rng.normal(size=(2, 1)), dtype=torch.float32)
+        done = np.array(last_start, np.float32)
+        ours = gae_advantages(buf.rewards, buf.values, buf.episode_starts,
+                              last_v.numpy().ravel(), done, 0.99, 0.95)  # fmt: skip
+        buf.compute_returns_and_advantage(last_values=last_v, dones=done)
+        np.testing.assert_array_equal(ours, buf.advantages)
 
 
 def test_mask_inactive_zeroes_the_advantage_of_empty_slots():
