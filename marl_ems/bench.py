@@ -221,14 +221,25 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
     loop = statistics.median(float(r["steps_per_s"]) for r in rows[1:])
     update = statistics.median(float(r["update_s"]) for r in rows[1:])
     collect = statistics.median(float(r["collect_s"]) for r in rows[1:])
+    n_w = tcfg.ppo.n_steps  # env steps per worker per rollout
+    # per worker step (us): the whole rollout, SUMO's own step, resets; medians over rollouts
+    w_us, sumo_us, reset_us = (
+        1e6 * statistics.median(float(r[k]) for r in rows[1:]) / n_w
+        for k in ("worker_s", "worker_sumo_s", "worker_reset_s")
+    )
     # What sync PPO could reach here if env, policy and resets cost nothing: the workers'
     # SUMOs at the parallel raw rate, then the measured update while they wait.
     per_rollout = tcfg.ppo.n_steps * workers  # env steps (one CAV row each in these scenarios)
     ceiling = per_rollout / (per_rollout / raw_par + update)
+    # The same with SUMO's step at what it cost inside the workers: the traffic a learning
+    # policy makes (a CAV holding its lane back) is heavier than the raw runs' human driving.
+    ceiling_traffic = per_rollout / (n_w * sumo_us / 1e6 + update)
     out = {"raw_steps_per_s": raw, "raw_bench_steps_per_s": raw_bench,
            "raw_parallel_steps_per_s": raw_par, "train_steps_per_s": done / wall,
            "train_loop_steps_per_s": loop, "update_s": update, "collect_s": collect,
-           "ceiling_steps_per_s": ceiling}  # fmt: skip
+           "ceiling_steps_per_s": ceiling, "ceiling_traffic_steps_per_s": ceiling_traffic,
+           "worker_step_us": w_us, "worker_sumo_us": sumo_us, "worker_reset_us": reset_us,
+           "raw_parallel_step_us": 1e6 * workers / raw_par}  # fmt: skip
     print(f"training benchmark, {scenario}, {workers} workers, {done} steps")
     print(f"  raw libsumo, env benchmark episode   : {raw_bench:8.0f} steps/s   (for reference)")
     print(
@@ -245,6 +256,11 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
           f"({raw_par / raw:.2f}x one core)")  # fmt: skip
     print(f"  ceiling: those SUMOs + the update    : {ceiling:8.0f} steps/s   ({ceiling / raw:.2f}x raw; "
           "env, policy and resets free)")  # fmt: skip
+    print(f"  a worker's step while collecting     : {w_us:8.1f} us = SUMO's own step {sumo_us:.1f} "
+          f"(raw, {workers} at once: {1e6 * workers / raw_par:.1f}) + resets {reset_us:.1f} "
+          f"+ env, policy, rest {w_us - sumo_us - reset_us:.1f}")  # fmt: skip
+    print(f"  ceiling at SUMO's in-training cost   : {ceiling_traffic:8.0f} steps/s   "
+          f"({ceiling_traffic / raw:.2f}x raw; the policy's traffic, env, policy and resets free)")  # fmt: skip
     if baseline:
         rate = _supersuit_sb3_rate(scenario, tcfg, min(steps, 20_000), workers)
         out["supersuit_sb3_steps_per_s"] = rate

@@ -238,9 +238,11 @@ def gae_advantages(
 
 def collect(
     model, workers, norm: RunningReturnNorm | None, mask_inactive: bool = False
-) -> tuple[list[dict[str, Any]], float]:
+) -> tuple[list[dict[str, Any]], float, dict[str, float]]:
     """Fill the model's rollout buffer from the workers and compute advantages (with
-    ``mask_inactive``, normalized here over the active samples, empty slots' set to 0)."""
+    ``mask_inactive``, normalized here over the active samples, empty slots' set to 0).
+    Returns the finished episodes, the seconds it took, and where the workers' time went
+    (means over workers, s: the whole rollout, SUMO's own steps, episode resets)."""
     import torch
     from stable_baselines3.common.utils import obs_as_tensor
 
@@ -284,7 +286,10 @@ def collect(
         adv[~active] = 0.0
     model.num_timesteps += model.n_steps * workers.num_envs
     episodes = [e for r in rolls for e in r.episodes]
-    return episodes, time.perf_counter() - t
+    timing = {
+        k: float(np.mean([getattr(r, k) for r in rolls])) for k in ("worker_s", "sumo_s", "reset_s")
+    }
+    return episodes, time.perf_counter() - t, timing
 
 
 # --- checkpoints -------------------------------------------------------------------------
@@ -584,7 +589,7 @@ def train(
             sw_means = _shockwave_reference(scfg, tcfg, run)
         while model.num_timesteps < tcfg.total_steps:
             steps_before = model.num_timesteps
-            episodes, t_collect = collect(model, workers, norm, tcfg.ppo.mask_inactive)
+            episodes, t_collect, timing = collect(model, workers, norm, tcfg.ppo.mask_inactive)
             model._update_current_progress_remaining(model.num_timesteps, tcfg.total_steps)
             t_train = time.perf_counter()
             with _unchecked_distributions():
@@ -597,6 +602,10 @@ def train(
                 "steps_per_s": round(n_new / (t_collect + t_train), 1),
                 "collect_s": round(t_collect, 3),
                 "update_s": round(t_train, 3),
+                # a worker's rollout (mean over workers) and, of it, SUMO's steps and resets
+                "worker_s": round(timing["worker_s"], 4),
+                "worker_sumo_s": round(timing["sumo_s"], 4),
+                "worker_reset_s": round(timing["reset_s"], 4),
                 "episodes": len(episodes),
                 "ep_reward": _nanmean([e["r"] for e in episodes]),
                 "ep_length": _nanmean([e["l"] for e in episodes]),

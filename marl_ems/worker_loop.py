@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import signal
+import time
 import traceback
 from dataclasses import dataclass
 from typing import Any
@@ -33,6 +34,10 @@ class Rollout:
     last_obs: np.ndarray  # (n_agents, obs_dim)
     last_episode_start: np.ndarray  # (n_agents,)
     episodes: list[dict[str, Any]]  # finished episodes: return, length, summary
+    # Where the worker's time went (s): the whole rollout, SUMO's own steps, episode resets.
+    worker_s: float = 0.0
+    sumo_s: float = 0.0
+    reset_s: float = 0.0
 
 
 def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[int]) -> None:
@@ -70,6 +75,10 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
                 conn.send(("error", f"unknown command {cmd!r}"))
                 continue
             params, n_steps = data
+            t_start = time.perf_counter()
+            reset_s = 0.0
+            sim = env.simulation
+            sim.sumo_seconds = 0.0  # the adapter adds SUMO's own step time (two clock reads)
             net = NumpyActorCritic(params)
             out = Rollout(
                 obs=np.zeros((n_steps, n, obs_dim), np.float32),
@@ -115,7 +124,9 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
                 out.episodes.append(
                     {"r": ep_sum / n, "l": ep_len, **infos[agents[0]]["episode_summary"]}
                 )
+                t_reset = time.perf_counter()
                 obs, active = new_episode()
+                reset_s += time.perf_counter() - t_reset
                 start = is_start
                 ep_sum = 0.0
                 ep_len = 0
@@ -125,6 +136,8 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
             for t, term_obs in terminal:
                 out.terminal_values[t] = net.value(term_obs)
             out.last_obs, out.last_episode_start = obs, start
+            out.sumo_s, out.reset_s = sim.sumo_seconds, reset_s
+            out.worker_s = time.perf_counter() - t_start
             conn.send(("ok", out))
     except (EOFError, KeyboardInterrupt, BrokenPipeError):
         pass

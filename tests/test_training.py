@@ -61,6 +61,10 @@ def test_short_run_produces_checkpoints_bundle_and_logs(short_run):
     assert [int(r["steps"]) for r in rows] == [1024, 2048, 3072, 4096]
     for col in ("ep_reward", "T_ev", "T_cav", "q", "collisions", "steps_per_s"):
         assert col in rows[0]
+    for r in rows:  # where the workers' time went: SUMO and resets are parts of the rollout
+        worker, sumo, reset = (float(r[k]) for k in ("worker_s", "worker_sumo_s", "worker_reset_s"))
+        assert 0 < sumo < worker and 0 <= reset < worker and sumo + reset < worker
+        assert worker <= float(r["collect_s"])
     with open(run / "evals.csv", newline="") as fh:
         evals = list(csv.DictReader(fh))
     assert [int(r["steps"]) for r in evals] == [2048, 4096]
