@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import statistics
 import time
+from queue import Empty
 
 import numpy as np
 
@@ -42,8 +43,8 @@ def _raw_rates(cfg, episodes: int, first_seed: int = 10_000) -> list[float]:
 
 
 def _raw_rates_child(cfg, episodes: int, first_seed: int, barrier, queue) -> None:
-    barrier.wait()  # every process steps at the same time
     try:
+        barrier.wait()  # every process steps at the same time (broken if one never arrives)
         queue.put(statistics.median(_raw_rates(cfg, episodes, first_seed)))
     except Exception as e:  # noqa: BLE001 - reported to the parent, which would wait otherwise
         queue.put(f"{type(e).__name__}: {e}")
@@ -55,7 +56,7 @@ def _raw_parallel_rate(cfg, processes: int, episodes: int) -> float:
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
-    barrier, queue = ctx.Barrier(processes), ctx.Queue()
+    barrier, queue = ctx.Barrier(processes, timeout=120), ctx.Queue()
     procs = [
         ctx.Process(
             target=_raw_rates_child, args=(cfg, episodes, 20_000 + 1000 * i, barrier, queue)
@@ -64,9 +65,26 @@ def _raw_parallel_rate(cfg, processes: int, episodes: int) -> float:
     ]
     for p in procs:
         p.start()
-    rates = [queue.get(timeout=600) for _ in procs]
-    for p in procs:
-        p.join()
+    rates: list[float | str] = []
+    deadline = time.monotonic() + 900
+    try:
+        while len(rates) < processes:
+            try:
+                rates.append(queue.get(timeout=1.0))
+            except Empty:
+                # a process killed outright (e.g. by a signal) sends nothing: do not wait for it
+                dead = [p.exitcode for p in procs if p.exitcode not in (None, 0)]
+                if dead:
+                    raise RuntimeError(
+                        f"a raw-stepping process died (exit code {dead[0]})"
+                    ) from None
+                if time.monotonic() > deadline:
+                    raise RuntimeError("raw stepping in parallel took over 15 minutes") from None
+    finally:
+        for p in procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
     failed = [r for r in rates if isinstance(r, str)]
     if failed:
         raise RuntimeError(f"raw stepping failed in a benchmark process: {failed[0]}")

@@ -191,7 +191,7 @@ def make_model(tcfg: TrainConfig, workers):
             "log_std_init": p.log_std_init,
             # SB3's own Adam eps; foreach: one kernel per op for all tensors instead of a Python
             # loop over them (on the CPU torch defaults to the loop). Same arithmetic, same
-            # weights bit for bit, about 0.3 ms less per minibatch here.
+            # weights bit for bit, less Python per minibatch.
             "optimizer_kwargs": {"eps": 1e-5, "foreach": True},
         },
         device="cpu",
