@@ -6,6 +6,7 @@ generated scenario and start state, measured in the same process, and the env's 
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from queue import Empty
@@ -252,12 +253,17 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
     # The same with SUMO's step at what it cost inside the workers: the traffic a learning
     # policy makes (a CAV holding its lane back) is heavier than the raw runs' human driving.
     ceiling_traffic = per_rollout / (n_w * sumo_us / 1e6 + update)
+    # An asynchronous PPO (the update overlapped with the next collection: a policy lag) could
+    # at best spread the workers' and the update's CPU time over all cores.
+    cores = os.cpu_count() or 1
+    overlap = per_rollout / ((workers * n_w * w_us / 1e6 + update) / min(cores, workers + 1))
     out = {"raw_steps_per_s": raw, "raw_bench_steps_per_s": raw_bench,
            "raw_parallel_steps_per_s": raw_par, "train_steps_per_s": done / wall,
            "train_loop_steps_per_s": loop, "update_s": update, "collect_s": collect,
            "ceiling_steps_per_s": ceiling, "ceiling_traffic_steps_per_s": ceiling_traffic,
            "worker_step_us": w_us, "worker_sumo_us": sumo_us, "worker_reset_us": reset_us,
-           "raw_parallel_step_us": 1e6 * workers / raw_par}  # fmt: skip
+           "raw_parallel_step_us": 1e6 * workers / raw_par,
+           "overlap_bound_steps_per_s": overlap}  # fmt: skip
     print(f"training benchmark, {scenario}, {workers} workers, {done} steps")
     print(f"  raw libsumo, env benchmark episode   : {raw_bench:8.0f} steps/s   (for reference)")
     print(
@@ -279,6 +285,8 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
           f"+ env, policy, rest {w_us - sumo_us - reset_us:.1f}")  # fmt: skip
     print(f"  ceiling at SUMO's in-training cost   : {ceiling_traffic:8.0f} steps/s   "
           f"({ceiling_traffic / raw:.2f}x raw; the policy's traffic, env, policy and resets free)")  # fmt: skip
+    print(f"  bound if the update overlapped       : {overlap:8.0f} steps/s   ({overlap / raw:.2f}x raw; "
+          f"async PPO, a policy lag: workers' and update's time over {min(cores, workers + 1)} cores)")  # fmt: skip
     if baseline:
         rate = _supersuit_sb3_rate(scenario, tcfg, min(steps, 20_000), workers)
         out["supersuit_sb3_steps_per_s"] = rate
