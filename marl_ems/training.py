@@ -128,7 +128,7 @@ class RunningReturnNorm:
         rets = np.empty((steps, n))
         g = self.gamma
         # One env row at a time over Python floats: the same float64 arithmetic as numpy's
-        # per-step array ops, bit for bit, at a tenth of their call overhead.
+        # per-step array ops, bit for bit, without a numpy call per step.
         for e in range(n):
             ret = float(self.ret[e])
             col = []
@@ -213,7 +213,7 @@ def gae_advantages(
     """GAE(lambda) advantages of a (steps, envs) float32 rollout: stable-baselines3's
     ``RolloutBuffer.compute_returns_and_advantage`` bit for bit (float32 arithmetic in its
     order of operations), one env column at a time over numpy float32 scalars instead of
-    numpy calls on whole rows per step (4 ms a rollout in the trainer, while workers wait).
+    numpy calls on whole rows per step (the trainer runs it while the workers wait).
     ``starts[t]``: step t began an episode; ``last_*``: the value and start flag after the
     last step."""
     steps, n = rewards.shape
@@ -453,7 +453,7 @@ def _bundle_meta(tcfg: TrainConfig, scfg, steps: int, wall: float, run: Path) ->
 @contextlib.contextmanager
 def _unchecked_distributions():
     """torch.distributions without argument validation for the block: SB3 builds a Normal per
-    minibatch and validating its (finite, positive) parameters costs a few ms a rollout; the
+    minibatch and validating its (finite, positive) parameters costs time in every one; the
     arithmetic, and so the weights, are the same bit for bit."""
     from torch.distributions import Distribution
 

@@ -270,7 +270,7 @@ class SumoSimulation:
         ``subscribe=False`` (benchmarks of raw stepping only) leaves out the subscriptions, so
         SUMO's step does nothing for the env; snapshots then see no tracked vehicles."""
         # This episode's SUMO messages only (for error reports); most resets find it empty and
-        # a stat is cheaper than rewriting the file (a quarter of a ms at every reset).
+        # a stat is cheaper than rewriting the file at every reset.
         with contextlib.suppress(FileNotFoundError):
             if self._log.stat().st_size:
                 self._log.write_text("")
