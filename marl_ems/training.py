@@ -122,8 +122,8 @@ class RunningReturnNorm:
 
     def __call__(self, rewards: np.ndarray, starts: np.ndarray) -> np.ndarray:
         # The same numbers as updating RunningMeanStd with each step's returns in turn (a
-        # chain of exact batch merges), but the running sums of a whole rollout at once: the
-        # per-step update cost ~25 us of numpy calls, 25 ms a rollout in the main process.
+        # chain of exact batch merges), but the running sums of a whole rollout at once rather
+        # than a RunningMeanStd update (several numpy calls) per step.
         steps, n = rewards.shape
         rets = np.empty((steps, n))
         g = self.gamma
