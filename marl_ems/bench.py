@@ -201,7 +201,7 @@ def bench_sweep(scenario: str = "paper_1x2", seeds: int = 5, workers: int = 2) -
 
 
 def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int = 2,
-                baseline: bool = True) -> dict[str, float]:  # fmt: skip
+                baseline: bool = True, overrides: dict | None = None) -> dict[str, float]:  # fmt: skip
     """End-to-end training env-steps/s next to one core's raw libsumo stepping of the same
     scenario, measured in the same run: marl-ems's rollout workers (policy in the workers, one
     message per rollout) and, for reference, the straightforward SB3 + SuperSuit per-step setup
@@ -217,8 +217,8 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
     raw_bench = statistics.median(_raw_rates(cfg, 5))
     tcfg = load_train_config(
         default_train_config_path(scenario),
-        {"scenario": scenario, "total_steps": steps, "workers": workers, "eval_every": 0,
-         "checkpoint_every": 10**9},
+        {**(overrides or {}), "scenario": scenario, "total_steps": steps, "workers": workers,
+         "eval_every": 0, "checkpoint_every": 10**9},
     )  # fmt: skip
     # The fair reference: raw stepping of the episodes training runs (its start ranges and
     # episode length: a queue discharging through both signals, heavier than the env
@@ -264,7 +264,8 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
            "worker_step_us": w_us, "worker_sumo_us": sumo_us, "worker_reset_us": reset_us,
            "raw_parallel_step_us": 1e6 * workers / raw_par,
            "overlap_bound_steps_per_s": overlap}  # fmt: skip
-    print(f"training benchmark, {scenario}, {workers} workers, {done} steps")
+    print(f"training benchmark, {scenario}, {workers} workers, {done} steps"
+          + (f", {overrides}" if overrides else ""))  # fmt: skip
     print(f"  raw libsumo, env benchmark episode   : {raw_bench:8.0f} steps/s   (for reference)")
     print(
         f"  raw libsumo, training's episodes, one core: {raw:8.0f} steps/s   (the 1.00x below; "

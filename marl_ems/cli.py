@@ -151,7 +151,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         bench_penetration(args.scenario, rate=args.penetration, episodes=args.episodes)
     elif args.train:
-        bench_train(args.scenario, steps=args.steps, workers=args.workers)
+        bench_train(args.scenario, steps=args.steps, workers=args.workers,
+                    overrides=_overrides(args.set))  # fmt: skip
     elif args.sweep:
         bench_sweep(args.scenario, seeds=args.seeds, workers=args.workers)
     else:
@@ -255,6 +256,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--seeds", type=int, default=5, help="with --sweep")
     b.add_argument("--workers", type=int, default=2, help="with --sweep or --train")
+    b.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="with --train: override a training key (ppo.overlap_update=true)")  # fmt: skip
     b.set_defaults(func=cmd_bench)
     return p
 

@@ -46,6 +46,7 @@ class RolloutWorkers(VecEnv):
             self._conns.append(parent)
             self._procs.append(p)
         self._closed = False
+        self._in_flight = False
         try:
             first = [self._recv(c) for c in self._conns]
         except BaseException:
@@ -67,8 +68,22 @@ class RolloutWorkers(VecEnv):
         return payload
 
     def collect(self, params: dict[str, np.ndarray], n_steps: int) -> list[Rollout]:
+        self.start(params, n_steps)
+        return self.finish()
+
+    def start(self, params: dict[str, np.ndarray], n_steps: int) -> None:
+        """Send every worker the policy and let it collect ``n_steps`` while the caller goes
+        on (e.g. with the update); ``finish()`` waits for the rollouts."""
+        if self._in_flight:
+            raise RuntimeError("a rollout is already being collected: finish() it first")
         for c in self._conns:
             c.send(("rollout", (params, n_steps)))
+        self._in_flight = True
+
+    def finish(self) -> list[Rollout]:
+        if not self._in_flight:
+            raise RuntimeError("no rollout is being collected: start() one first")
+        self._in_flight = False
         return [self._recv(c) for c in self._conns]
 
     # --- the VecEnv surface SB3 touches at set-up ---------------------------------------
@@ -87,6 +102,8 @@ class RolloutWorkers(VecEnv):
         self._closed = True
         for c in self._conns:
             try:
+                if self._in_flight:  # a rollout started and never collected: take it first
+                    c.recv()
                 c.send(("close", None))
                 c.recv()
             except (BrokenPipeError, EOFError, OSError):

@@ -63,6 +63,13 @@ class PPOConfig:
     # gradient; they still train the value function, whose V(zero observation) is the
     # bootstrap where a CAV leaves. Off: every sample counts (how the shipped 1x1/1x2 ran).
     mask_inactive: bool = False
+    # Overlap SB3's update with the next collection: while the update turns rollout k into
+    # the next policy, the workers already collect rollout k + 1 with the policy being
+    # updated, so every rollout after the first is one update old when it is trained on
+    # (PPO's ratio and clipping are then taken against the policy that acted). Keeps both
+    # cores busy during the update; changes the algorithm, so off by default (the shipped
+    # policies ran without it).
+    overlap_update: bool = False
 
 
 @dataclass(frozen=True)
@@ -236,19 +243,31 @@ def gae_advantages(
     return adv
 
 
+def policy_params(model) -> dict[str, np.ndarray]:
+    """The policy's weights as numpy arrays (copies), as rollout workers take them."""
+    return {k: v.detach().cpu().numpy().copy() for k, v in model.policy.state_dict().items()}
+
+
 def collect(
-    model, workers, norm: RunningReturnNorm | None, mask_inactive: bool = False
+    model,
+    workers,
+    norm: RunningReturnNorm | None,
+    mask_inactive: bool = False,
+    started: bool = False,
 ) -> tuple[list[dict[str, Any]], float, dict[str, float]]:
     """Fill the model's rollout buffer from the workers and compute advantages (with
     ``mask_inactive``, normalized here over the active samples, empty slots' set to 0).
+    ``started``: the workers are already collecting (``workers.start`` with some earlier
+    policy); else they are sent the model's current policy now.
     Returns the finished episodes, the seconds it took, and where the workers' time went
     (means over workers, s: the whole rollout, SUMO's own steps, episode resets)."""
     import torch
     from stable_baselines3.common.utils import obs_as_tensor
 
     t = time.perf_counter()
-    params = {k: v.detach().cpu().numpy() for k, v in model.policy.state_dict().items()}
-    rolls = workers.collect(params, model.n_steps)
+    if not started:
+        workers.start(policy_params(model), model.n_steps)
+    rolls = workers.finish()
 
     def cat(name: str) -> np.ndarray:
         return np.concatenate([getattr(r, name) for r in rolls], axis=1)
@@ -587,9 +606,17 @@ def train(
     try:
         if tcfg.eval_every:
             sw_means = _shockwave_reference(scfg, tcfg, run)
+        overlap = tcfg.ppo.overlap_update
+        if overlap and model.num_timesteps < tcfg.total_steps:
+            workers.start(policy_params(model), model.n_steps)
         while model.num_timesteps < tcfg.total_steps:
             steps_before = model.num_timesteps
-            episodes, t_collect, timing = collect(model, workers, norm, tcfg.ppo.mask_inactive)
+            episodes, t_collect, timing = collect(
+                model, workers, norm, tcfg.ppo.mask_inactive, started=overlap
+            )
+            if overlap and model.num_timesteps < tcfg.total_steps:
+                # the next rollout runs on the policy this update starts from, during the update
+                workers.start(policy_params(model), model.n_steps)
             model._update_current_progress_remaining(model.num_timesteps, tcfg.total_steps)
             t_train = time.perf_counter()
             with _unchecked_distributions():

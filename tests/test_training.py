@@ -350,6 +350,42 @@ def test_mask_inactive_zeroes_the_advantage_of_empty_slots():
     assert abs(on.mean()) < 1e-5 and on.std() == pytest.approx(1.0, abs=1e-3)
 
 
+def test_overlapped_update_is_deterministic_and_trains_on_one_update_old_rollouts(tmp_path):
+    over = short_cfg(total_steps=2048, **{"ppo.overlap_update": True})
+    a = train(over, tmp_path / "a", progress=False)
+    b = train(over, tmp_path / "b", progress=False)
+    sync = train(short_cfg(total_steps=2048), tmp_path / "sync", progress=False)
+    ta, tb, ts = (torch.load(p / "policy.pt", weights_only=True) for p in (a, b, sync))
+    assert all(torch.equal(ta[k], tb[k]) for k in ta)
+    # Two rollouts: the first update is the same; the second trains on a rollout of the
+    # starting policy (overlapped) instead of the once-updated one (sync).
+    assert not all(torch.equal(ta[k], ts[k]) for k in ta)
+    meta = json.loads((tmp_path / "a" / "run.json").read_text())
+    assert meta["train_config"]["ppo"]["overlap_update"] is True and meta["steps"] == 2048
+
+
+def test_rollout_workers_start_finish_and_close_with_a_rollout_in_flight():
+    from marl_ems.config import load_scenario
+    from marl_ems.rollout_workers import RolloutWorkers
+    from marl_ems.training import make_model, policy_params
+
+    tcfg = short_cfg()
+    workers = RolloutWorkers({"scenario": load_scenario("paper_1x1")}, 1, seed=0)
+    try:
+        params = policy_params(make_model(tcfg, workers))
+        with pytest.raises(RuntimeError, match="no rollout is being collected"):
+            workers.finish()
+        workers.start(params, 16)
+        with pytest.raises(RuntimeError, match="already being collected"):
+            workers.start(params, 16)
+        (roll,) = workers.finish()
+        assert roll.obs.shape[0] == 16
+        workers.start(params, 16)  # left in flight: close() must take it, then close
+    finally:
+        workers.close()
+    assert [p.exitcode for p in workers._procs] == [0]  # exited on "close", not terminated
+
+
 def test_init_policy_starts_from_a_bundle(tmp_path):
     from marl_ems.policy import load_bundle
 
