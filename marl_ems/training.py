@@ -67,8 +67,8 @@ class PPOConfig:
     # the next policy, the workers already collect rollout k + 1 with the policy being
     # updated, so every rollout after the first is one update old when it is trained on
     # (PPO's ratio and clipping are then taken against the policy that acted). Keeps both
-    # cores busy during the update; changes the algorithm, so off by default (the shipped
-    # policies ran without it).
+    # cores busy during the update, but changes the algorithm and learned worse on paper_1x2
+    # (README, Speed), so off by default (the shipped policies ran without it).
     overlap_update: bool = False
 
 
