@@ -29,7 +29,8 @@ __all__ = ["Rollout", "RolloutWorkers", "WorkerError"]
 
 class RolloutWorkers(VecEnv):
     """``num_workers`` processes x CAV slots. Looks like a VecEnv to SB3 (spaces, num_envs) but
-    is driven by ``collect(params, n_steps)``; per-step stepping is deliberately absent."""
+    is driven by ``start(params, n_steps)`` and ``finish()``; per-step stepping is deliberately
+    absent."""
 
     def __init__(self, env_kwargs: dict[str, Any], num_workers: int, seed: int) -> None:
         if num_workers < 1:
@@ -67,10 +68,6 @@ class RolloutWorkers(VecEnv):
             raise WorkerError(payload)
         return payload
 
-    def collect(self, params: dict[str, np.ndarray], n_steps: int) -> list[Rollout]:
-        self.start(params, n_steps)
-        return self.finish()
-
     def start(self, params: dict[str, np.ndarray], n_steps: int) -> None:
         """Send every worker the policy and let it collect ``n_steps`` while the caller goes
         on (e.g. with the update); ``finish()`` waits for the rollouts."""
@@ -79,6 +76,11 @@ class RolloutWorkers(VecEnv):
         for c in self._conns:
             c.send(("rollout", (params, n_steps)))
         self._in_flight = True
+
+    @property
+    def in_flight(self) -> bool:
+        """A rollout has been started and not yet finished."""
+        return self._in_flight
 
     def finish(self) -> list[Rollout]:
         if not self._in_flight:
@@ -91,10 +93,10 @@ class RolloutWorkers(VecEnv):
         return np.zeros((self.num_envs, self.obs_dim), dtype=np.float32)
 
     def step_async(self, actions: np.ndarray) -> None:
-        raise NotImplementedError("RolloutWorkers collect whole rollouts: use collect()")
+        raise NotImplementedError("RolloutWorkers collect whole rollouts: start()/finish()")
 
     def step_wait(self):
-        raise NotImplementedError("RolloutWorkers collect whole rollouts: use collect()")
+        raise NotImplementedError("RolloutWorkers collect whole rollouts: start()/finish()")
 
     def close(self) -> None:
         if getattr(self, "_closed", True):

@@ -249,23 +249,19 @@ def policy_params(model) -> dict[str, np.ndarray]:
 
 
 def collect(
-    model,
-    workers,
-    norm: RunningReturnNorm | None,
-    mask_inactive: bool = False,
-    started: bool = False,
+    model, workers, norm: RunningReturnNorm | None, mask_inactive: bool = False
 ) -> tuple[list[dict[str, Any]], float, dict[str, float]]:
     """Fill the model's rollout buffer from the workers and compute advantages (with
     ``mask_inactive``, normalized here over the active samples, empty slots' set to 0).
-    ``started``: the workers are already collecting (``workers.start`` with some earlier
-    policy); else they are sent the model's current policy now.
+    Takes the rollout the workers are collecting (``ppo.overlap_update``: started, with the
+    policy of then, during the previous update), else sends them the current policy first.
     Returns the finished episodes, the seconds it took, and where the workers' time went
     (means over workers, s: the whole rollout, SUMO's own steps, episode resets)."""
     import torch
     from stable_baselines3.common.utils import obs_as_tensor
 
     t = time.perf_counter()
-    if not started:
+    if not workers.in_flight:
         workers.start(policy_params(model), model.n_steps)
     rolls = workers.finish()
 
@@ -606,15 +602,10 @@ def train(
     try:
         if tcfg.eval_every:
             sw_means = _shockwave_reference(scfg, tcfg, run)
-        overlap = tcfg.ppo.overlap_update
-        if overlap and model.num_timesteps < tcfg.total_steps:
-            workers.start(policy_params(model), model.n_steps)
         while model.num_timesteps < tcfg.total_steps:
             steps_before = model.num_timesteps
-            episodes, t_collect, timing = collect(
-                model, workers, norm, tcfg.ppo.mask_inactive, started=overlap
-            )
-            if overlap and model.num_timesteps < tcfg.total_steps:
+            episodes, t_collect, timing = collect(model, workers, norm, tcfg.ppo.mask_inactive)
+            if tcfg.ppo.overlap_update and model.num_timesteps < tcfg.total_steps:
                 # the next rollout runs on the policy this update starts from, during the update
                 workers.start(policy_params(model), model.n_steps)
             model._update_current_progress_remaining(model.num_timesteps, tcfg.total_steps)

@@ -376,10 +376,11 @@ def test_rollout_workers_start_finish_and_close_with_a_rollout_in_flight():
         with pytest.raises(RuntimeError, match="no rollout is being collected"):
             workers.finish()
         workers.start(params, 16)
+        assert workers.in_flight
         with pytest.raises(RuntimeError, match="already being collected"):
             workers.start(params, 16)
         (roll,) = workers.finish()
-        assert roll.obs.shape[0] == 16
+        assert roll.obs.shape[0] == 16 and not workers.in_flight
         workers.start(params, 16)  # left in flight: close() must take it, then close
     finally:
         workers.close()
