@@ -475,13 +475,10 @@ class EmsCorridorEnv(ParallelEnv):
             # Only which vehicles are present (or a slot's vehicle) changed: a new outer dict
             # with new dicts for the slots that changed; the others' dicts are the same objects.
             infos = dict(self._info_cache)
-            shared = self._info_shared
             for a, vid in self._assigned:
-                active = vid in present
                 old = infos[a]
-                if old["active"] is not active or old["sumo_id"] != vid:
-                    infos[a] = {"active": active, "x_a": self._x_a_of[a], "sumo_id": vid,
-                                **shared}  # fmt: skip
+                if old["active"] is not (vid in present) or old["sumo_id"] != vid:
+                    infos[a] = self._slot_info(a, vid, present)
             self._info_cache = infos
         self._info_key = key
         return self._info_cache
@@ -495,9 +492,13 @@ class EmsCorridorEnv(ParallelEnv):
         # slots no CAV has taken yet share one dict (most of 64 slots)
         infos: dict[str, dict[str, Any]] = dict.fromkeys(self.possible_agents, unused)
         for a, vid in self._assigned:
-            infos[a] = {"active": vid in present, "x_a": self._x_a_of[a], "sumo_id": vid,
-                        **shared}  # fmt: skip
+            infos[a] = self._slot_info(a, vid, present)
         return infos
+
+    def _slot_info(self, agent: str, vid: str, present) -> dict[str, Any]:
+        # a slot holding a vehicle: its own facts, then the episode's (self._info_shared)
+        return {"active": vid in present, "x_a": self._x_a_of[agent], "sumo_id": vid,
+                **self._info_shared}  # fmt: skip
 
     def render(self) -> None:
         """With render_mode="human" the sumo-gui window shows the simulation as it steps."""
