@@ -109,10 +109,9 @@ from pettingzoo import ParallelEnv
 from marl_ems.config import ConfigError, ScenarioConfig, load_scenario
 from marl_ems.network import ScenarioFiles, build_scenario
 from marl_ems.observations import (
-    OBS_HIGH,
-    OBS_LOW,
     ZERO_OBS,
     make_observer,
+    observation_bounds,
     observation_features,
 )
 from marl_ems.rewards import cav_reward
@@ -190,20 +189,17 @@ class EmsCorridorEnv(ParallelEnv):
         self.possible_agents = [cav_id(i) for i in range(n)]
         self.agents = self.possible_agents[:]
         self._observe_vid = make_observer(self.cfg)
+        self.observation_features = observation_features(self.cfg)
+        low, high = observation_bounds(self.cfg)
+        self._obs_space = gymnasium.spaces.Box(low, high, dtype=np.float32)
         self._zero_obs = ZERO_OBS
         self._onehot: dict[str, np.ndarray] | None = None
         if self.cfg.agents.slot_indicator:
             # one-hot slot features after the paper's ten (zero, like the rest, while inactive)
-            low = np.concatenate((OBS_LOW, np.zeros(n, np.float32)))
-            high = np.concatenate((OBS_HIGH, np.ones(n, np.float32)))
-            self._obs_space = gymnasium.spaces.Box(low, high, dtype=np.float32)
             eye = np.eye(n, dtype=np.float32)
             self._onehot = {a: eye[i] for i, a in enumerate(self.possible_agents)}
-            self._zero_obs = np.zeros(len(OBS_LOW) + n, dtype=np.float32)
+            self._zero_obs = np.zeros(len(low), dtype=np.float32)
             self._zero_obs.flags.writeable = False
-        else:
-            self._obs_space = gymnasium.spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
-        self.observation_features = observation_features(self.cfg)
         # Constants the per-step path reads, bound once.
         self._max_accel = self.cfg.agents.max_accel
         self._nu = self.cfg.reward

@@ -53,6 +53,15 @@ def observation_features(cfg: ScenarioConfig) -> tuple[str, ...]:
     )
 
 
+def observation_bounds(cfg: ScenarioConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Low and high of each feature of ``observation_features(cfg)`` (one-hot slots: 0, 1)."""
+    extra = len(observation_features(cfg)) - len(OBS_FEATURES)
+    return (
+        np.concatenate((OBS_LOW, np.zeros(extra, np.float32))),
+        np.concatenate((OBS_HIGH, np.ones(extra, np.float32))),
+    )
+
+
 def make_observer(cfg: ScenarioConfig) -> Callable[[Snapshot, str], np.ndarray]:
     """``observe`` with the config's constants bound once: the env calls it per CAV per step."""
     inv_vs = 1.0 / cfg.vehicles.ems_speed

@@ -21,8 +21,16 @@ from typing import Any
 
 import numpy as np
 
+from marl_ems.config import ScenarioConfig
 from marl_ems.controllers.base import Actions, Controller
-from marl_ems.observations import OBS_FEATURES, OBS_HIGH, OBS_LOW, POSITION_SCALE_M
+from marl_ems.observations import (
+    OBS_FEATURES,
+    OBS_HIGH,
+    OBS_LOW,
+    POSITION_SCALE_M,
+    observation_bounds,
+    observation_features,
+)
 
 BUNDLE_FORMAT = 1
 PI = "mlp_extractor.policy_net"
@@ -86,12 +94,17 @@ def export_bundle(
     state_dict: dict[str, Any],
     folder: str | os.PathLike,
     meta: dict[str, Any],
-    features: tuple[str, ...] = OBS_FEATURES,
+    cfg: ScenarioConfig | None = None,
 ) -> Path:
-    """Write a bundle atomically (a temp folder renamed into place). ``features``: the env's
-    observation features (``observation_features(cfg)``), the paper's ten by default."""
+    """Write a bundle atomically (a temp folder renamed into place). ``cfg``: the scenario
+    whose observation the policy takes (its features and bounds); None: the paper's ten."""
     import torch
 
+    features, (low, high) = (
+        (OBS_FEATURES, (OBS_LOW, OBS_HIGH))
+        if cfg is None
+        else (observation_features(cfg), observation_bounds(cfg))
+    )
     folder = Path(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
@@ -112,8 +125,8 @@ def export_bundle(
         },
         "observation": {
             "features": list(features),
-            "low": OBS_LOW.tolist() + [0.0] * (len(features) - len(OBS_LOW)),
-            "high": OBS_HIGH.tolist() + [1.0] * (len(features) - len(OBS_HIGH)),
+            "low": low.tolist(),
+            "high": high.tolist(),
             "scaling": f"speeds / vehicles.ems_speed, gaps / agents.sensor_range, x / {POSITION_SCALE_M} m",
             "normalization": "none beyond the env's fixed scaling",
         },

@@ -711,12 +711,11 @@ def _export(
     model, folder: Path, tcfg: TrainConfig, scfg, wall: float, run: Path,
     facts: dict[str, Any] | None = None,
 ) -> Path:  # fmt: skip
-    from marl_ems.observations import observation_features
     from marl_ems.policy import export_bundle
 
     meta = _bundle_meta(tcfg, scfg, model.num_timesteps, wall, run)
     meta["training"].update(facts or {})
-    return export_bundle(model.policy.state_dict(), folder, meta, observation_features(scfg))
+    return export_bundle(model.policy.state_dict(), folder, meta, scfg)
 
 
 def _shockwave_reference(scfg, tcfg: TrainConfig, run: Path) -> dict[str, float]:
