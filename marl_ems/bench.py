@@ -279,15 +279,26 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
           f"(medians over {len(rows) - 1} rollouts)")  # fmt: skip
     print(f"  raw libsumo, {workers} processes at once   : {raw_par:8.0f} steps/s   "
           f"({raw_par / raw:.2f}x one core)")  # fmt: skip
-    print(f"  ceiling: those SUMOs + the update    : {ceiling:8.0f} steps/s   ({ceiling / raw:.2f}x raw; "
-          "env, policy and resets free)")  # fmt: skip
+    sync = not tcfg.ppo.overlap_update  # the bounds assume the workers wait for the update
+    if sync:
+        print(f"  ceiling: those SUMOs + the update    : {ceiling:8.0f} steps/s   ({ceiling / raw:.2f}x raw; "
+              "env, policy and resets free)")  # fmt: skip
     print(f"  a worker's step while collecting     : {w_us:8.1f} us = SUMO's own step {sumo_us:.1f} "
           f"(raw, {workers} at once: {1e6 * workers / raw_par:.1f}) + resets {reset_us:.1f} "
           f"+ env, policy, rest {w_us - sumo_us - reset_us:.1f}")  # fmt: skip
-    print(f"  ceiling at SUMO's in-training cost   : {ceiling_traffic:8.0f} steps/s   "
-          f"({ceiling_traffic / raw:.2f}x raw; the policy's traffic, env, policy and resets free)")  # fmt: skip
-    print(f"  bound if the update overlapped       : {overlap:8.0f} steps/s   ({overlap / raw:.2f}x raw; "
-          f"async PPO, a policy lag: workers' and update's time over {min(cores, workers + 1)} cores)")  # fmt: skip
+    if not sync:
+        print("  (ppo.overlap_update: the update ran during the collection; no bounds printed)")
+        for k in (
+            "ceiling_steps_per_s",
+            "ceiling_traffic_steps_per_s",
+            "overlap_bound_steps_per_s",
+        ):
+            del out[k]
+    else:
+        print(f"  ceiling at SUMO's in-training cost   : {ceiling_traffic:8.0f} steps/s   "
+              f"({ceiling_traffic / raw:.2f}x raw; the policy's traffic, env, policy and resets free)")  # fmt: skip
+        print(f"  bound if the update overlapped       : {overlap:8.0f} steps/s   ({overlap / raw:.2f}x raw; "
+              f"async PPO, a policy lag: workers' and update's time over {min(cores, workers + 1)} cores)")  # fmt: skip
     if baseline:
         rate = _supersuit_sb3_rate(scenario, tcfg, min(steps, 20_000), workers)
         out["supersuit_sb3_steps_per_s"] = rate
