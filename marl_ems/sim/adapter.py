@@ -138,7 +138,6 @@ class SumoSimulation:
         gui: bool = False,
         record_corridor: bool = False,
         extra_args: tuple[str, ...] = (),
-        read_events: bool = True,
     ) -> None:
         if backend not in ("libsumo", "traci"):
             raise ValueError(f"backend must be 'libsumo' or 'traci', got {backend!r}")
@@ -151,8 +150,9 @@ class SumoSimulation:
         self.gui = gui
         self.record_corridor = record_corridor
         # Arrived and departed ids and the teleport counter are read only when someone uses
-        # them (records, penetration): three getters a step otherwise spent for nothing.
-        self.read_events = read_events
+        # them (records, penetration; the env sets this at each reset): three getters a step
+        # otherwise spent for nothing.
+        self.read_events = True
         self.extra_args = tuple(extra_args)  # more SUMO options, e.g. output files
         self._conn: Any = None
         self._label = f"marl_ems_{id(self)}"
