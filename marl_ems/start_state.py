@@ -3,8 +3,14 @@ at the paper's (x_a, d). Pure: turns a config and two distances into a list of v
 
 Queue slot k of an approach has its front bumper ``1 + k * (length + min_gap)`` m before the stop
 line (1, 8.5, 16, ... m with the paper's 7.5 m jam spacing, which hits the paper's named settings
-d = 16, d = 8.5 and x_a = 1 exactly). Requested distances snap to the nearest slot; the actual
-distances are returned so they can be reported.
+d = 16, d = 8.5 and x_a = 1 exactly). The EMS vehicle and cav_0 stand exactly where asked: each
+takes the slot at or nearer the stop line than the request, and the queue of its lane (that lane
+of that queue only) is shifted back by the remainder (0 to 7.5 m) so it stands at the request.
+Snapping instead would change the paper's conditions: its x_a = -191 m (Fig. 12) is 4.8 m before
+stop line 2, where Eq. 8 holds; the nearest slot, 8.5 m before it, is where Eq. 8 fails. A request
+on a slot gives exactly the unshifted queue. Requests nearer a stop line than the first slot
+(0 to 1 m) shift that queue forward; ``agents.placed`` positions still snap to the nearest slot
+(several CAVs can share a lane). The actual distances are returned so they can be reported.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ import numpy as np
 from marl_ems.config import ConfigError, ScenarioConfig
 
 EMS_ID = "ems"
+_ON_SLOT_M = 1e-6  # a request this close to a slot is on it (float noise of x = -(z - dist))
 
 
 def cav_id(i: int) -> str:
@@ -47,8 +54,19 @@ def _snap(x: float, first: float, spacing: float, n: int) -> int:
     return min(max(k, 0), n - 1)
 
 
-def _queue_position(cfg: ScenarioConfig, x: float, what: str) -> tuple[int, int]:
-    """(queue, slot) of x: queue 0 before intersection 1, 1 before intersection 2."""
+def slot_and_shift(dist: float, first: float, spacing: float, n: int) -> tuple[int, float]:
+    """(slot k, shift) that puts a vehicle at ``dist`` m before the stop line: k is the slot at
+    or nearer the stop line (floor), shift = dist - slot_k in [0, spacing), or negative (down to
+    -first) before the first slot. On a slot (within 1e-6 m) the shift is exactly 0.0.
+    E.g. first 1, spacing 7.5: 16 -> (2, 0.0); 4.8 -> (0, 3.8); 0.4 -> (0, -0.6)."""
+    k = min(max(math.floor((dist - first) / spacing + _ON_SLOT_M / spacing), 0), n - 1)
+    shift = dist - (first + k * spacing)
+    return k, 0.0 if abs(shift) < _ON_SLOT_M else shift
+
+
+def _queue_distance(cfg: ScenarioConfig, x: float, what: str) -> tuple[int, float]:
+    """(queue, distance before its stop line) of x: queue 0 before intersection 1, 1 before
+    intersection 2. Raises ConfigError outside the queues (half a slot beyond the last)."""
     dmd = cfg.demand
     first, spacing = cfg.upstream_slot_x(0), cfg.slot_spacing
     if x < 0:
@@ -59,16 +77,17 @@ def _queue_position(cfg: ScenarioConfig, x: float, what: str) -> tuple[int, int]
             )
         dist2 = cfg.stop_line_gap + x  # downstream slots measured from stop line 2
         n = dmd.downstream_queue_slots
-        if dist2 < -spacing / 2 or dist2 > first + (n - 1) * spacing + spacing / 2:
+        if dist2 < 0 or dist2 > first + (n - 1) * spacing + spacing / 2:
             raise ConfigError(
                 f"{what} = {x} m is outside the queue before intersection 2 "
-                f"[{cfg.downstream_slot_x(0):g}, {cfg.downstream_slot_x(n - 1):g}] m"
+                f"[{-cfg.stop_line_gap:g}, {cfg.downstream_slot_x(n - 1) + spacing / 2:g}] m "
+                f"(stop line 2 is at {-cfg.stop_line_gap:g} m)"
             )
-        return 1, _snap(dist2, first, spacing, n)
+        return 1, dist2
     n = dmd.queue_slots
     if x > cfg.upstream_slot_x(n - 1) + spacing / 2:
         raise ConfigError(f"{what} = {x} m is beyond the queue ({n} slots)")
-    return 0, _snap(x, first, spacing, n)
+    return 0, x
 
 
 def plan_start(
@@ -83,7 +102,7 @@ def plan_start(
         raise ConfigError(
             f"d = {d} m is outside the right-lane queue [0, {cfg.upstream_slot_x(dmd.queue_slots - 1):g}] m"
         )
-    k_d = _snap(d, first, spacing, dmd.queue_slots)
+    k_d, shift_d = slot_and_shift(d, first, spacing, dmd.queue_slots)
     queues = [(0, dmd.queue_slots)]
     if cfg.network.intersections >= 2 and dmd.downstream_queue_slots > 0:
         queues.append((1, dmd.downstream_queue_slots))
@@ -91,17 +110,24 @@ def plan_start(
         (q, lane, k) for q, n in queues for lane in range(cfg.network.lanes) for k in range(n)
     ]
     ems_at = (0, 0, k_d)
+    # (queue, lane) -> m the whole queue of that lane stands further back (the EMS vehicle's
+    # and cav_0's lanes only: they stand exactly at d and x_a)
+    shift: dict[tuple[int, int], float] = {(0, 0): shift_d}
 
-    def x_of(q: int, k: int) -> float:
-        dist = first + k * spacing
+    def dist_of(q: int, lane: int, k: int) -> float:
+        return first + k * spacing + shift.get((q, lane), 0.0)
+
+    def x_of(q: int, lane: int, k: int) -> float:
+        dist = dist_of(q, lane, k)
         return dist if q == 0 else -(cfg.stop_line_gap - dist)
 
     # (queue, lane, slot) -> agent slot index
     cav_at: dict[tuple[int, int, int], int] = {}
     overflow = 0
     if ag.placement == "spaced":
-        q, k_a = _queue_position(cfg, x_a, "x_a")
+        q, dist_a = _queue_distance(cfg, x_a, "x_a")
         n_slots = dict(queues)[q]
+        k_a, shift[(q, 1)] = slot_and_shift(dist_a, first, spacing, n_slots)
         # cav_0 at x_a, the others behind it; those the queue cannot hold (the 4-slot queue
         # before intersection 2) drive as humans: their slots stay empty, counted as overflow.
         ks = [k_a + i * ag.cav_spacing_slots for i in range(ag.num_cavs)]
@@ -110,7 +136,8 @@ def plan_start(
         cav_at = {(q, 1, k): i for i, k in enumerate(kept)}
     elif ag.placement == "placed":
         for i, (lane, x) in enumerate(ag.placed):
-            q, k = _queue_position(cfg, x, f"agents.placed[{i}] x")
+            q, dist = _queue_distance(cfg, x, f"agents.placed[{i}] x")
+            k = _snap(dist, first, spacing, dict(queues)[q])
             key = (q, int(lane), k)
             if key == ems_at or key in cav_at:
                 raise ConfigError(f"agents.placed[{i}] = {(lane, x)} takes an occupied queue slot")
@@ -119,16 +146,25 @@ def plan_start(
         if rng is None:
             raise ConfigError("agents.placement: penetration needs the env's RNG")
         drawn = [pos for pos in positions if pos != ems_at and rng.random() < ag.penetration]
-        drawn.sort(key=lambda pos: (x_of(pos[0], pos[2]), pos[1]))
+        drawn.sort(key=lambda pos: (x_of(*pos), pos[1]))
         cav_at = {pos: i for i, pos in enumerate(drawn[: ag.num_cavs])}
         overflow = max(0, len(drawn) - ag.num_cavs)
+
+    veh_length = cfg.vehicles.length
+    for (q, lane), s in shift.items():
+        back = dist_of(q, lane, dict(queues)[q] - 1)
+        if s > 0 and back + veh_length > length:
+            raise ConfigError(
+                f"placing {'d' if (q, lane) == (0, 0) else 'x_a'} exactly pushes the last queued "
+                f"vehicle of lane {lane} to {back:g} m, off the {length:g} m approach "
+                "(fewer demand queue slots, or a setting on a slot)"
+            )
 
     spawns: list[Spawn] = []
     x_cav = [math.nan] * ag.num_cavs
     lanes = [-1] * ag.num_cavs
     for q, lane, k in positions:
-        x = x_of(q, k)
-        dist = first + k * spacing
+        x, dist = x_of(q, lane, k), dist_of(q, lane, k)
         vid, vtype = f"q{q}_{lane}_{k}", "human"
         if (q, lane, k) == ems_at:
             vid, vtype = EMS_ID, "ems"
@@ -138,4 +174,4 @@ def plan_start(
             x_cav[i], lanes[i] = round(x, 6), lane
         route = "corridor" if q == 0 else "corridor_from2"
         spawns.append(Spawn(vid, vtype, route, lane, round(x, 6), round(length - dist, 6)))
-    return StartPlan(tuple(spawns), tuple(x_cav), first + k_d * spacing, tuple(lanes), overflow)
+    return StartPlan(tuple(spawns), tuple(x_cav), dist_of(0, 0, k_d), tuple(lanes), overflow)
