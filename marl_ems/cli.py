@@ -124,6 +124,15 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_tune(args: argparse.Namespace) -> int:
+    from marl_ems.tune import run_search
+
+    csv_path = run_search(args.config, out=args.out, address=args.address, resume=args.resume,
+                          overrides=_overrides(args.set))  # fmt: skip
+    print(f"trials: {csv_path}")
+    return 0
+
+
 def cmd_card(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -216,6 +225,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a training key (ppo.n_steps=256)",
     )
     t.set_defaults(func=cmd_train)
+
+    tu = sub.add_parser("tune", help="search reward weights and PPO settings on Ray Tune")
+    tu.add_argument("--config", required=True, help="search YAML, e.g. train/tune/paper_1x2.yaml")
+    tu.add_argument("--out", default=None, help="search folder (default: runs/tune/NAME)")
+    tu.add_argument("--address", default=None, help="Ray cluster (auto | HOST:PORT); default: local")
+    tu.add_argument("--resume", action="store_true", help="continue the search in --out")
+    tu.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a search key (trial.total_steps=4000)")  # fmt: skip
+    tu.set_defaults(func=cmd_tune)
 
     rp = sub.add_parser("reproduce", help="sweeps of both paper scenarios, figures and the report")
     rp.add_argument("--quick", action="store_true", help="one seed, a few settings (CI)")

@@ -24,6 +24,7 @@ import os
 import random
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,10 @@ class PPOConfig:
     gae_lambda: float = field(default=0.95, metadata=_rng(0.0, 1.0))
     clip_range: float = field(default=0.2, metadata=_rng(0.0, 1.0, lo_open=True))
     ent_coef: float = field(default=0.0, metadata=_rng(0.0, 1.0))
+    # SB3's KL limit: an update stops its epochs once the approximate KL to the rollout's
+    # policy exceeds 1.5 x this (0: no limit). Flow's RLlib PPO used an adaptive KL penalty
+    # with target 0.02 instead, which SB3 does not have.
+    target_kl: float = field(default=0.0, metadata=_rng(0.0, 10.0))
     vf_coef: float = field(default=0.5, metadata=_rng(0.0, 10.0))
     max_grad_norm: float = field(default=0.5, metadata=_rng(0.0, 100.0, lo_open=True))
     log_std_init: float = field(default=0.0, metadata=_rng(-5.0, 2.0))
@@ -90,11 +95,24 @@ class TrainConfig:
     # A policy bundle whose weights start the training (same architecture), e.g. a single-CAV
     # policy to start a several-CAV run from; "" starts from scratch. Not used on --resume.
     init_policy: str = ""
+    # Held-out selection (best/, evals.csv's beats_shockwave, marl-ems tune): the EMS vehicle's
+    # mean travel time may exceed the shockwave controller's by this fraction before it counts.
+    selection_ems_tolerance: float = field(default=0.02, metadata=_rng(0.0, 1.0))
 
 
 def load_train_config(
     path: str | os.PathLike | None, overrides: dict[str, Any] | None = None
 ) -> TrainConfig:
+    """The training YAML at ``path`` (None: the defaults) with dotted overrides; a key under
+    ``scenario_overrides.`` (``scenario_overrides.reward.nu1``) adds a scenario override."""
+    overrides = dict(overrides or {})
+    scenario_keys = {
+        k.split(".", 1)[1]: overrides.pop(k)
+        for k in list(overrides)
+        if k.replace("__", ".").startswith("scenario_overrides.")
+    }
+    if scenario_keys:
+        return _with_scenario_overrides(load_train_config(path, overrides), scenario_keys)
     if path is None:
         from marl_ems.config import dataclass_from_dict, merge_dotted
 
@@ -106,6 +124,14 @@ def load_train_config(
     # The scenario and its overrides must load: fail now, not in a worker.
     load_scenario(cfg.scenario, cfg.scenario_overrides or None)
     return cfg
+
+
+def _with_scenario_overrides(tcfg: TrainConfig, scenario_keys: dict[str, Any]) -> TrainConfig:
+    from dataclasses import replace
+
+    tcfg = replace(tcfg, scenario_overrides={**tcfg.scenario_overrides, **scenario_keys})
+    load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
+    return tcfg
 
 
 def default_train_config_path(scenario: str) -> Path | None:
@@ -190,6 +216,7 @@ def make_model(tcfg: TrainConfig, workers):
         normalize_advantage=not p.mask_inactive,  # masked: normalized in collect() instead
         clip_range=p.clip_range,
         ent_coef=p.ent_coef,
+        target_kl=p.target_kl or None,
         vf_coef=p.vf_coef,
         max_grad_norm=p.max_grad_norm,
         policy_kwargs={
@@ -424,7 +451,8 @@ def _held_out_means(csv_path: Path, controller: str) -> dict[str, float]:
 def beats_shockwave(
     rl: dict[str, float], sw: dict[str, float], ems_tolerance: float = 0.02
 ) -> bool:
-    """Lower mean CAV travel time at (within 2 %) equal mean EMS travel time, no collisions."""
+    """Lower mean CAV travel time at (within ``ems_tolerance``) equal mean EMS travel time, no
+    collisions."""
     return (
         rl["T_cav"] < sw["T_cav"]
         and rl["T_ev"] <= sw["T_ev"] * (1 + ems_tolerance)
@@ -433,10 +461,10 @@ def beats_shockwave(
     )
 
 
-def eval_score(rl: dict[str, float], sw: dict[str, float]) -> float:
-    """Lower is better: CAV travel time, with EMS travel time beyond 2 % over shockwave
-    weighted heavily (the EMS vehicle comes first)."""
-    excess = max(0.0, rl["T_ev"] - sw["T_ev"] * 1.02)
+def eval_score(rl: dict[str, float], sw: dict[str, float], ems_tolerance: float = 0.02) -> float:
+    """Lower is better: CAV travel time, with EMS travel time beyond ``ems_tolerance`` over
+    shockwave weighted heavily (the EMS vehicle comes first: the paper's criterion)."""
+    excess = max(0.0, rl["T_ev"] - sw["T_ev"] * (1 + ems_tolerance))
     return rl["T_cav"] + 10.0 * excess + 100.0 * (rl["collisions"] + rl["ems_failed"])
 
 
@@ -485,8 +513,11 @@ def train(
     out: str | os.PathLike,
     resume: bool = False,
     progress: bool = True,
+    on_eval: Callable[[dict[str, Any]], None] | None = None,
 ) -> Path:
-    """Train (or resume) into run folder ``out``; returns the final bundle's folder."""
+    """Train (or resume) into run folder ``out``; returns the final bundle's folder.
+    ``on_eval`` receives every held-out evaluation's row (as written to evals.csv, with
+    ``best_score``), e.g. to report it to Ray Tune."""
     import torch
     from stable_baselines3.common.logger import configure
 
@@ -649,21 +680,25 @@ def train(
             ):
                 next_eval += tcfg.eval_every
                 rl = _evaluate_now(model, tcfg, scfg, run, wall())
-                beat = beats_shockwave(rl, sw_means)
+                tol = tcfg.selection_ems_tolerance
+                beat = beats_shockwave(rl, sw_means, tol)
                 if beat and first_beat is None:
                     first_beat = wall()
-                score = eval_score(rl, sw_means)
+                score = eval_score(rl, sw_means, tol)
                 if score < best_score:
                     best_score = score
                     _export(model, run / "best", tcfg, scfg, wall(), run,
                             {"command": meta["command"], "first_beats_shockwave_wall_s": first_beat,
                              "selected_by": f"held-out score {score:.2f} at {model.num_timesteps} steps"})  # fmt: skip
-                eval_log.add({
+                eval_row = {
                     "steps": model.num_timesteps, "wall_s": round(wall(), 1),
                     **{f"rl_{k}": v for k, v in rl.items()},
                     **{f"shockwave_{k}": v for k, v in sw_means.items()},
                     "beats_shockwave": beat, "score": score,
-                })  # fmt: skip
+                }  # fmt: skip
+                eval_log.add(eval_row)
+                if on_eval is not None:
+                    on_eval({**eval_row, "best_score": best_score})
             if model.num_timesteps >= next_ckpt:
                 next_ckpt += tcfg.checkpoint_every
                 save_checkpoint(run, model, norm, extra(), tcfg.keep_checkpoints)

@@ -13,7 +13,7 @@ SUMO_VERSION = "1.28.0"
 
 _PACKAGES = (
     "marl-ems", "eclipse-sumo", "libsumo", "sumolib", "pettingzoo", "supersuit",
-    "stable-baselines3", "torch", "gymnasium", "numpy",
+    "stable-baselines3", "torch", "gymnasium", "numpy", "ray",
 )  # fmt: skip
 
 

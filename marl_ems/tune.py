@@ -1,0 +1,392 @@
+"""``marl-ems tune``: a search over reward weights, PPO settings, episode design and training
+budget on Ray Tune, as the paper searched its reward weights.
+
+Every trial is a ``marl-ems train`` run (its own Ray worker process, which starts its own rollout
+workers, one SUMO each) with an explicit seed; its held-out evaluations are reported to Tune,
+so ASHA can stop the trials that fall behind. Steps:
+
+1. ``set_up``: the search YAML (a typed, frozen :class:`SearchConfig`), the search folder and
+   its ``search.json`` (resolved config, versions, git commit).
+2. ``references``: idle, shockwave and the oracle on the same held-out settings and seeds
+   (``references.csv``), the points a trial is compared with.
+3. ``run_tuner``: Ray Tune (local by default, ``address`` for a cluster), resumable after
+   Ctrl-C (``--resume``: finished trials are kept, unfinished ones restart from scratch, so
+   each stays reproducible from its row).
+4. ``write_trials``: ``trials.csv``, one tidy row per trial: its parameters (``param:KEY``), the
+   best held-out evaluation (selection by the paper's criterion: EMS travel time kept within
+   ``ems_tolerance`` of the shockwave controller's, then CAV travel time), and the
+   ``marl-ems train`` command that reruns it bit for bit.
+
+Search YAML (see train/tune/): ``space`` maps a key to one of ``{grid: [..]}``,
+``{choice: [..]}``, ``{uniform: [lo, hi]}``, ``{loguniform: [lo, hi]}``, ``{randint: [lo, hi]}``
+(Tune's samplers; grid values multiply, sampled ones are drawn ``num_samples`` times with the
+search's seed). A key is a training-config key (``ppo.gamma``, ``seed``, ``total_steps``) or a
+scenario key (``reward.nu1``, ``sim.horizon``), which becomes a scenario override.
+Ray is imported only here, and only when a search runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import re
+import shlex
+import shutil
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from marl_ems.config import ConfigError, _rng, dataclass_from_yaml, load_scenario
+from marl_ems.evaluate import atomic_write_text, read_rows, rows_to_csv
+from marl_ems.training import TrainConfig, load_train_config
+from marl_ems.versions import command_line, provenance
+
+REPO = Path(__file__).resolve().parent.parent
+SAMPLERS = ("grid", "choice", "uniform", "loguniform", "randint")
+REFERENCE_CONTROLLERS = ("idle", "shockwave", "oracle")
+
+
+@dataclass(frozen=True)
+class TrialSettings:
+    total_steps: int = field(default=600_000, metadata=_rng(1, 10**10))  # per trial, at most
+    eval_every: int = field(default=50_000, metadata=_rng(1, 10**10))  # Tune hears every eval
+    workers: int = field(default=2, metadata=_rng(1, 256))  # rollout workers (= CPUs) a trial
+    eval_workers: int = field(default=2, metadata=_rng(1, 64))
+
+
+@dataclass(frozen=True)
+class SchedulerSettings:
+    type: Literal["none", "asha"] = "asha"
+    grace_steps: int = field(default=150_000, metadata=_rng(1, 10**10))  # before a first stop
+    reduction_factor: float = field(default=3.0, metadata=_rng(1.0, 100.0, lo_open=True))
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    name: str = ""
+    train_config: str = ""  # the base training YAML (relative to the repository or absolute)
+    space: dict[str, Any] = field(default_factory=dict)
+    num_samples: int = field(default=1, metadata=_rng(1, 100_000))
+    search_seed: int = field(default=0, metadata=_rng(0, 2**31 - 1))
+    max_concurrent: int = field(default=0, metadata=_rng(0, 1024))  # 0: what the CPUs hold
+    ems_tolerance: float = field(default=0.01, metadata=_rng(0.0, 1.0))
+    # The held-out settings every trial is selected on; empty: the scenario's at the search's
+    # start, written into search.json and every trial's command (so an edit of the scenario
+    # file during a search, or after it, changes no trial).
+    held_out: tuple[tuple[float, float], ...] = ()
+    trial: TrialSettings = field(default_factory=TrialSettings)
+    scheduler: SchedulerSettings = field(default_factory=SchedulerSettings)
+
+
+# --- the search YAML ------------------------------------------------------------------------
+
+
+def _resolve(path: str, base: Path) -> Path:
+    p = Path(path)
+    cands = [p] if p.is_absolute() else [Path.cwd() / p, base / p, REPO / p]
+    for cand in cands:
+        if cand.exists():
+            return cand.resolve()
+    raise ConfigError(f"train_config '{path}' not found (looked in {', '.join(map(str, cands))})")
+
+
+def train_key(key: str) -> str:
+    """The training-config form of a search key: scenario keys go under scenario_overrides."""
+    top = key.split(".", 1)[0]
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    return key if top in train_fields else f"scenario_overrides.{key}"
+
+
+def _check_space(space: dict[str, Any], source: str) -> None:
+    for key, spec in space.items():
+        if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in SAMPLERS:
+            raise ConfigError(
+                f"{source}: 'space.{key}' must be one mapping {{KIND: values}} with KIND one of "
+                f"{', '.join(SAMPLERS)}"
+            )
+        kind, vals = next(iter(spec.items()))
+        if not isinstance(vals, list) or not vals:
+            raise ConfigError(f"{source}: 'space.{key}.{kind}' must be a non-empty list")
+        if kind in ("uniform", "loguniform", "randint"):
+            ok = len(vals) == 2 and all(isinstance(v, int | float) for v in vals)
+            if not ok or vals[0] >= vals[1] or (kind == "loguniform" and vals[0] <= 0):
+                raise ConfigError(f"{source}: 'space.{key}.{kind}' must be [low, high], low < high")
+
+
+def load_search(path: str | os.PathLike, overrides: dict[str, Any] | None = None) -> SearchConfig:
+    """The search YAML with overrides; every space key and value is checked by building the
+    training config it gives (unknown keys and bad values named with the file)."""
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"search config {path} not found")
+    cfg = dataclass_from_yaml(SearchConfig, path, overrides)
+    source = str(path)
+    if not cfg.name or not cfg.train_config:
+        raise ConfigError(f"{source}: 'name' and 'train_config' are required")
+    if not cfg.space:
+        raise ConfigError(f"{source}: 'space' is empty: nothing to search")
+    _check_space(cfg.space, source)
+    base = _resolve(cfg.train_config, path.parent)
+    cfg = dataclasses.replace(cfg, train_config=str(base))
+    if not cfg.held_out:
+        tcfg = trial_train_config(cfg, {}, 0)
+        scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
+        cfg = dataclasses.replace(cfg, held_out=tuple(tuple(p) for p in scfg.evaluation.held_out))
+    for key, spec in cfg.space.items():  # every value the space can take must load
+        kind, vals = next(iter(spec.items()))
+        for v in vals if kind in ("grid", "choice") else [vals[0], vals[1]]:
+            try:
+                trial_train_config(cfg, {key: v}, seed=0)
+            except ConfigError as e:
+                raise ConfigError(f"{source}: 'space.{key}' value {v!r}: {e}") from None
+    return cfg
+
+
+def search_from_dict(d: dict[str, Any]) -> SearchConfig:
+    """The resolved search config back from search.json (or a trial's setup)."""
+    return SearchConfig(**{
+        **d, "trial": TrialSettings(**d["trial"]), "scheduler": SchedulerSettings(**d["scheduler"]),
+        "held_out": tuple(tuple(p) for p in d["held_out"]),
+    })  # fmt: skip
+
+
+def trial_overrides(cfg: SearchConfig, params: dict[str, Any], seed: int) -> dict[str, Any]:
+    """Training-config overrides of one trial (what its ``marl-ems train --set`` carries)."""
+    t = cfg.trial
+    over: dict[str, Any] = {
+        "total_steps": t.total_steps,
+        "eval_every": t.eval_every,
+        "workers": t.workers,
+        "eval_workers": t.eval_workers,
+        "selection_ems_tolerance": cfg.ems_tolerance,
+        "seed": seed,
+    }
+    if cfg.held_out:
+        over["scenario_overrides.evaluation.held_out"] = [list(p) for p in cfg.held_out]
+    over.update({train_key(k): v for k, v in params.items()})
+    return over
+
+
+def trial_train_config(cfg: SearchConfig, params: dict[str, Any], seed: int) -> TrainConfig:
+    return load_train_config(cfg.train_config, trial_overrides(cfg, params, seed))
+
+
+def trial_command(cfg: SearchConfig, params: dict[str, Any], seed: int, out: str) -> str:
+    """The ``marl-ems train`` command that reruns a trial bit for bit (same weights)."""
+    over = trial_overrides(cfg, params, seed)
+    sets = " ".join(f"--set {shlex.quote(f'{k}={json.dumps(v)}')}" for k, v in over.items())
+    cfg_path = os.path.relpath(cfg.train_config, REPO)
+    return f"marl-ems train --config {shlex.quote(cfg_path)} {sets} --out {shlex.quote(out)}"
+
+
+def _trial_seed(params: dict[str, Any]) -> int:
+    return int(params.get("seed", 0))
+
+
+# --- the trial (runs in a Ray worker process) ------------------------------------------------
+
+
+def trial_dir(out: Path, trial_id: str) -> Path:
+    return out / "trials" / trial_id
+
+
+def _tune_metrics(row: dict[str, Any]) -> dict[str, Any]:
+    keys = ("T_ev", "T_cav", "q", "collisions", "ems_failed")
+    m = {k: float(row[f"rl_{k}"]) for k in keys}
+    m.update(steps=int(row["steps"]), score=float(row["score"]), wall_s=float(row["wall_s"]),
+             best_score=float(row["best_score"]), beats_shockwave=bool(row["beats_shockwave"]))  # fmt: skip
+    return m
+
+
+def run_trial(config: dict[str, Any], setup: dict[str, Any]) -> None:
+    """One trial: a ``marl-ems train`` run in ``trials/<trial id>``, its evaluations reported."""
+    from ray import tune
+
+    from marl_ems.training import train
+
+    cfg = search_from_dict(setup["search"])
+    run = trial_dir(Path(setup["out"]), tune.get_context().get_trial_id())
+    if run.exists():  # an unfinished trial of an interrupted search restarts from scratch
+        shutil.rmtree(run)
+    tcfg = trial_train_config(cfg, config, _trial_seed(config))
+    train(tcfg, run, progress=False, on_eval=lambda row: tune.report(_tune_metrics(row)))
+
+
+# --- the search ------------------------------------------------------------------------------
+
+
+def _space(cfg: SearchConfig) -> dict[str, Any]:
+    from ray import tune
+
+    make = {
+        "grid": tune.grid_search,
+        "choice": tune.choice,
+        "uniform": lambda v: tune.uniform(*v),
+        "loguniform": lambda v: tune.loguniform(*v),
+        "randint": lambda v: tune.randint(v[0], v[1] + 1),  # inclusive, as the YAML reads
+    }
+    return {k: make[kind](vals) for k, spec in cfg.space.items() for kind, vals in spec.items()}
+
+
+def set_up(config: str | os.PathLike, out: str | os.PathLike | None, resume: bool,
+           overrides: dict[str, Any] | None) -> tuple[SearchConfig, Path]:  # fmt: skip
+    out_dir = Path(out) if out else Path("runs") / "tune"
+    meta_path = out_dir / "search.json"
+    if resume:
+        if not meta_path.exists():
+            raise ConfigError(f"{out_dir} holds no search (search.json) to resume")
+    elif meta_path.exists():
+        raise ConfigError(f"{out_dir} already holds a search: pass --resume or another --out")
+    cfg = load_search(config, overrides)
+    if out is None:
+        out_dir = Path("runs") / "tune" / cfg.name
+        meta_path = out_dir / "search.json"
+    out_dir = out_dir.resolve()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    meta = json.loads(meta_path.read_text()) if resume else {"command": command_line()}
+    if resume:
+        meta.setdefault("resumes", []).append(command_line())
+    meta.update(search=asdict(cfg), **provenance())
+    atomic_write_text(out_dir / "search.json", json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    return cfg, out_dir
+
+
+def references(cfg: SearchConfig, out: Path) -> Path:
+    """idle, shockwave and the oracle on the trials' held-out settings and evaluation seeds."""
+    from marl_ems.evaluate import evaluate
+    from marl_ems.training import _held_out_means
+
+    tcfg = trial_train_config(cfg, {}, 0)
+    scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
+    csv_path = evaluate(scfg, list(REFERENCE_CONTROLLERS), grid="held_out", seeds=tcfg.eval_seeds,
+                        workers=cfg.trial.eval_workers, out=out / "references", progress=False)  # fmt: skip
+    rows = [{"controller": c, **_held_out_means(csv_path, c)} for c in REFERENCE_CONTROLLERS]
+    path = out / "references.csv"
+    atomic_write_text(path, _csv(rows))
+    return path
+
+
+def run_tuner(cfg: SearchConfig, out: Path, address: str | None, resume: bool):
+    import ray
+    from ray import tune
+    from ray.tune.schedulers import ASHAScheduler, FIFOScheduler
+    from ray.tune.search.basic_variant import BasicVariantGenerator
+
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                 configure_logging=False)  # fmt: skip
+    setup = {"search": asdict(cfg), "out": str(out)}
+    trainable = tune.with_resources(
+        tune.with_parameters(run_trial, setup=setup), {"cpu": cfg.trial.workers}
+    )
+    exp = out / "tune"
+    if resume and tune.Tuner.can_restore(str(exp / cfg.name)):
+        tuner = tune.Tuner.restore(str(exp / cfg.name), trainable, resume_unfinished=True,
+                                   resume_errored=False, restart_errored=True)  # fmt: skip
+    else:
+        if cfg.scheduler.type == "asha":
+            scheduler = ASHAScheduler(time_attr="steps", max_t=cfg.trial.total_steps,
+                                      grace_period=cfg.scheduler.grace_steps,
+                                      reduction_factor=cfg.scheduler.reduction_factor)  # fmt: skip
+        else:
+            scheduler = FIFOScheduler()
+        tuner = tune.Tuner(
+            trainable,
+            param_space=_space(cfg),
+            tune_config=tune.TuneConfig(
+                metric="best_score",
+                mode="min",
+                num_samples=cfg.num_samples,
+                scheduler=scheduler,
+                search_alg=BasicVariantGenerator(
+                    random_state=cfg.search_seed, max_concurrent=cfg.max_concurrent
+                ),
+            ),  # fmt: skip
+            run_config=tune.RunConfig(name=cfg.name, storage_path=str(exp), verbose=1),
+        )
+    return tuner.fit()
+
+
+def _csv(rows: list[dict[str, Any]]) -> str:
+    cols: list[str] = []
+    for r in rows:
+        cols += [k for k in r if k not in cols]
+    return rows_to_csv(rows, cols)
+
+
+def _best_eval(run: Path) -> dict[str, Any]:
+    """The trial's best held-out evaluation (lowest score; the first of equals), from evals.csv."""
+    path = run / "evals.csv"
+    if not path.exists():
+        return {}
+    rows = read_rows(path)
+    if not rows:
+        return {}
+    return min(rows, key=lambda r: (float(r["score"]), int(r["steps"])))
+
+
+def trial_row(cfg: SearchConfig, trial_id: str, status: str, params: dict[str, Any],
+              out: Path) -> dict[str, Any]:  # fmt: skip
+    """One trials.csv row: identity, parameters, the best held-out evaluation, the command."""
+    run = trial_dir(out, trial_id)
+    best = _best_eval(run)
+    meta = json.loads((run / "run.json").read_text()) if (run / "run.json").exists() else {}
+    evals = read_rows(run / "evals.csv") if (run / "evals.csv").exists() else []
+    row: dict[str, Any] = {"trial": trial_id, "status": status, "seed": _trial_seed(params)}
+    row.update({f"param:{k}": params[k] for k in sorted(params)})
+    row.update(
+        steps=int(evals[-1]["steps"]) if evals else 0,
+        wall_s=float(evals[-1]["wall_s"]) if evals else math.nan,
+        best_steps=int(best["steps"]) if best else 0,
+        T_ev=float(best.get("rl_T_ev", math.nan)),
+        T_cav=float(best.get("rl_T_cav", math.nan)),
+        q=float(best.get("rl_q", math.nan)),
+        collisions=int(float(best.get("rl_collisions", 0) or 0)),
+        ems_failed=int(float(best.get("rl_ems_failed", 0) or 0)),
+        score=float(best.get("score", math.nan)),
+        beats_shockwave=bool(best.get("beats_shockwave", False)),
+        shockwave_T_ev=float(best.get("shockwave_T_ev", math.nan)),
+        shockwave_T_cav=float(best.get("shockwave_T_cav", math.nan)),
+        run_status=meta.get("status", "missing"),
+        run=os.path.relpath(run, out),
+        command=trial_command(cfg, params, _trial_seed(params), str(run)),
+    )
+    return row
+
+
+def _trial_id(result) -> str:
+    """Tune's trial id of a result (from its metrics, or its folder name when it never
+    reported: ``run_trial_<id>_<index>_<params>``)."""
+    if result.metrics and result.metrics.get("trial_id"):
+        return str(result.metrics["trial_id"])
+    m = re.search(r"run_trial_([0-9a-f]+_\d{5})", Path(result.path).name)
+    return m.group(1) if m else Path(result.path).name
+
+
+def write_trials(cfg: SearchConfig, out: Path, results) -> Path:
+    rows = []
+    for r in results:
+        reached = bool(r.metrics) and r.metrics.get("steps", 0) >= cfg.trial.total_steps
+        status = "ERROR" if r.error else "TERMINATED" if reached else "EARLY_STOPPED"
+        rows.append(trial_row(cfg, _trial_id(r), status, dict(r.config), out))
+    rows.sort(key=lambda r: (math.isnan(r["score"]), r["score"], r["trial"]))
+    path = out / "trials.csv"
+    atomic_write_text(path, _csv(rows))
+    return path
+
+
+def run_search(config: str | os.PathLike, out: str | os.PathLike | None = None,
+               address: str | None = None, resume: bool = False,
+               overrides: dict[str, Any] | None = None) -> Path:  # fmt: skip
+    """Run (or resume) a search; returns the path of its trials.csv."""
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise ConfigError("marl-ems tune needs Ray: pip install -e '.[ray]'") from None
+    cfg, out_dir = set_up(config, out, resume, overrides)
+    if not (out_dir / "references.csv").exists():
+        references(cfg, out_dir)
+    results = run_tuner(cfg, out_dir, address, resume)
+    return write_trials(cfg, out_dir, results)

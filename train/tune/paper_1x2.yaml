@@ -1,0 +1,29 @@
+# The reward-weight and PPO search for paper_1x2 (marl-ems tune --config train/tune/paper_1x2.yaml).
+# Base: train/configs/paper_1x2.yaml (fixed 120 s episodes, reward.after_exit ems_only, fast reset).
+# Each trial: one seed, up to 600k CAV-row steps, a held-out evaluation every 50k (the trial's
+# best is kept, selected by the paper's criterion: EMS travel time within 1 % of the shockwave
+# controller's, then CAV travel time). ASHA stops trials behind at 150k and 450k steps.
+name: paper_1x2
+train_config: train/configs/paper_1x2.yaml
+space:
+  reward.nu1: {choice: [0.6, 1.0, 1.5, 2.0]}   # EMS speed, CAV ahead in the other lane (paper 1)
+  reward.nu2: {choice: [0.3, 0.6, 0.9]}        # CAV speed, same case (paper 0.6)
+  reward.nu3: {choice: [0.0, 0.5, 1.0]}        # EMS speed once it is ahead of the CAV (paper 1)
+  ppo.gamma: {choice: [0.99, 0.995]}
+  ppo.gae_lambda: {choice: [0.95, 0.97]}       # Flow/RLlib default 0.97
+  ppo.n_epochs: {choice: [5, 10]}              # Flow/RLlib default 10 SGD iterations
+  ppo.learning_rate: {loguniform: [0.0001, 0.001]}
+  ppo.ent_coef: {choice: [0.0, 0.001, 0.005]}
+  ppo.target_kl: {choice: [0.0, 0.02]}
+num_samples: 30
+search_seed: 0
+ems_tolerance: 0.01
+trial:
+  total_steps: 600000
+  eval_every: 50000
+  workers: 2
+  eval_workers: 2
+scheduler:
+  type: asha
+  grace_steps: 150000
+  reduction_factor: 3
