@@ -68,6 +68,10 @@ class Cell:
     pct: float  # % better than the reference, of the means over seeds
     ci: float  # 95 % half-width of the per-seed paired % differences
     significant: bool  # the interval excludes 0
+    # The setting as asked (the paper's values); x_a and d above are where the start state
+    # placed the vehicles, which can differ (queue slots).
+    x_a_req: float = math.nan
+    d_req: float = math.nan
 
 
 def by_setting(rows: list[dict[str, Any]], controller: str) -> dict[int, list[dict[str, Any]]]:
@@ -93,8 +97,10 @@ def compare(rows: list[dict[str, Any]], controller: str, reference: str, metric:
         paired = [pct_better(a[k], b[k], metric) for k in sorted(set(a) & set(b))]
         _, ci, n = mean_ci(paired)
         sig = n >= 2 and not math.isnan(ci) and abs(np.nanmean(paired)) > ci
-        x_a, d = mine[s][0]["x_a"], mine[s][0]["d"]
-        cells.append(Cell(s, x_a, d, pct, ci, bool(sig)))
+        first = mine[s][0]
+        x_a, d = first["x_a"], first["d"]
+        req = (first.get("x_a_req", x_a), first.get("d_req", d))
+        cells.append(Cell(s, x_a, d, pct, ci, bool(sig), *req))
     return cells
 
 

@@ -7,7 +7,8 @@ Every figure is written as PNG and SVG. The data behind each figure comes from a
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Iterable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -45,31 +46,81 @@ def save(fig, path_stem: Path) -> list[Path]:
 # --- heatmaps ------------------------------------------------------------------------------
 
 
+# --- setting labels ------------------------------------------------------------------------
+
+
+def _same(a: float, b: float) -> bool:
+    # Placed positions are printed to 0.1 m: closer than that reads as the requested value.
+    return abs(a - b) < 0.05
+
+
+def value_label(requested: float, placed: Iterable[float], unit: str = " m") -> str:
+    """``-191 m (placed -187.3 m)``: the paper's value, and where the start state put the
+    vehicle when that differs (several placed values, e.g. from different rows, are all named)."""
+    others = sorted({round(p, 1) for p in placed if not math.isnan(p) and not _same(p, requested)})
+    text = f"{requested:g}{unit}"
+    if others:
+        text += " (placed " + " / ".join(f"{p:g}{unit}" for p in others) + ")"
+    return text
+
+
+def placed_values(
+    rows: list[dict[str, Any]], x_a_req: float, d_req: float
+) -> tuple[list[float], list[float]]:
+    """Placed x_a and d of the rows that asked for (x_a_req, d_req)."""
+    xs, ds = [], []
+    for r in rows:
+        if _same(r.get("x_a_req", r["x_a"]), x_a_req) and _same(r.get("d_req", r["d"]), d_req):
+            xs.append(float(r["x_a"]))
+            ds.append(float(r["d"]))
+    return xs, ds
+
+
+def setting_label(rows: list[dict[str, Any]], x_a_req: float, d_req: float) -> str:
+    """``x_a = -191 m (placed -187.3 m), d = 8.5 m``: how reports and figures name a setting."""
+    xs, ds = placed_values(rows, x_a_req, d_req)
+    return f"x_a = {value_label(x_a_req, xs)}, d = {value_label(d_req, ds)}"
+
+
+# --- heatmaps ------------------------------------------------------------------------------
+
+
 @dataclass
 class HeatmapData:
-    x_a: list[float]  # columns
-    d: list[float]  # rows
+    x_a: list[float]  # columns: the requested (paper's) values
+    d: list[float]  # rows: the requested values
     pct: np.ndarray  # (len(d), len(x_a)), nan where no setting
     significant: np.ndarray  # bool, same shape
     metric: str
     controller: str
     reference: str
+    x_labels: list[str] = field(default_factory=list)  # with the placed value where it differs
+    d_labels: list[str] = field(default_factory=list)
 
 
 def heatmap_data(
     rows: list[dict[str, Any]], controller: str, reference: str, metric: str
 ) -> HeatmapData:
-    """% better than the reference per (x_a, d) cell: positive = ``controller`` is better."""
+    """% better than the reference per (x_a, d) cell: positive = ``controller`` is better.
+    Cells sit at the requested setting, so the paper's grid reads as the paper's."""
     cells = compare(rows, controller, reference, TIME_METRICS.get(metric, metric))
-    xs = sorted({round(c.x_a, 3) for c in cells})
-    ds = sorted({round(c.d, 3) for c in cells})
+    req = [(c.x_a if math.isnan(c.x_a_req) else c.x_a_req,
+            c.d if math.isnan(c.d_req) else c.d_req) for c in cells]  # fmt: skip
+    xs = sorted({round(a, 3) for a, _ in req})
+    ds = sorted({round(d, 3) for _, d in req})
     pct = np.full((len(ds), len(xs)), np.nan)
     sig = np.zeros((len(ds), len(xs)), dtype=bool)
-    for c in cells:
-        i, j = ds.index(round(c.d, 3)), xs.index(round(c.x_a, 3))
+    placed_x: dict[float, list[float]] = {x: [] for x in xs}
+    placed_d: dict[float, list[float]] = {d: [] for d in ds}
+    for c, (a, d) in zip(cells, req, strict=True):
+        i, j = ds.index(round(d, 3)), xs.index(round(a, 3))
         pct[i, j] = c.pct
         sig[i, j] = c.significant
-    return HeatmapData(xs, ds, pct, sig, metric, controller, reference)
+        placed_x[xs[j]].append(c.x_a)
+        placed_d[ds[i]].append(c.d)
+    x_labels = [value_label(x, placed_x[x], "") for x in xs]
+    d_labels = [value_label(d, placed_d[d], "") for d in ds]
+    return HeatmapData(xs, ds, pct, sig, metric, controller, reference, x_labels, d_labels)
 
 
 def short_name(controller: str) -> str:
@@ -87,8 +138,10 @@ def plot_heatmap(data: HeatmapData, title: str, path_stem: Path) -> list[Path]:
     lim = max(5.0, float(np.percentile(finite, 95))) if finite.size else 5.0
     im = ax.imshow(np.ma.masked_invalid(data.pct), cmap="RdYlGn", vmin=-lim, vmax=lim,
                    origin="lower", aspect="auto")  # fmt: skip
-    ax.set_xticks(range(len(data.x_a)), [f"{x:g}" for x in data.x_a], rotation=45)
-    ax.set_yticks(range(len(data.d)), [f"{d:g}" for d in data.d])
+    x_labels = data.x_labels or [f"{x:g}" for x in data.x_a]
+    d_labels = data.d_labels or [f"{d:g}" for d in data.d]
+    ax.set_xticks(range(len(data.x_a)), x_labels, rotation=45, ha="right")
+    ax.set_yticks(range(len(data.d)), d_labels)
     ax.set_xlabel("x_a: CAV distance to stop line 1 at t0 (m; negative: downstream)")
     ax.set_ylabel("d: EMS distance to stop line 1 (m)")
     for i in range(len(data.d)):
@@ -115,14 +168,17 @@ class TimeSpaceData:
     stop_lines: list[float]  # distance downstream of the corridor entrance
     entrance_x: float
     controller: str
-    x_a: float
+    x_a: float  # placed (the recorded episode's)
     d: float
+    x_a_req: float = math.nan  # requested, when the caller knows it (panel titles name both)
+    d_req: float = math.nan
 
 
 def time_space_data(npz_path: str | Path, stop_line_x: list[float], entrance_x: float = 175.0,
-                    lane: int = 1) -> TimeSpaceData:  # fmt: skip
+                    lane: int = 1, requested: tuple[float, float] | None = None) -> TimeSpaceData:  # fmt: skip
     """Trajectories of the vehicles that were in ``lane`` (the CAV's, left) at some time, plus
-    the EMS vehicle in any lane; distance is measured downstream from the corridor entrance."""
+    the EMS vehicle in any lane; distance is measured downstream from the corridor entrance.
+    ``requested``: the (x_a, d) the sweep asked for, so titles can name it beside the placed."""
     z = np.load(npz_path, allow_pickle=False)
     ids = [str(v) for v in z["vehicle_ids"]]
     time = z["time"]
@@ -133,9 +189,11 @@ def time_space_data(npz_path: str | Path, stop_line_x: list[float], entrance_x: 
         if vid != "ems" and not np.any(ln[m] == lane):
             continue
         tracks[vid] = (time[step[m]], entrance_x - x[m].astype(float), ln[m])
+    req = requested if requested is not None else (math.nan, math.nan)
     return TimeSpaceData(time, [str(s) for s in z["signals"]], tracks,
                          [entrance_x - s for s in stop_line_x], entrance_x,
-                         str(z["controller"]), float(z["x_a"]), float(z["d"]))  # fmt: skip
+                         str(z["controller"]), float(z["x_a"]), float(z["d"]),
+                         float(req[0]), float(req[1]))  # fmt: skip
 
 
 _SIGNAL_COLOR = {"G": "#2ca02c", "y": "#ffbf00", "r": "#d62728"}
@@ -173,7 +231,11 @@ def plot_time_space(
                     ax.plot([t0, p.time[i - 1]], [y, y], color=_SIGNAL_COLOR.get(states[start], "k"),
                             lw=5, solid_capstyle="butt")  # fmt: skip
                     start = i
-        ax.set_title(f"{short_name(p.controller)}  (x_a = {p.x_a:g} m, d = {p.d:g} m)", fontsize=9)
+        if math.isnan(p.x_a_req):
+            where = f"x_a = {p.x_a:g} m, d = {p.d:g} m"
+        else:
+            where = f"x_a = {value_label(p.x_a_req, [p.x_a])}, d = {value_label(p.d_req, [p.d])}"
+        ax.set_title(f"{short_name(p.controller)}  ({where})", fontsize=9)
         ax.set_xlabel("time since t0 (s)")
         ax.set_xlim(0, min(float(p.time[-1]), 60.0))
         ax.grid(alpha=0.3)
