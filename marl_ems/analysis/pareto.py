@@ -1,0 +1,153 @@
+"""The reward/PPO search as a Pareto figure: every trial's best held-out evaluation (EMS travel
+time against CAV travel time), the non-dominated front, and idle, shockwave and the oracle on
+the same held-out settings and seeds. Reads a search's ``trials.csv`` and ``references.csv``
+only (``marl-ems tune`` writes them)."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Any
+
+from marl_ems.analysis.figures import _plt, save
+
+TRIAL_COLUMNS = ("trial", "status", "T_ev", "T_cav", "q", "collisions", "score", "steps")
+REFERENCE_COLUMNS = ("controller", "T_ev", "T_cav", "q")
+_FLOATS = ("T_ev", "T_cav", "q", "score")
+_INTS = ("collisions", "steps")
+
+
+def _float(v: str) -> float:
+    return math.nan if v.strip() in ("", "nan", "None") else float(v)
+
+
+def _value(v: str) -> Any:
+    """A searched parameter's value: a number where it reads as one, else the text."""
+    try:
+        f = float(v)
+    except ValueError:
+        return v
+    return int(f) if f.is_integer() and "." not in v and "e" not in v.lower() else f
+
+
+def _read(path: Path, required: tuple[str, ...]) -> list[dict[str, str]]:
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"{path}: no such file")
+    with open(path, newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        missing = [c for c in required if c not in (reader.fieldnames or [])]
+        if missing:
+            raise ValueError(f"{path}: missing column(s) {', '.join(missing)}")
+        return list(reader)
+
+
+def read_trials(path: str | Path) -> list[dict[str, Any]]:
+    """trials.csv rows: trial and status as text, times, q and score as floats (nan where a
+    trial never evaluated), collisions and steps as ints, ``param:KEY`` values as numbers or
+    text. (``evaluate.read_rows`` would read a trial id or a status as a number or fail.)"""
+    out = []
+    for n, raw in enumerate(_read(Path(path), TRIAL_COLUMNS), start=2):
+        r: dict[str, Any] = dict(raw)
+        try:
+            for k in _FLOATS:
+                r[k] = _float(raw[k])
+            for k in _INTS:
+                f = _float(raw[k])
+                r[k] = 0 if math.isnan(f) else int(f)
+        except ValueError as e:
+            raise ValueError(f"{path}, line {n}: {e}") from None
+        for k, v in raw.items():
+            if k.startswith("param:"):
+                r[k] = _value(v)
+        out.append(r)
+    return out
+
+
+def read_references(path: str | Path) -> list[dict[str, Any]]:
+    out = []
+    for n, raw in enumerate(_read(Path(path), REFERENCE_COLUMNS), start=2):
+        try:
+            out.append({"controller": raw["controller"],
+                        **{k: _float(raw[k]) for k in ("T_ev", "T_cav", "q")}})  # fmt: skip
+        except ValueError as e:
+            raise ValueError(f"{path}, line {n}: {e}") from None
+    return out
+
+
+def pareto_front(points: list[tuple[float, float]]) -> list[int]:
+    """Indices of the points no other point dominates (minimizing both coordinates), in
+    increasing first coordinate. q dominates p when q <= p in both and q < p in one; equal
+    points do not dominate each other, so both stay."""
+    keep = []
+    for i, (a, b) in enumerate(points):
+        dominated = any(
+            (c <= a and d <= b) and (c < a or d < b) for j, (c, d) in enumerate(points) if j != i
+        )
+        if not dominated:
+            keep.append(i)
+    return sorted(keep, key=lambda i: (points[i][0], points[i][1]))
+
+
+def params_of(trial: dict[str, Any]) -> dict[str, Any]:
+    return {k[len("param:") :]: v for k, v in trial.items() if k.startswith("param:")}
+
+
+def pareto_data(trials_rows: list[dict[str, Any]], ref_rows: list[dict[str, Any]]) -> dict:
+    """points: the trials with both times (dicts: trial, status, T_ev, T_cav, q, score,
+    collisions); front: the non-dominated points (minimizing T_ev and T_cav), increasing T_ev;
+    references: controller -> {T_ev, T_cav, q}; best: the trial of lowest finite score (or
+    None); counts: n_trials (all rows) and by_status."""
+    points = [
+        {k: t.get(k) for k in ("trial", "status", "T_ev", "T_cav", "q", "score", "collisions")}
+        for t in trials_rows
+        if not (math.isnan(t["T_ev"]) or math.isnan(t["T_cav"]))
+    ]
+    idx = pareto_front([(p["T_ev"], p["T_cav"]) for p in points])
+    scored = [t for t in trials_rows if not math.isnan(t["score"])]
+    best = min(scored, key=lambda t: (t["score"], str(t["trial"]))) if scored else None
+    by_status: dict[str, int] = {}
+    for t in trials_rows:
+        by_status[t["status"]] = by_status.get(t["status"], 0) + 1
+    refs = {r["controller"]: {k: r[k] for k in ("T_ev", "T_cav", "q")} for r in ref_rows}
+    return {"points": points, "front": [points[i] for i in idx], "references": refs,
+            "best": best, "n_trials": len(trials_rows), "by_status": by_status}  # fmt: skip
+
+
+_REF_STYLE = {"idle": ("s", "#7f7f7f"), "shockwave": ("D", "#1f77b4"), "oracle": ("*", "#2ca02c")}
+
+
+def plot_pareto(data: dict, title: str, path_stem: Path) -> list[Path]:
+    """Trials as dots, the front as a step line, the references as labelled markers."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 4.8))
+    pts = data["points"]
+    if pts:
+        ax.scatter([p["T_ev"] for p in pts], [p["T_cav"] for p in pts], s=14, color="#ff7f0e",
+                   alpha=0.6, label=f"trials ({len(pts)})")  # fmt: skip
+    front = data["front"]
+    if front:
+        ax.step([p["T_ev"] for p in front], [p["T_cav"] for p in front], where="post",
+                color="#d62728", lw=1.6, label="non-dominated front")  # fmt: skip
+    best = data.get("best")
+    if best is not None and not (math.isnan(best["T_ev"]) or math.isnan(best["T_cav"])):
+        ax.scatter([best["T_ev"]], [best["T_cav"]], s=90, facecolors="none", edgecolors="k",
+                   lw=1.4, label=f"best score ({best['trial']})")  # fmt: skip
+    for name, ref in data["references"].items():
+        if math.isnan(ref["T_ev"]) or math.isnan(ref["T_cav"]):
+            continue
+        marker, color = _REF_STYLE.get(name, ("o", "k"))
+        ax.scatter([ref["T_ev"]], [ref["T_cav"]], marker=marker, s=70, color=color, zorder=3,
+                   label=name)  # fmt: skip
+        ax.annotate(name, (ref["T_ev"], ref["T_cav"]), textcoords="offset points",
+                    xytext=(6, 4), fontsize=8, color=color)  # fmt: skip
+    ax.set_xlabel("EMS travel time (s)")
+    ax.set_ylabel("CAV travel time (s)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    ax.set_title(title, fontsize=9)
+    # Below the axes, clear of the points and the references' labels.
+    ax.text(1.0, -0.1, "held-out settings (mean over settings and eval seeds)",
+            transform=ax.transAxes, ha="right", va="top", fontsize=7, color="0.35")  # fmt: skip
+    return save(fig, path_stem)
