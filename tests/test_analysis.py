@@ -99,7 +99,9 @@ def test_reproduce_quick_end_to_end(tmp_path):
     links = re.findall(r"!\[[^\]]*\]\((figures/[^)]+)\)", text)
     assert links and all((md.parent / link).exists() for link in links)
     assert any("timespace" in link for link in links) and any("heatmap" in link for link in links)
-    assert "Paper (reported" in text
+    assert "## The paper's claims: verdicts" in text and "- paper_1x2: " in text
+    assert text.count("### The paper vs the project") == 2 and text.count("### Search") == 2
+    assert "x_a = -191 m" in text  # the failure case's row, named by the paper's value
     html = (md.parent / "index.html").read_text()
     assert html.count("data:image/png;base64,") == len(links)
     for scen in ("paper_1x1", "paper_1x2"):
@@ -121,3 +123,72 @@ def test_timespace_for_a_chosen_setting(tmp_path):
     t_ev, _, ems_lane = data.tracks["ems"]
     change = t_ev[np.argmax(ems_lane == 1)]
     assert np.all(np.diff(dist[t < change - 0.5]) == 0)
+
+
+def test_setting_labels_name_requested_and_placed():
+    from marl_ems.analysis.figures import setting_label, value_label
+
+    assert value_label(-191.0, [-187.3]) == "-191 m (placed -187.3 m)"
+    assert value_label(1.0, [1.0000001, 1.0]) == "1 m"  # closer than 0.05 m reads as asked
+    assert value_label(-191.0, [-187.3, -186.0], "") == "-191 (placed -187.3 / -186)"
+    rows = [row("idle", 0, -187.3, 8.5, 0, 5.0, x_a_req=-191.0),
+            row("idle", 1, 16.0, 31.0, 0, 5.0)]  # fmt: skip
+    assert setting_label(rows, -191.0, 8.5) == "x_a = -191 m (placed -187.3 m), d = 8.5 m"
+    assert setting_label(rows, 16.0, 31.0) == "x_a = 16 m, d = 31 m"
+
+
+def test_heatmap_cells_sit_at_the_requested_setting():
+    # -191 was placed at -187.3 (a queue slot), where another setting asked for -187.3: the
+    # heatmap keeps two columns, named by the paper's value and the placed one.
+    rows = []
+    for c, t in (("rl:p", 10.0), ("shockwave", 20.0)):
+        rows += [row(c, 0, -187.3, 8.5, 0, t, x_a_req=-191.0),
+                 row(c, 1, -187.3, 31.0, 0, t)]  # fmt: skip
+    data = heatmap_data(rows, "rl:p", "shockwave", "T_cav")
+    assert data.x_a == [-191.0, -187.3] and data.d == [8.5, 31.0]
+    assert data.x_labels == ["-191 (placed -187.3)", "-187.3"] and data.d_labels == ["8.5", "31"]
+    assert data.pct[0, 0] == pytest.approx(50.0) and math.isnan(data.pct[0, 1])
+
+
+def test_report_tables_and_search_without_sumo(tmp_path):
+    """write_report on hand-made results: the claims table heads the section, the Search
+    subsection draws a shipped search and says when none is shipped."""
+    from marl_ems.analysis.report import write_report
+    from marl_ems.config import load_scenario
+
+    rs = []
+    grid = [(1.0, 16.0), (-191.0, 8.5)]
+    for c, t in (("rl:p", 15.0), ("shockwave", 20.0), ("idle", 18.0), ("oracle", 12.0)):
+        for s, (x_a, d) in enumerate(grid):
+            for seed in range(2):
+                placed = -187.3 if x_a == -191.0 else x_a
+                rs.append(row(c, s, placed, d, seed, t + seed, x_a_req=x_a, human_delay=5.0))
+    sweeps = {}
+    for scen in ("paper_1x1", "paper_1x2"):
+        res = tmp_path / "results" / scen
+        res.mkdir(parents=True)
+        (res / "episodes.csv").write_text(rows_to_csv(rs, list(rs[0])))
+        sweeps[scen] = {"csv": res / "episodes.csv", "grid": grid, "cfg": load_scenario(scen),
+                        "controllers": ["rl:p", "shockwave", "idle", "oracle"]}  # fmt: skip
+    search = tmp_path / "search" / "paper_1x2"
+    search.mkdir(parents=True)
+    (search / "trials.csv").write_text(
+        "trial,status,T_ev,T_cav,q,collisions,score,steps,param:reward.nu1\n"
+        "a_00000,TERMINATED,20,30,1800,0,2.5,4000,0.5\n"
+        "a_00001,ERROR,nan,nan,nan,0,nan,0,1.0\n"
+    )
+    (search / "references.csv").write_text("controller,T_ev,T_cav,q\nshockwave,21,33,1500\n")
+    md = write_report(sweeps, tmp_path / "report", "test", 1.0, search_root=tmp_path / "search")
+    text = md.read_text()
+    sec = text.split("## paper_1x2", 1)[1]
+    assert sec.index("### The paper vs the project") < sec.index("### Means over the grid")
+    assert "2 trials (1 ERROR, 1 TERMINATED)" in sec and "`reward.nu1` = 0.5" in sec
+    assert (
+        "figures/paper_1x2_pareto.png" in sec
+        and (md.parent / "figures/paper_1x2_pareto.png").exists()
+    )
+    assert "No search shipped" in text.split("## paper_1x2", 1)[0]
+    # the claims table names the failure case by the paper's value and the placed one
+    assert "x_a = -191 m (placed -187.3 m), d = 8.5 m" in sec
+    top = text.split("## paper_1x1", 1)[0]
+    assert "- paper_1x1: " in top and "- paper_1x2: " in top

@@ -20,8 +20,23 @@ from marl_ems.analysis.figures import (
     heatmap_data,
     plot_heatmap,
     plot_time_space,
+    setting_label,
     short_name,
     time_space_data,
+)
+from marl_ems.analysis.paper_claims import (
+    EMS_KEPT_PCT,
+    WAIT_RATIO,
+    claims_markdown,
+    claims_overview,
+    paper_claims_table,
+)
+from marl_ems.analysis.pareto import (
+    params_of,
+    pareto_data,
+    plot_pareto,
+    read_references,
+    read_trials,
 )
 from marl_ems.config import load_scenario
 from marl_ems.evaluate import atomic_write_text, evaluate, read_rows, trajectory_path
@@ -30,14 +45,37 @@ from marl_ems.versions import command_line, provenance
 
 SCENARIOS = ("paper_1x1", "paper_1x2")
 NAMED = ((1.0, 16.0), (-191.0, 8.5))  # the paper's Fig. 11 and Fig. 12 settings
-PAPER_CLAIM = (
-    "Paper (reported, Suo et al., 19 settings, 1x2): the DRL controller keeps EMS travel time, "
-    "cuts CAV travel time by 9 % on average and by 25 % or more in six of 19 settings."
+CLAIMS_NOTE = (
+    "Project: DRL vs the shockwave (model-based) controller, positive = DRL better. Grid "
+    "claims: per seed, the per-setting % differences averaged over the grid, then the mean and "
+    "the 95 % Student-t interval over seeds (the summary below averages the per-setting means "
+    "over seeds instead, so it can differ in the last digit). Counts of settings: of the "
+    'per-setting means over seeds, with their range over seeds. EMS "kept": the grid mean '
+    f'is {EMS_KEPT_PCT:+g} % or better. A CAV "waits" when its travel time is >= '
+    f"{WAIT_RATIO:g}x its time driving as a human (idle, same seed). Verdicts test the point "
+    "value; \"opposite\" means the project's DRL goes the other way from the paper's."
 )
 
 
+def _root() -> Path:
+    return Path(__file__).resolve().parents[2]
+
+
 def policy_path(scenario: str) -> Path:
-    return Path(__file__).resolve().parents[2] / "train" / "policies" / scenario
+    return _root() / "train" / "policies" / scenario
+
+
+def _shown(path: Path) -> str:
+    """A path as the report prints it: relative to the repository when inside it."""
+    try:
+        return str(Path(path).resolve().relative_to(_root()))
+    except ValueError:
+        return str(path)
+
+
+def search_path(scenario: str) -> Path:
+    """Where a scenario's shipped search (``marl-ems tune``: trials.csv, references.csv) lives."""
+    return _root() / "train" / "search" / scenario
 
 
 def named_indices(grid: list[tuple[float, float]]) -> list[int]:
@@ -68,14 +106,56 @@ def run_sweeps(results: Path, quick: bool, workers: int) -> dict[str, dict[str, 
     return out
 
 
+def scenario_claims(scen: str, info: dict[str, Any]) -> list[dict[str, Any]]:
+    rows = read_rows(info["csv"])
+    learned = [c for c in info["controllers"] if c.startswith("rl:")]
+    return paper_claims_table(rows, scen, learned[0] if learned else None)
+
+
+def search_section(scen: str, search_dir: Path, fig_dir: Path) -> tuple[list[str], list[Path]]:
+    """The search's Pareto figure, trial count and best trial, or a line saying none is shipped."""
+    lines = ["### Search", ""]
+    trials_csv, refs_csv = search_dir / "trials.csv", search_dir / "references.csv"
+    if not trials_csv.exists():
+        return lines + [f"No search shipped (no `{_shown(trials_csv)}`).", ""], []
+    trials = read_trials(trials_csv)
+    refs = read_references(refs_csv) if refs_csv.exists() else []
+    data = pareto_data(trials, refs)
+    title = f"{scen}: search trials, EMS vs CAV travel time (held-out settings)"
+    paths = plot_pareto(data, title, fig_dir / f"{scen}_pareto")
+    statuses = ", ".join(f"{n} {k}" for k, n in sorted(data["by_status"].items()))
+    lines += [f"{data['n_trials']} trials ({statuses}); {len(data['points'])} with a held-out "
+              f"evaluation, {len(data['front'])} on the non-dominated front (lower EMS and CAV "
+              "times). Times: mean over the held-out settings and evaluation seeds, censored.", ""]  # fmt: skip
+    if not refs:
+        lines += [f"No `{_shown(refs_csv)}`: the figure has no references.", ""]
+    best = data["best"]
+    if best is not None:
+        params = ", ".join(f"`{k}` = {v}" for k, v in sorted(params_of(best).items())) or "none"
+        lines += [f"Best trial (lowest score {best['score']:.3g}): `{best['trial']}` "
+                  f"({best['status']}, {best['steps']} steps): T_ev {fmt(best['T_ev'], '.1f')} s, "
+                  f"T_cav {fmt(best['T_cav'], '.1f')} s, q {fmt(best['q'], '.0f')} veh/h/lane, "
+                  f"{best['collisions']} collisions; parameters: {params}.", ""]  # fmt: skip
+    lines += [f"![{title}](figures/{paths[0].name})", "",
+              f"Trials: `{_shown(trials_csv)}`.", ""]  # fmt: skip
+    return lines, paths
+
+
 def scenario_section(
-    scen: str, info: dict[str, Any], fig_dir: Path
+    scen: str,
+    info: dict[str, Any],
+    fig_dir: Path,
+    claims: list[dict[str, Any]] | None = None,
+    search_dir: Path | None = None,
 ) -> tuple[list[str], list[Path]]:
     rows = read_rows(info["csv"])
     controllers = info["controllers"]
     cfg = info["cfg"]
     lines = [f"## {scen}", ""]
     figs: list[Path] = []
+    if claims is None:
+        claims = scenario_claims(scen, info)
+    lines += ["### The paper vs the project", "", *claims_markdown(claims), "", CLAIMS_NOTE, ""]
     lines += ["### Means over the grid (95 % interval over seeds)", "",
               "| controller | T_ev (s) | T_cav (s) | q (veh/h/lane) | human delay (s) | collisions |",
               "|---|---|---|---|---|---|"]  # fmt: skip
@@ -107,7 +187,7 @@ def scenario_section(
             f"| {short_name(c)} | {fmt(s['T_cav_pct_mean'], '+.1f')} % | {fmt(s['T_ev_pct_mean'], '+.1f')} % | "
             f"{fmt(s['q_pct_mean'], '+.1f')} % | {s['T_cav_25pct_settings']} of {s['settings']} | {s['collisions']} |"
         )
-    lines += ["", f"*{PAPER_CLAIM}*", ""]
+    lines += [""]
     if not learned:
         lines += ["No shipped policy found under `train/policies/`: DRL rows are absent.", ""]
     # heatmaps
@@ -130,13 +210,19 @@ def scenario_section(
         for c in [*learned, "shockwave", "idle"]:
             p = trajectory_path(info["csv"].parent, c, idx, 0)
             if p.exists():
-                panels.append(time_space_data(p, stop_x, cfg.network.approach_length))
+                panels.append(time_space_data(p, stop_x, cfg.network.approach_length,
+                                              requested=grid[idx]))  # fmt: skip
         if panels:
             x_a, d = grid[idx]
-            title = f"{scen}, x_a = {x_a:g} m, d = {d:g} m: left-lane vehicles, CAV and EMS vehicle"
+            title = (
+                f"{scen}, {setting_label(rows, x_a, d)}: left-lane vehicles, CAV and EMS vehicle"
+            )
             paths = plot_time_space(panels, title, fig_dir / f"{scen}_timespace_set{idx}")
             figs += paths
             lines += [f"![{title}](figures/{paths[0].name})", ""]
+    search_lines, search_figs = search_section(scen, search_dir or search_path(scen), fig_dir)
+    lines += search_lines
+    figs += search_figs
     return lines, figs
 
 
@@ -186,16 +272,24 @@ def penetration_section(info: dict[str, Any], fig_dir: Path) -> tuple[list[str],
 
 
 def write_report(sweeps: dict[str, dict[str, Any]], out: Path, command: str, wall_s: float,
-                 penetration: dict[str, Any] | None = None) -> Path:  # fmt: skip
+                 penetration: dict[str, Any] | None = None,
+                 search_root: Path | None = None) -> Path:  # fmt: skip
+    """``search_root``: the folder holding SCENARIO/trials.csv (default: train/search)."""
     fig_dir = out / "figures"
     body = ["# marl-ems: reproduction of Suo, Jayawardana & Wu (corridor clearance)", ""]
     prov = provenance()
     body += [f"Made by `{command}` in {wall_s:.0f} s on {prov['versions']['platform']} "
              f"({os.cpu_count()} CPUs), git commit `{prov['git_commit']}`, "
              f"SUMO {prov['versions']['eclipse-sumo']}, at {time.strftime('%Y-%m-%d %H:%M %Z')}.", ""]  # fmt: skip
+    claims = {scen: scenario_claims(scen, info) for scen, info in sweeps.items()}
+    body += ["## The paper's claims: verdicts", ""]
+    body += [f"- {claims_overview(scen, c)}" for scen, c in claims.items()]
+    body += ["", "Each scenario's section opens with the table (paper, source, project value, "
+             "95 % interval, verdict).", ""]  # fmt: skip
     figures: list[Path] = []
     for scen, info in sweeps.items():
-        lines, figs = scenario_section(scen, info, fig_dir)
+        search_dir = Path(search_root) / scen if search_root is not None else None
+        lines, figs = scenario_section(scen, info, fig_dir, claims[scen], search_dir)
         body += lines
         figures += figs
         body += [f"Results: `{info['csv']}` (manifest beside it).", ""]
@@ -261,9 +355,11 @@ def timespace(scenario: str, x_a: float, d: float, controllers: list[str], out: 
     csv_path = evaluate(scenario, controllers, grid=[(x_a, d)], seeds=1, workers=workers,
                         out=out / "results", record=[0])  # fmt: skip
     stop_x = [0.0] + ([-cfg.stop_line_gap] if cfg.network.intersections == 2 else [])
-    panels = [time_space_data(trajectory_path(csv_path.parent, c, 0, 0), stop_x, cfg.network.approach_length)
+    panels = [time_space_data(trajectory_path(csv_path.parent, c, 0, 0), stop_x, cfg.network.approach_length,
+                              requested=(x_a, d))
               for c in controllers if c != "oracle"]  # fmt: skip
-    title = f"{scenario}, x_a = {x_a:g} m, d = {d:g} m: left-lane vehicles, CAV and EMS vehicle"
+    label = setting_label(read_rows(csv_path), x_a, d)
+    title = f"{scenario}, {label}: left-lane vehicles, CAV and EMS vehicle"
     return plot_time_space(panels, title, out / f"{scenario}_timespace_{x_a:g}_{d:g}")
 
 
