@@ -10,6 +10,7 @@ unique across sections, the bare name (``horizon``).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import os
@@ -332,8 +333,9 @@ def _read_yaml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: not valid YAML: {e}") from None
     except OSError as e:
         raise ConfigError(f"{path}: cannot read: {e}") from None
-    if data is None:
-        return {}
+    if data is None:  # an empty file (or only comments): a typo'd path or a lost file's stub
+        raise ConfigError(f"{path}: the file is empty (no sections); built-in defaults are not "
+                          "run silently: give the sections, or name a scenario such as paper_1x2")  # fmt: skip
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: the top level must be a mapping of sections")
     return data
@@ -346,7 +348,28 @@ def dataclass_from_yaml(
     same checks as scenarios: unknown and duplicate keys, types and ranges, file named."""
     path = Path(path)
     data = _read_yaml(path)
-    return dataclass_from_dict(cls, merge_dotted(data, overrides), str(path))
+    # The file alone first, so an error in an override is not blamed on the file.
+    dataclass_from_dict(cls, copy.deepcopy(data), str(path))
+    if not overrides:
+        return dataclass_from_dict(cls, data, str(path))
+    return dataclass_from_dict(cls, merge_dotted(data, overrides), f"{path} with overrides")
+
+
+def check_value(cls: type, key: str, value: Any, source: str) -> Any:
+    """``value`` converted and range-checked as the (dotted) field ``key`` of dataclass
+    ``cls`` takes it; errors name ``source`` (e.g. the command-line flag that set it)."""
+    *sections, leaf = key.replace("__", ".").split(".")
+    for sec in sections:
+        hints = typing.get_type_hints(cls)
+        if sec not in hints or not dataclasses.is_dataclass(hints[sec]):
+            raise ConfigError(f"{source}: unknown key '{key}'")
+        cls = hints[sec]
+    fields_ = {f.name: f for f in dataclasses.fields(cls)}
+    if leaf not in fields_:
+        raise ConfigError(f"{source}: unknown key '{key}'")
+    return _convert(
+        value, typing.get_type_hints(cls)[leaf], source, key, dict(fields_[leaf].metadata)
+    )
 
 
 def merge_dotted(data: dict[str, Any], overrides: dict[str, Any] | None) -> dict[str, Any]:
@@ -442,8 +465,8 @@ def _convert(value: Any, tp: Any, source: str, key: str, meta: dict) -> Any:
     if tp in (int, float):
         if isinstance(value, bool) or not isinstance(value, int | float):
             hint = (
-                " (YAML reads 1e3 as a string: write 1.0e+3 or 1000)"
-                if isinstance(value, str)
+                f" (YAML reads {value.strip()} as a string: write 1.0e+3 or 1000)"
+                if isinstance(value, str) and _looks_like_number(value)
                 else ""
             )
             raise fail(f"must be {_type_name(tp)}, got {value!r}{hint}")
@@ -502,12 +525,33 @@ def apply_overrides(
     return config_from_dict(data, f"{cfg.name} with {source}")
 
 
+def _looks_like_number(text: str) -> bool:
+    """'1e3', '-2.5E-1', '7' (what YAML 1.1 may leave a string); not 'fast', 'nan' or 'inf'."""
+    try:
+        return math.isfinite(float(text))
+    except ValueError:
+        return False
+
+
 def parse_override(text: str) -> tuple[str, Any]:
-    """``"sim.horizon=100"`` -> ("sim.horizon", 100); the value is read as YAML."""
+    """``"sim.horizon=100"`` -> ("sim.horizon", 100); the value is read as YAML (plain values
+    only: an explicit tag such as ``!!python/name:...`` or ``!!binary`` is refused)."""
     if "=" not in text:
         raise ConfigError(f"override '{text}' must look like key=value")
     k, v = text.split("=", 1)
-    return k.strip(), yaml.safe_load(v)
+    k = k.strip()
+    if not k:
+        raise ConfigError(f"override '{text}' has no key before '='")
+    try:
+        if any(isinstance(tok, yaml.TagToken) for tok in yaml.scan(v)):
+            raise ConfigError(f"override '{k}': YAML tags (!...) are not allowed, got {v!r}")
+        return k, yaml.load(v, Loader=_UniqueKeyLoader)  # noqa: S506 - SafeLoader subclass
+    except ConfigError as e:
+        msg = str(e)
+        raise ConfigError(msg if msg.startswith("override") else f"override '{k}': {msg}") from None
+    except yaml.YAMLError as e:
+        detail = getattr(e, "problem", None) or " ".join(str(e).split())
+        raise ConfigError(f"override '{k}': the value {v!r} is not valid YAML ({detail})") from None
 
 
 # --- cross-field validation ---------------------------------------------------------------

@@ -48,9 +48,13 @@ def test_config_is_frozen():
         c.sim.horizon = 3  # type: ignore[misc]
 
 
-def test_defaults_load_from_an_empty_file(tmp_path):
-    c = load_scenario(write(tmp_path, ""))
-    assert isinstance(c, ScenarioConfig) and c.name == "s"
+def test_an_empty_file_is_refused_but_a_named_one_runs_on_defaults(tmp_path):
+    # An empty (or comment-only) file ran on the built-in defaults without a word (issue 13).
+    for text in ("", "# only a comment\n"):
+        with pytest.raises(ConfigError, match=r"s\.yaml: the file is empty"):
+            load_scenario(write(tmp_path, text))
+    c = load_scenario(write(tmp_path, "name: mine\n"))  # saying anything at all is deliberate
+    assert isinstance(c, ScenarioConfig) and c.name == "mine"
 
 
 @pytest.mark.parametrize(
