@@ -30,6 +30,12 @@ their facts changes: treat them as read-only (the env never alters one it has re
 ``agents.max_accel`` (3 m/s^2). It is applied as a target speed ``v + a dt`` that SUMO still
 caps by its safe speed, the vType's accel/decel limits and red lights, so actions cannot cause
 collisions. An agent left out of ``actions`` (or given ``None``) drives by SUMO's IDM that step.
+A finite action outside [-1, 1] is clipped to it (as stable-baselines3 clips its samples).
+``actions`` must be a dict keyed by agent names; an action is a real number or an array of
+shape (1,). A NaN or infinite action, another shape, a non-numeric value or an unknown agent
+name raises ``ActionError`` (a ``ValueError``) naming the agent and the value (the actions of
+slots that hold no vehicle are not read); so does a non-dict. ``step()`` after ``close()``
+raises ``RuntimeError`` (``reset()`` starts SUMO again).
 
 ## Observation space
 
@@ -118,7 +124,28 @@ from marl_ems.rewards import cav_reward
 from marl_ems.sim import Snapshot, SumoSimulation
 from marl_ems.start_state import EMS_ID, StartPlan, cav_id, plan_start
 
-__all__ = ["EmsCorridorEnv", "env", "parallel_env"]
+__all__ = ["ActionError", "EmsCorridorEnv", "env", "parallel_env"]
+
+
+class ActionError(ValueError):
+    """An action the env cannot apply (not finite, wrong shape, not a number, unknown agent)."""
+
+
+def _action_value(agent: str, act: Any) -> float:
+    """The float in one agent's action, or ActionError naming the agent and the value (the
+    slow path of step(): anything but a float array of shape (1,))."""
+    try:
+        arr = np.asarray(act)
+    except Exception as e:  # noqa: BLE001 - e.g. ragged lists
+        raise ActionError(f"action for {agent}: {act!r} is not a number ({e})") from None
+    if arr.dtype.kind not in "fiu" or arr.dtype == np.bool_:
+        raise ActionError(f"action for {agent}: {act!r} is not a number (dtype {arr.dtype})")
+    if arr.shape not in ((), (1,)):
+        raise ActionError(
+            f"action for {agent}: {act!r} has shape {arr.shape}; the action space is Box(-1, 1, (1,))"
+        )
+    return float(arr.reshape(-1)[0])
+
 
 # pettingzoo.test.parallel_api_test probes reset() with options={"options": 1}; any other
 # unknown option is a typo and raises.
@@ -208,6 +235,7 @@ class EmsCorridorEnv(ParallelEnv):
         self._end_on_clear = self.cfg.sim.end_on_clear
         self._horizon = self.cfg.sim.horizon
         self._act_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self._agent_set = frozenset(self.possible_agents)
         self.observation_spaces = dict.fromkeys(self.possible_agents, self._obs_space)
         self.action_spaces = dict.fromkeys(self.possible_agents, self._act_space)
         # SUMO starts at the first reset, never here: SuperSuit builds an env in the parent
@@ -356,18 +384,39 @@ class EmsCorridorEnv(ParallelEnv):
         return candidates[int(self._rng.integers(len(candidates)))]
 
     def step(self, actions: dict[str, Any]):
+        if self._sim is None:
+            raise RuntimeError(
+                "step() on a closed env (or before reset()): call reset() to start SUMO"
+            )
         if self._snapshot is None or not self.agents:
             raise RuntimeError("call reset() before step() (the episode has ended)")
+        if not isinstance(actions, dict):
+            raise ActionError(
+                f"actions must be a dict of agent name -> action, got {type(actions).__name__} "
+                f"{actions!r:.80}"
+            )
+        if not self._agent_set.issuperset(actions):
+            unknown = sorted(map(str, set(actions) - self._agent_set))
+            raise ActionError(
+                f"actions for unknown agent(s) {unknown}: this env's agents are "
+                f"{self.possible_agents[0]}..{self.possible_agents[-1]}"
+            )
         # Hot path (the env's cost next to SUMO's step): constants bound at construction,
         # plain-float clipping, loops over the slots that hold a vehicle only.
         limit = self._max_accel
         accel: dict[str, float | None] = {}
+        isfinite, ndarray = math.isfinite, np.ndarray
         for a, vid in self._assigned:
             act = actions.get(a)
             if act is None:
                 accel[vid] = None
                 continue
-            u = float(act[0] if hasattr(act, "__len__") else act)
+            if type(act) is ndarray and act.shape == (1,) and act.dtype.kind == "f":
+                u = float(act[0])  # the common case: a policy's float row
+            else:
+                u = _action_value(a, act)
+            if not isfinite(u):
+                raise ActionError(f"action for {a}: {act!r} is not finite")
             accel[vid] = (1.0 if u > 1.0 else (u if u >= -1.0 else -1.0)) * limit
         snap = self._sim.step(accel)
         self._snapshot = snap
