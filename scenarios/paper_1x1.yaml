@@ -53,13 +53,35 @@ shockwave:                # the model-based controller and the oracle (paper app
   speed_margin: 0.9       # x_a > x_L: the CAV drives at this fraction of the largest speed
                           # that keeps it from reaching x_L before the EMS vehicle
 evaluation:
-  # Default sweep grid [x_a, d] (m), snapped to the 7.5 m queue slots (1, 8.5, 16, ...).
-  # x_L = 0.81 d: the grid covers x_a < x_L (the CAV holds) and x_a > x_L (it slows).
-  # x_a = 1, d = 16 is the paper's named setting.
-  grid: [[1, 16], [16, 16], [31, 16], [46, 16], [61, 16],
-         [1, 31], [16, 31], [31, 31], [46, 31], [61, 31],
-         [1, 46], [16, 46], [31, 46], [46, 46], [61, 46],
-         [1, 61], [16, 61], [31, 61], [46, 61], [61, 61]]
+  # Default sweep grid [x_a, d] (m), placed exactly. One intersection: only the paper's green
+  # region (both vehicles stopped at intersection 1). The shockwave CAV holds if x_a <= x_L =
+  # 0.81 d, else slows; every setting tells idle and shockwave apart (paired T_cav difference
+  # 3-18 s, beyond its 95 % interval over 5 seeds, SUMO 1.28). Mostly x_a < d (the CAV ahead of
+  # the EMS vehicle). Behind it (x_a > d) holding cannot help: the shockwave CAV slows a little
+  # (T_cav +0.3-3 s) or, from about 15 m behind, drives as idle (identical rows). Two x_a = d
+  # settings stay: the CAV beside the EMS vehicle, where the shockwave CAV slows for no EMS
+  # gain (T_cav +3-4 s, T_ev equal): a learned CAV should drive on there.
+  grid:
+    - [1, 8.5]         # green, hold (x_L 6.9)
+    - [1, 16]          # green, hold (x_L 13.0); the paper's Fig. 11
+    - [8.5, 16]        # green, hold
+    - [16, 16]         # green, x_a = d: slow (beside the EMS vehicle)
+    - [1, 23.5]        # green, hold (x_L 19.1)
+    - [16, 23.5]       # green, hold
+    - [8.5, 31]        # green, hold (x_L 25.2)
+    - [23.5, 31]       # green, hold, just before x_L
+    - [31, 31]         # green, x_a = d: slow (beside the EMS vehicle)
+    - [1, 38.5]        # green, hold (x_L 31.3)
+    - [31, 38.5]       # green, hold, just before x_L
+    - [8.5, 46]        # green, hold (x_L 37.4)
+    - [31, 46]         # green, hold
+    - [38.5, 46]       # green, slow (x_L < x_a < d)
+    - [16, 53.5]       # green, hold (x_L 43.5)
+    - [46, 53.5]       # green, slow
+    - [1, 61]          # green, hold (x_L 49.7)
+    - [38.5, 61]       # green, hold
+    - [46, 61]         # green, hold, just before x_L
+    - [53.5, 61]       # green, slow
   held_out: [[8.5, 23.5], [38.5, 38.5], [23.5, 53.5], [53.5, 76]]  # for evaluation in training
   episode_steps: 240      # 120 s: every controller is measured on the same window
   base_seed: 20240        # SUMO seeds of sweeps derive from this, the setting and the seed index

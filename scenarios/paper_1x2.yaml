@@ -53,15 +53,40 @@ shockwave:                # the model-based controller and the oracle (paper app
   speed_margin: 0.9       # x_a > x_L: the CAV drives at this fraction of the largest speed
                           # that keeps it from reaching x_L before the EMS vehicle
 evaluation:
-  # Default sweep grid [x_a, d] (m). Positions snap to the 7.5 m queue slots (1, 8.5, 16, ...).
-  # Positive x_a: both stop at intersection 1 (the paper's green region; x_a = 1, d = 16 is its
-  # Fig. 11). Negative x_a: the CAV waits at intersection 2 (yellow/purple regions; x_a = -191,
-  # d = 8.5 is its Fig. 12, snapped to -187.3).
-  grid: [[1, 16], [16, 16], [31, 16], [46, 16],
-         [1, 31], [16, 31], [31, 31], [46, 31],
-         [1, 46], [16, 46], [31, 46], [46, 46],
-         [-194.8, 8.5], [-191, 8.5], [-179.8, 8.5], [-172.3, 8.5],
-         [-194.8, 31], [-187.3, 31], [-179.8, 31], [-172.3, 31]]
+  # Default sweep grid [x_a, d] (m), placed exactly (each lane's queue is shifted around the
+  # request). The paper's three regions of its 1x2 heatmaps: green, both vehicles stopped at
+  # intersection 1 (x_a >= 0; the shockwave CAV holds if x_a <= x_L = 0.81 d, else slows);
+  # yellow, the CAV at intersection 2 and the EMS vehicle at intersection 1 where Eq. 8 fails
+  # (s = z - |x_a| to stop line 2, z = 195.8 m: s/w + s/U > d/w + d/V; the shockwave CAV holds);
+  # purple, the paper's failure case, Eq. 8 holds and the model-based CAV drives on. Every green
+  # and yellow setting tells idle and shockwave apart (paired T_ev or T_cav difference beyond its
+  # 95 % interval over 5 seeds, SUMO 1.28); in purple the shockwave CAV drives as idle by design:
+  # there the paper's learned CAV waited, so these test that a policy learns to drive on.
+  # d <= 38.5: from d = 46 on, the EMS vehicle reaches stop line 2 at the end of its green and
+  # misses it in some seeds, not others (T_ev about 30 s or 78 s; at d = 46 in 1 of 5 seeds at
+  # x_a = 16 and at 38.5, spreads of 43-46 s over 3 seeds at d = 53.5 and 61), which swamps
+  # the comparison.
+  grid:
+    - [1, 8.5]         # green, hold (x_L 6.9)
+    - [1, 16]          # green, hold (x_L 13.0); the paper's Fig. 11
+    - [8.5, 16]        # green, hold
+    - [1, 23.5]        # green, hold (x_L 19.1)
+    - [16, 23.5]       # green, hold
+    - [1, 31]          # green, hold (x_L 25.2)
+    - [23.5, 31]       # green, hold, just before x_L
+    - [27, 31]         # green, slow (x_L < x_a < d)
+    - [1, 38.5]        # green, hold (x_L 31.3)
+    - [16, 38.5]       # green, hold
+    - [31, 38.5]       # green, hold, just before x_L
+    - [-194.8, 1]      # yellow, s 1: Eq. 8 0.17 s > 0.13 s (the EMS vehicle first in its queue)
+    - [-179.8, 1]      # yellow, s 16: 2.67 s > 0.13 s
+    - [-187.3, 8.5]    # yellow, s 8.5: 1.42 s > 1.09 s (where -191 used to snap to)
+    - [-179.8, 8.5]    # yellow, s 16: 2.67 s > 1.09 s
+    - [-172.3, 8.5]    # yellow, s 23.5: 3.92 s > 1.09 s
+    - [-172.3, 16]     # yellow, s 23.5: 3.92 s > 2.06 s
+    - [-172.3, 23.5]   # yellow, s 23.5: 3.92 s > 3.02 s
+    - [-191, 8.5]      # purple, s 4.8: 0.80 s <= 1.09 s; the paper's Fig. 12 (idle = shockwave)
+    - [-179.8, 23.5]   # purple, s 16: 2.67 s <= 3.02 s, near the Eq. 8 border (idle = shockwave)
   # For evaluation during training: settings outside the grid, both regions, both queues.
   held_out: [[8.5, 23.5], [38.5, 38.5], [23.5, 61], [-179.8, 16], [-194.8, 23.5], [-187.3, 38.5]]
   episode_steps: 240      # 120 s: every controller is measured on the same window
