@@ -87,6 +87,9 @@ class TrainConfig:
     seed: int = field(default=0, metadata=_rng(0, 2**31 - 1))
     torch_threads: int = field(default=1, metadata=_rng(1, 64))
     checkpoint_every: int = field(default=50_000, metadata=_rng(1, 10**10))
+    # also a checkpoint after this many seconds of training (0: by steps only), so a run
+    # killed before its first step-checkpoint loses at most this much
+    checkpoint_every_s: float = field(default=300.0, metadata=_rng(0.0, 10**7))
     keep_checkpoints: int = field(default=2, metadata=_rng(1, 100))
     eval_every: int = field(default=50_000, metadata=_rng(0, 10**10))  # 0: no periodic eval
     eval_seeds: int = field(default=2, metadata=_rng(1, 100))
@@ -358,7 +361,19 @@ def _set_rng_states(s: dict[str, Any]) -> None:
     random.setstate((py[0], tuple(py[1]), py[2]))
 
 
+def _file_sha256(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def save_checkpoint(run: Path, model, norm, extra: dict[str, Any], keep: int) -> Path:
+    """``checkpoints/ckpt_<steps>.pt`` and its ``.sha256`` beside it, each written atomically
+    (the checksum last, so a checkpoint without one was cut short)."""
     import torch
 
     folder = run / "checkpoints"
@@ -377,12 +392,26 @@ def save_checkpoint(run: Path, model, norm, extra: dict[str, Any], keep: int) ->
     os.close(fd)
     try:
         torch.save(state, tmp)
+        os.chmod(tmp, 0o666 & ~_umask())
+        digest = _file_sha256(Path(tmp))
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
+    atomic_write_text(_sum_path(path), f"{digest}  {path.name}\n")
     for old in sorted(folder.glob("ckpt_*.pt"))[:-keep]:
         old.unlink()
+        _sum_path(old).unlink(missing_ok=True)
     return path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _sum_path(ckpt: Path) -> Path:
+    return ckpt.with_name(ckpt.name + ".sha256")
 
 
 def latest_checkpoint(run: Path) -> Path:
@@ -393,18 +422,32 @@ def latest_checkpoint(run: Path) -> Path:
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
+    """A checkpoint whose checksum matches, that loads without unpickling code, and whose
+    tensors (weights, optimizer moments) are all finite; else CheckpointError naming it."""
     import torch
 
+    hint = "; delete it (and its .sha256) to resume from the one before"
+    sums = _sum_path(path)
+    if not sums.exists():
+        raise CheckpointError(f"checkpoint {path} has no checksum file {sums.name}: it may have "
+                              f"been cut short while being written{hint}")  # fmt: skip
+    want = sums.read_text().split()[0] if sums.read_text().split() else ""
+    if _file_sha256(path) != want:
+        raise CheckpointError(f"checkpoint {path} does not match its checksum ({sums.name}): "
+                              f"truncated or corrupt{hint}")  # fmt: skip
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - anything torch raises on a bad file
         raise CheckpointError(
-            f"checkpoint {path} is truncated or corrupt ({type(e).__name__}: {e}); delete it to "
-            "resume from the one before"
+            f"checkpoint {path} is truncated or corrupt ({type(e).__name__}: {e}){hint}"
         ) from None
     missing = {"format", "num_timesteps", "policy", "optimizer", "rng"} - set(state)
     if not isinstance(state, dict) or missing or state.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"checkpoint {path} is not a marl-ems checkpoint (missing {missing})")
+    bad = non_finite_tensors({"policy": state["policy"], "optimizer": state["optimizer"]})
+    if bad:
+        raise CheckpointError(f"checkpoint {path} holds non-finite values in {', '.join(bad[:4])}"
+                              f"{' ...' if len(bad) > 4 else ''}{hint}")  # fmt: skip
     return state
 
 
@@ -508,23 +551,58 @@ def _unchecked_distributions():
         Distribution.set_default_validate_args(saved)
 
 
-def train(
-    tcfg: TrainConfig | None,
-    out: str | os.PathLike,
-    resume: bool = False,
-    progress: bool = True,
-    on_eval: Callable[[dict[str, Any]], None] | None = None,
-) -> Path:
-    """Train (or resume) into run folder ``out``; returns the final bundle's folder.
-    ``on_eval`` receives every held-out evaluation's row (as written to evals.csv, with
-    ``best_score``), e.g. to report it to Ray Tune."""
-    import torch
-    from stable_baselines3.common.logger import configure
+@dataclass
+class _Run:
+    """A training run while it runs: what its steps (set-up, collect and update, evaluate,
+    checkpoint, finish) share."""
 
-    run = Path(out)
-    run_json = run / "run.json"
+    path: Path
+    tcfg: TrainConfig
+    scfg: Any
     meta: dict[str, Any]
-    state = None
+    workers: Any
+    model: Any
+    norm: RunningReturnNorm | None
+    progress_log: CsvLog
+    eval_log: CsvLog
+    bar: Any
+    wall_before: float = 0.0
+    t0: float = 0.0
+    best_score: float = math.inf
+    first_beat: float | None = None
+    next_ckpt: float = math.inf
+    next_eval: float = math.inf
+    next_ckpt_wall: float = math.inf
+    sw_means: dict[str, float] | None = None
+    # where the run is: a failure during "update" leaves half-updated weights (no checkpoint)
+    phase: str = "set-up"
+
+    def wall(self) -> float:
+        return self.wall_before + time.perf_counter() - self.t0
+
+    def extra(self) -> dict[str, Any]:
+        return {"wall_s": self.wall(), "best_score": self.best_score,
+                "first_beat_wall_s": self.first_beat}  # fmt: skip
+
+
+class TrainingFailed(RuntimeError):
+    """The run stopped on an error; run.json says ``failed`` with the reason."""
+
+
+# What --resume restores exactly, and what it cannot (recorded in run.json).
+RESUME_NOTE = (
+    "restored exactly: policy and optimizer state, step count, reward normalization, the "
+    "trainer's torch/numpy/python RNGs, logs, best score; not restored: the rollout workers' "
+    "environments (episodes in progress and SUMO's state) - resumed workers start fresh "
+    "episodes with new seeds (seed + 7919 x resumes), so a resumed run differs from an "
+    "uninterrupted one after the resume point"
+)
+
+
+def _run_meta(tcfg: TrainConfig | None, run: Path, resume: bool):
+    """The run's metadata (new, or the resumed run's with a ``resumes`` entry), its training
+    config and the checkpoint state to restore (None for a new run)."""
+    run_json = run / "run.json"
     if resume:
         if not run_json.exists():
             raise CheckpointError(f"{run} is not a training run (no run.json) to resume")
@@ -537,21 +615,39 @@ def train(
              "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "command": command_line()}
         )  # fmt: skip
         meta["resumed"] = True
-    else:
-        if run_json.exists():
-            raise ValueError(
-                f"{run} already holds a run: pass --resume {run} or choose another --out"
-            )
-        meta = {"train_config": asdict(tcfg), "resumed": False, "command": command_line()}
+        return tcfg, meta, state
+    if run_json.exists():
+        raise ValueError(f"{run} already holds a run: pass --resume {run} or choose another --out")
+    return tcfg, {"train_config": asdict(tcfg), "resumed": False, "command": command_line()}, None
+
+
+def _write_meta(r: _Run) -> None:
+    atomic_write_text(
+        r.path / "run.json", json.dumps(r.meta, indent=1, sort_keys=True, default=str) + "\n"
+    )
+
+
+def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool) -> _Run:
+    """Run folder and run.json, seeds, rollout workers, the SB3 model (from scratch, from
+    ``init_policy`` or from the checkpoint), logs and the progress bar."""
+    import torch
+    from stable_baselines3.common.logger import configure
+
+    tcfg, meta, state = _run_meta(tcfg, run, resume)
     scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
     meta.update(scenario_config=scfg.to_dict(), **provenance(), status="running")
+    meta.pop("failure", None)
     meta["seeds"] = {
         "torch_numpy_python": tcfg.seed,
         "worker_env_seeds": "seed * 1000 + worker (each env draws its SUMO --seed per episode)",
         "worker_noise_seeds": "[seed, worker]",
     }
+    meta["resume_exact"] = False
+    meta["resume_note"] = RESUME_NOTE
     run.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(run_json, json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n")
+    atomic_write_text(
+        run / "run.json", json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n"
+    )
 
     torch.set_num_threads(tcfg.torch_threads)
     random.seed(tcfg.seed)
@@ -561,171 +657,266 @@ def train(
     worker_seed = tcfg.seed + 7919 * len(meta.get("resumes", []))
     from marl_ems.rollout_workers import RolloutWorkers
 
-    env_kwargs = {"scenario": scfg}
-    workers = RolloutWorkers(env_kwargs, tcfg.workers, worker_seed)
-    model = make_model(tcfg, workers)
-    model.set_logger(configure(str(run / "tb"), ["tensorboard"] if _has_tensorboard() else []))
-    norm = (
-        RunningReturnNorm(workers.num_envs, tcfg.ppo.gamma) if tcfg.ppo.normalize_reward else None
-    )
-    wall_before = 0.0
-    progress_rows: list[dict[str, Any]] = []
-    eval_rows: list[dict[str, Any]] = []
-    best_score = math.inf
-    first_beat: float | None = None
-    if state is None and tcfg.init_policy:
-        from marl_ems.policy import load_bundle
-
-        try:
-            params, _ = load_bundle(tcfg.init_policy)
-        except Exception:
-            workers.close()
-            raise
-        try:
-            model.policy.load_state_dict({k: torch.as_tensor(v) for k, v in params.items()})
-        except RuntimeError as e:
-            workers.close()
-            raise ValueError(
-                f"init_policy {tcfg.init_policy}: its weights do not fit this policy "
-                f"(net_arch {list(tcfg.ppo.net_arch)}): {e}"
-            ) from None
-    if state is not None:
-        model.policy.load_state_dict(state["policy"])
-        model.policy.optimizer.load_state_dict(state["optimizer"])
-        model.num_timesteps = state["num_timesteps"]
-        if norm is not None and state.get("reward_norm"):
-            norm.load(state["reward_norm"])
-        _set_rng_states(state["rng"])
-        wall_before = float(state.get("wall_s", 0.0))
-        best_score = float(state.get("best_score", math.inf))
-        first_beat = state.get("first_beat_wall_s")
-        for name, rows in (("progress.csv", progress_rows), ("evals.csv", eval_rows)):
-            if (run / name).exists():
-                with open(run / name, newline="") as fh:
-                    rows.extend(
-                        r for r in csv.DictReader(fh) if int(r["steps"]) <= model.num_timesteps
-                    )
-    progress_log = CsvLog(run / "progress.csv", progress_rows)
-    eval_log = CsvLog(run / "evals.csv", eval_rows)
-    model._setup_learn(tcfg.total_steps, None, reset_num_timesteps=False, progress_bar=False)
-    model._total_timesteps = tcfg.total_steps
-
+    workers = RolloutWorkers({"scenario": scfg}, tcfg.workers, worker_seed)
+    try:
+        model = make_model(tcfg, workers)
+        model.set_logger(configure(str(run / "tb"), ["tensorboard"] if _has_tensorboard() else []))
+        norm = (
+            RunningReturnNorm(workers.num_envs, tcfg.ppo.gamma)
+            if tcfg.ppo.normalize_reward
+            else None
+        )
+        if state is None and tcfg.init_policy:
+            _load_init_policy(model, tcfg)
+        progress_rows: list[dict[str, Any]] = []
+        eval_rows: list[dict[str, Any]] = []
+        if state is not None:
+            _restore(model, norm, state)
+            for name, rows in (("progress.csv", progress_rows), ("evals.csv", eval_rows)):
+                if (run / name).exists():
+                    with open(run / name, newline="") as fh:
+                        rows.extend(
+                            r for r in csv.DictReader(fh) if int(r["steps"]) <= model.num_timesteps
+                        )
+        model._setup_learn(tcfg.total_steps, None, reset_num_timesteps=False, progress_bar=False)
+        model._total_timesteps = tcfg.total_steps
+    except BaseException:
+        workers.close()
+        raise
     from tqdm import tqdm
 
     bar = tqdm(total=tcfg.total_steps, initial=model.num_timesteps, unit="step", disable=not progress,
                desc=f"train {scfg.name}", smoothing=0.1)  # fmt: skip
-    t0 = time.perf_counter()
-    next_ckpt = (model.num_timesteps // tcfg.checkpoint_every + 1) * tcfg.checkpoint_every
-    next_eval = (
-        (model.num_timesteps // tcfg.eval_every + 1) * tcfg.eval_every
-        if tcfg.eval_every
-        else math.inf
-    )
-    sw_means = None
-    status = "complete"
+    r = _Run(run, tcfg, scfg, meta, workers, model, norm, CsvLog(run / "progress.csv", progress_rows),
+             CsvLog(run / "evals.csv", eval_rows), bar)  # fmt: skip
+    if state is not None:
+        r.wall_before = float(state.get("wall_s", 0.0))
+        r.best_score = float(state.get("best_score", math.inf))
+        r.first_beat = state.get("first_beat_wall_s")
+    r.t0 = time.perf_counter()
+    n = model.num_timesteps
+    r.next_ckpt = (n // tcfg.checkpoint_every + 1) * tcfg.checkpoint_every
+    r.next_eval = (n // tcfg.eval_every + 1) * tcfg.eval_every if tcfg.eval_every else math.inf
+    r.next_ckpt_wall = tcfg.checkpoint_every_s or math.inf
+    return r
 
-    def wall() -> float:
-        return wall_before + time.perf_counter() - t0
 
-    def extra() -> dict[str, Any]:
-        return {"wall_s": wall(), "best_score": best_score, "first_beat_wall_s": first_beat}
+def _load_init_policy(model, tcfg: TrainConfig) -> None:
+    import torch
 
+    from marl_ems.policy import load_bundle
+
+    params, _ = load_bundle(tcfg.init_policy)
     try:
-        if tcfg.eval_every:
-            sw_means = _shockwave_reference(scfg, tcfg, run)
-        while model.num_timesteps < tcfg.total_steps:
-            steps_before = model.num_timesteps
-            episodes, t_collect, timing = collect(model, workers, norm, tcfg.ppo.mask_inactive)
-            if tcfg.ppo.overlap_update and model.num_timesteps < tcfg.total_steps:
-                # the next rollout runs on the policy this update starts from, during the update
-                workers.start(policy_params(model), model.n_steps)
-            model._update_current_progress_remaining(model.num_timesteps, tcfg.total_steps)
-            t_train = time.perf_counter()
-            with _unchecked_distributions():
-                model.train()
-            t_train = time.perf_counter() - t_train
-            n_new = model.num_timesteps - steps_before
-            row = {
-                "steps": model.num_timesteps,
-                "wall_s": round(wall(), 2),
-                "steps_per_s": round(n_new / (t_collect + t_train), 1),
-                "collect_s": round(t_collect, 3),
-                "update_s": round(t_train, 3),
-                # a worker's rollout (mean over workers) and, of it, SUMO's steps and resets
-                "worker_s": round(timing["worker_s"], 4),
-                "worker_sumo_s": round(timing["sumo_s"], 4),
-                "worker_reset_s": round(timing["reset_s"], 4),
-                "episodes": len(episodes),
-                "ep_reward": _nanmean([e["r"] for e in episodes]),
-                "ep_length": _nanmean([e["l"] for e in episodes]),
-                "T_ev": _nanmean([e["T_ev"] for e in episodes]),
-                "T_cav": _nanmean([e["T_cav"] for e in episodes]),
-                "q": _nanmean([e["q"] for e in episodes]),
-                "collisions": int(sum(e["collisions"] for e in episodes)),
-                "reward_scale": norm.scale() if norm is not None else 1.0,
-            }
-            progress_log.add(row)
-            for k in ("ep_reward", "T_ev", "T_cav", "q", "collisions", "steps_per_s"):
-                if not (isinstance(row[k], float) and math.isnan(row[k])):
-                    model.logger.record(f"marl_ems/{k}", row[k])
-            model.logger.dump(model.num_timesteps)
-            bar.update(n_new)
-            bar.set_postfix(
-                steps_s=f"{row['steps_per_s']:.0f}",
-                T_cav=f"{row['T_cav']:.1f}",
-                T_ev=f"{row['T_ev']:.1f}",
-            )
-            if model.num_timesteps >= next_eval or (
-                tcfg.eval_every and model.num_timesteps >= tcfg.total_steps
-            ):
-                next_eval += tcfg.eval_every
-                rl = _evaluate_now(model, tcfg, scfg, run, wall())
-                tol = tcfg.selection_ems_tolerance
-                beat = beats_shockwave(rl, sw_means, tol)
-                if beat and first_beat is None:
-                    first_beat = wall()
-                score = eval_score(rl, sw_means, tol)
-                if score < best_score:
-                    best_score = score
-                    _export(model, run / "best", tcfg, scfg, wall(), run,
-                            {"command": meta["command"], "first_beats_shockwave_wall_s": first_beat,
-                             "selected_by": f"held-out score {score:.2f} at {model.num_timesteps} steps"})  # fmt: skip
-                eval_row = {
-                    "steps": model.num_timesteps, "wall_s": round(wall(), 1),
-                    **{f"rl_{k}": v for k, v in rl.items()},
-                    **{f"shockwave_{k}": v for k, v in sw_means.items()},
-                    "beats_shockwave": beat, "score": score,
-                }  # fmt: skip
-                eval_log.add(eval_row)
-                if on_eval is not None:
-                    on_eval({**eval_row, "best_score": best_score})
-            if model.num_timesteps >= next_ckpt:
-                next_ckpt += tcfg.checkpoint_every
-                save_checkpoint(run, model, norm, extra(), tcfg.keep_checkpoints)
-    except KeyboardInterrupt:
-        status = "interrupted"
+        model.policy.load_state_dict({k: torch.as_tensor(v) for k, v in params.items()})
+    except RuntimeError as e:
+        raise ValueError(
+            f"init_policy {tcfg.init_policy}: its weights do not fit this policy "
+            f"(net_arch {list(tcfg.ppo.net_arch)}): {e}"
+        ) from None
+
+
+def _restore(model, norm: RunningReturnNorm | None, state: dict[str, Any]) -> None:
+    model.policy.load_state_dict(state["policy"])
+    model.policy.optimizer.load_state_dict(state["optimizer"])
+    model.num_timesteps = state["num_timesteps"]
+    if norm is not None and state.get("reward_norm"):
+        norm.load(state["reward_norm"])
+    _set_rng_states(state["rng"])
+
+
+def collect_and_update(r: _Run) -> None:
+    """One PPO iteration: a rollout from the workers, SB3's update, a progress row."""
+    model, tcfg = r.model, r.tcfg
+    steps_before = model.num_timesteps
+    r.phase = "collect"
+    episodes, t_collect, timing = collect(model, r.workers, r.norm, tcfg.ppo.mask_inactive)
+    if tcfg.ppo.overlap_update and model.num_timesteps < tcfg.total_steps:
+        # the next rollout runs on the policy this update starts from, during the update
+        r.workers.start(policy_params(model), model.n_steps)
+    model._update_current_progress_remaining(model.num_timesteps, tcfg.total_steps)
+    r.phase = "update"
+    t_train = time.perf_counter()
+    with _unchecked_distributions():
+        model.train()
+    t_train = time.perf_counter() - t_train
+    bad = non_finite_tensors(model.policy.state_dict())
+    if bad:
+        raise TrainingFailed(
+            f"the policy's weights became non-finite in the update at {model.num_timesteps} "
+            f"steps ({', '.join(bad[:3])}); nothing of this update is saved"
+        )
+    r.phase = "logging"
+    n_new = model.num_timesteps - steps_before
+    row = {
+        "steps": model.num_timesteps,
+        "wall_s": round(r.wall(), 2),
+        "steps_per_s": round(n_new / (t_collect + t_train), 1),
+        "collect_s": round(t_collect, 3),
+        "update_s": round(t_train, 3),
+        # a worker's rollout (mean over workers) and, of it, SUMO's steps and resets
+        "worker_s": round(timing["worker_s"], 4),
+        "worker_sumo_s": round(timing["sumo_s"], 4),
+        "worker_reset_s": round(timing["reset_s"], 4),
+        "episodes": len(episodes),
+        "ep_reward": _nanmean([e["r"] for e in episodes]),
+        "ep_length": _nanmean([e["l"] for e in episodes]),
+        "T_ev": _nanmean([e["T_ev"] for e in episodes]),
+        "T_cav": _nanmean([e["T_cav"] for e in episodes]),
+        "q": _nanmean([e["q"] for e in episodes]),
+        "collisions": int(sum(e["collisions"] for e in episodes)),
+        "reward_scale": r.norm.scale() if r.norm is not None else 1.0,
+    }
+    r.progress_log.add(row)
+    for k in ("ep_reward", "T_ev", "T_cav", "q", "collisions", "steps_per_s"):
+        if not (isinstance(row[k], float) and math.isnan(row[k])):
+            model.logger.record(f"marl_ems/{k}", row[k])
+    model.logger.dump(model.num_timesteps)
+    r.bar.update(n_new)
+    r.bar.set_postfix(steps_s=f"{row['steps_per_s']:.0f}", T_cav=f"{row['T_cav']:.1f}",
+                      T_ev=f"{row['T_ev']:.1f}")  # fmt: skip
+
+
+def evaluate_held_out(r: _Run, on_eval: Callable[[dict[str, Any]], None] | None) -> None:
+    """The held-out settings against the shockwave controller; a better score exports best/."""
+    model, tcfg = r.model, r.tcfg
+    r.phase = "evaluate"
+    r.next_eval += tcfg.eval_every
+    rl = _evaluate_now(model, tcfg, r.scfg, r.path, r.wall())
+    tol = tcfg.selection_ems_tolerance
+    beat = beats_shockwave(rl, r.sw_means, tol)
+    if beat and r.first_beat is None:
+        r.first_beat = r.wall()
+    score = eval_score(rl, r.sw_means, tol)
+    if score < r.best_score:
+        r.best_score = score
+        _export(model, r.path / "best", tcfg, r.scfg, r.wall(), r.path,
+                {"command": r.meta["command"], "first_beats_shockwave_wall_s": r.first_beat,
+                 "selected_by": f"held-out score {score:.2f} at {model.num_timesteps} steps"})  # fmt: skip
+    eval_row = {
+        "steps": model.num_timesteps, "wall_s": round(r.wall(), 1),
+        **{f"rl_{k}": v for k, v in rl.items()},
+        **{f"shockwave_{k}": v for k, v in r.sw_means.items()},
+        "beats_shockwave": beat, "score": score,
+    }  # fmt: skip
+    r.eval_log.add(eval_row)
+    if on_eval is not None:
+        on_eval({**eval_row, "best_score": r.best_score})
+
+
+def checkpoint(r: _Run) -> None:
+    """A checkpoint every ``checkpoint_every`` steps and every ``checkpoint_every_s`` seconds."""
+    r.phase = "checkpoint"
+    r.next_ckpt += r.tcfg.checkpoint_every
+    r.next_ckpt_wall = r.wall() + (r.tcfg.checkpoint_every_s or math.inf)
+    save_checkpoint(r.path, r.model, r.norm, r.extra(), r.tcfg.keep_checkpoints)
+
+
+def finish(r: _Run, status: str, reason: str = "") -> Path | None:
+    """Close the run: a last checkpoint (unless the weights may be half-updated), policy/ only
+    for a complete run, the workers stopped, run.json's status (with the reason of a failure)."""
+    r.bar.close()
+    try:
+        bundle = None
+        consistent = not (status == "failed" and r.phase == "update")
+        have = (r.path / "checkpoints" / f"ckpt_{r.model.num_timesteps:012d}.pt").exists()
+        if consistent and not have:
+            save_checkpoint(r.path, r.model, r.norm, r.extra(), r.tcfg.keep_checkpoints)
+        if status == "complete":
+            bundle = _export(r.model, r.path / "policy", r.tcfg, r.scfg, r.wall(), r.path,
+                             {"command": r.meta["command"], "first_beats_shockwave_wall_s": r.first_beat})  # fmt: skip
     finally:
-        bar.close()
-        try:
-            if status == "interrupted" or model.num_timesteps % tcfg.checkpoint_every:
-                save_checkpoint(run, model, norm, extra(), tcfg.keep_checkpoints)
-            bundle = _export(
-                model,
-                run / "policy",
-                tcfg,
-                scfg,
-                wall(),
-                run,
-                {"command": meta["command"], "first_beats_shockwave_wall_s": first_beat},
-            )
-        finally:
-            workers.close()
-        meta.update(status=status if status != "complete" else "complete", steps=model.num_timesteps,
-                    wall_s=round(wall(), 1), first_beats_shockwave_wall_s=first_beat)  # fmt: skip
-        atomic_write_text(run_json, json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n")
-    if status == "interrupted":
-        raise KeyboardInterrupt
+        r.workers.close()
+        r.meta.update(status=status, steps=r.model.num_timesteps, wall_s=round(r.wall(), 1),
+                      first_beats_shockwave_wall_s=r.first_beat)  # fmt: skip
+        if reason:
+            r.meta["failure"] = {
+                "reason": reason,
+                "phase": r.phase,
+                "at_steps": r.model.num_timesteps,
+            }
+        _write_meta(r)
     return bundle
+
+
+def train(
+    tcfg: TrainConfig | None,
+    out: str | os.PathLike,
+    resume: bool = False,
+    progress: bool = True,
+    on_eval: Callable[[dict[str, Any]], None] | None = None,
+) -> Path:
+    """Train (or resume) into run folder ``out``; returns the final bundle's folder.
+    ``on_eval`` receives every held-out evaluation's row (as written to evals.csv, with
+    ``best_score``), e.g. to report it to Ray Tune.
+
+    Ctrl-C saves a checkpoint (status ``interrupted``, KeyboardInterrupt re-raised); an error
+    (a worker died, non-finite weights, ...) ends the run ``failed`` with the reason in run.json
+    and raises TrainingFailed; neither exports ``policy/``. ``--resume`` continues both. A
+    complete run is not resumed: its policy folder is returned unchanged."""
+    run = Path(out)
+    if resume and (run / "run.json").exists():
+        meta = json.loads((run / "run.json").read_text())
+        if meta.get("status") == "complete" and (run / "policy" / "SHA256SUMS").exists():
+            raise RunComplete(run)
+    r = set_up(tcfg, run, resume, progress)
+    try:
+        r.phase = "evaluate"
+        if r.tcfg.eval_every:
+            r.sw_means = _shockwave_reference(r.scfg, r.tcfg, run)
+        while r.model.num_timesteps < r.tcfg.total_steps:
+            collect_and_update(r)
+            n = r.model.num_timesteps
+            if n >= r.next_eval or (r.tcfg.eval_every and n >= r.tcfg.total_steps):
+                evaluate_held_out(r, on_eval)
+            if n >= r.next_ckpt or r.wall() >= r.next_ckpt_wall:
+                checkpoint(r)
+    except KeyboardInterrupt:
+        finish(r, "interrupted")
+        raise
+    except BaseException as e:
+        reason = f"{type(e).__name__}: {e}"
+        finish(r, "failed", reason)
+        raise TrainingFailed(
+            f"training {run} failed at {r.model.num_timesteps} steps ({r.phase}): {reason}; "
+            f"run.json says so; continue with marl-ems train --resume {run}"
+        ) from e
+    bundle = finish(r, "complete")
+    assert bundle is not None
+    return bundle
+
+
+class RunComplete(Exception):
+    """``--resume`` of a run that is already complete: nothing to do, nothing changed."""
+
+    def __init__(self, run: Path):
+        super().__init__(f"{run} is complete (run.json status 'complete'); nothing to resume")
+        self.run = run
+
+
+def non_finite_tensors(tensors: dict[str, Any]) -> list[str]:
+    """Names of the tensors (torch or numpy; nested dicts, e.g. an optimizer state) holding a
+    NaN or an infinity."""
+    import torch
+
+    bad: list[str] = []
+
+    def walk(obj: Any, name: str) -> None:
+        if isinstance(obj, torch.Tensor):
+            if obj.is_floating_point() and not bool(torch.isfinite(obj).all()):
+                bad.append(name)
+        elif isinstance(obj, np.ndarray):
+            if obj.dtype.kind == "f" and not np.isfinite(obj).all():
+                bad.append(name)
+        elif isinstance(obj, dict):
+            for k, v in obj.items():
+                walk(v, f"{name}.{k}" if name else str(k))
+        elif isinstance(obj, list | tuple):
+            for i, v in enumerate(obj):
+                walk(v, f"{name}[{i}]")
+
+    walk(tensors, "")
+    return bad
 
 
 def load_train_config_from_dict(d: dict[str, Any]) -> TrainConfig:

@@ -162,6 +162,9 @@ def test_corrupt_checkpoint_is_a_clear_error(short_run, tmp_path):
 
     run = tmp_path / "copy"
     shutil.copytree(short_run[0], run)
+    meta = json.loads((run / "run.json").read_text())
+    meta["status"] = "interrupted"  # a complete run is not resumed at all
+    (run / "run.json").write_text(json.dumps(meta))
     last = sorted((run / "checkpoints").glob("*.pt"))[-1]
     last.write_bytes(last.read_bytes()[:1000])  # truncated
     with pytest.raises(CheckpointError, match="truncated or corrupt"):

@@ -1,0 +1,190 @@
+"""Training fails loudly and safely (real SUMO, real worker processes): checksummed
+checkpoints, non-finite values refused, a killed worker marks the run failed (no policy/),
+a complete run is not resumed, wall-time checkpoints, and the step functions of train() give
+the weights of the single function they replaced."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from marl_ems.training import (
+    CheckpointError,
+    RunComplete,
+    default_train_config_path,
+    load_train_config,
+    non_finite_tensors,
+    train,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def short_cfg(**kw):
+    over = {"total_steps": 4096, "workers": 2, "eval_every": 0, "checkpoint_every": 2048,
+            "ppo.n_steps": 512}  # fmt: skip
+    over.update(kw)
+    return load_train_config(default_train_config_path("paper_1x1"), over)
+
+
+def digest(state: dict[str, torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    for k in sorted(state):
+        h.update(k.encode())
+        h.update(state[k].numpy().tobytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def done_run(tmp_path_factory) -> Path:
+    run = tmp_path_factory.mktemp("rel") / "run"
+    train(short_cfg(), run, progress=False)
+    return run
+
+
+def test_step_functions_give_the_weights_of_the_single_train_function(tmp_path):
+    # The digest was printed at commit 7ee2f4a (train() one function) by
+    #   marl-ems train --scenario paper_1x2 --seed 3 --total-steps 8192 --set eval_every=4096
+    #     --set checkpoint_every=4096 --set eval_seeds=1 --out RUN
+    # (twice, same digest); this is the same run, in-process, after the split into steps.
+    over = {"seed": 3, "total_steps": 8192, "eval_every": 4096, "checkpoint_every": 4096,
+            "eval_seeds": 1}  # fmt: skip
+    tcfg = load_train_config(default_train_config_path("paper_1x2"), over)
+    bundle = train(tcfg, tmp_path / "run", progress=False)
+    got = digest(torch.load(bundle / "policy.pt", weights_only=True))
+    assert got == "0e8957eeed2cfcadfa374ff0c00b61e8e7ee60864102e4535929c971181372ed"
+
+
+def test_checkpoints_carry_a_checksum_and_flipped_bytes_are_refused(done_run, tmp_path):
+    run = tmp_path / "copy"
+    shutil.copytree(done_run, run)
+    meta = json.loads((run / "run.json").read_text())
+    meta["status"] = "interrupted"  # so that --resume tries the checkpoint
+    (run / "run.json").write_text(json.dumps(meta))
+    last = sorted((run / "checkpoints").glob("ckpt_*.pt"))[-1]
+    assert (last.parent / (last.name + ".sha256")).exists()
+    data = bytearray(last.read_bytes())
+    data[len(data) // 2] ^= 0x01  # one bit in the middle
+    last.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=f"{last.name}.*does not match its checksum"):
+        train(None, run, resume=True, progress=False)
+    (last.parent / (last.name + ".sha256")).unlink()
+    with pytest.raises(CheckpointError, match="has no checksum file"):
+        train(None, run, resume=True, progress=False)
+
+
+def test_a_checkpoint_with_a_nan_weight_is_refused_even_with_a_valid_checksum(done_run, tmp_path):
+    run = tmp_path / "copy"
+    shutil.copytree(done_run, run)
+    meta = json.loads((run / "run.json").read_text())
+    meta["status"] = "interrupted"
+    (run / "run.json").write_text(json.dumps(meta))
+    last = sorted((run / "checkpoints").glob("ckpt_*.pt"))[-1]
+    state = torch.load(last, weights_only=True)
+    name = next(k for k in state["policy"] if k.endswith("weight"))
+    state["policy"][name][0, 0] = float("nan")
+    torch.save(state, last)
+    sha = hashlib.sha256(last.read_bytes()).hexdigest()
+    (last.parent / (last.name + ".sha256")).write_text(f"{sha}  {last.name}\n")
+    with pytest.raises(
+        CheckpointError, match=f"{last.name} holds non-finite values in policy.{name}"
+    ):
+        train(None, run, resume=True, progress=False)
+
+
+def test_non_finite_tensors_names_every_bad_one():
+    good, bad = torch.zeros(2), torch.tensor([1.0, float("inf")])
+    state = {"a": good, "b": {"c": bad, "d": [np.array([np.nan]), np.arange(3)]}}
+    assert non_finite_tensors(state) == ["b.c", "b.d[0]"]
+    assert non_finite_tensors({"w": torch.ones(3, 3), "n": torch.tensor(5)}) == []
+
+
+def test_resuming_a_complete_run_changes_nothing(done_run):
+    before = {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in done_run.rglob("*") if p.is_file()}
+    with pytest.raises(RunComplete, match="is complete"):
+        train(None, done_run, resume=True, progress=False)
+    r = subprocess.run([sys.executable, "-m", "marl_ems.cli", "train", "--resume", str(done_run)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 0 and "is complete" in r.stdout, r.stderr
+    after = {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in done_run.rglob("*") if p.is_file()}
+    assert after == before
+
+
+def test_resume_restores_the_trainer_exactly_and_says_what_it_does_not(done_run, tmp_path):
+    run = tmp_path / "copy"
+    shutil.copytree(done_run, run)
+    meta = json.loads((run / "run.json").read_text())
+    meta["status"] = "interrupted"
+    (run / "run.json").write_text(json.dumps(meta))
+    last = sorted((run / "checkpoints").glob("ckpt_*.pt"))[-1]
+    saved = torch.load(last, weights_only=True)["policy"]
+    # total_steps reached: the resumed run restores, trains nothing, exports the restored weights
+    bundle = train(None, run, resume=True, progress=False)
+    got = torch.load(bundle / "policy.pt", weights_only=True)
+    assert all(torch.equal(got[k], saved[k]) for k in saved)
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["status"] == "complete" and meta["resume_exact"] is False
+    assert "rollout workers' environments" in meta["resume_note"]
+
+
+def test_wall_time_checkpoints(tmp_path):
+    run = tmp_path / "run"
+    train(short_cfg(checkpoint_every=10**9, checkpoint_every_s=0.001, keep_checkpoints=10),
+          run, progress=False)  # fmt: skip
+    steps = sorted(int(p.stem.split("_")[1]) for p in (run / "checkpoints").glob("ckpt_*.pt"))
+    assert steps == [1024, 2048, 3072, 4096]  # every rollout (2 workers x 512), and the last
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
+def test_a_killed_worker_fails_the_run_without_a_final_policy_and_resume_continues(tmp_path):
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "marl_ems.cli", "train", "--scenario", "paper_1x1",
+           "--total-steps", "400000", "--workers", "2", "--out", str(run),
+           "--set", "eval_every=0", "--set", "checkpoint_every=2048", "--set", "ppo.n_steps=512"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)  # fmt: skip
+    deadline = time.time() + 120
+    while not list((run / "checkpoints").glob("*.sha256")) and time.time() < deadline:
+        time.sleep(0.2)
+    workers = [
+        c for c in _children(proc.pid) if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()
+    ]
+    assert len(workers) >= 2, workers
+    os.kill(workers[0], signal.SIGKILL)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2, err
+    last = err.strip().splitlines()[-1]  # above it: the progress bar
+    assert last.startswith("marl-ems: error: training") and "worker" in last, err
+    assert "Traceback" not in err
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["status"] == "failed" and meta["failure"]["reason"]
+    assert not (run / "policy").exists()
+    meta["train_config"]["total_steps"] = meta["steps"] + 1024
+    (run / "run.json").write_text(json.dumps(meta))
+    bundle = train(None, run, resume=True, progress=False)
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["status"] == "complete" and (bundle / "SHA256SUMS").exists()
+    assert "failure" not in meta
