@@ -76,6 +76,9 @@ class SearchConfig:
     # start, written into search.json and every trial's command (so an edit of the scenario
     # file during a search, or after it, changes no trial).
     held_out: tuple[tuple[float, float], ...] = ()
+    # Configurations tried first (Tune's points_to_evaluate), by name, e.g. the paper's
+    # weights with the shipped PPO settings: each maps every space key to a value.
+    points: dict[str, Any] = field(default_factory=dict)
     trial: TrialSettings = field(default_factory=TrialSettings)
     scheduler: SchedulerSettings = field(default_factory=SchedulerSettings)
 
@@ -134,6 +137,11 @@ def load_search(path: str | os.PathLike, overrides: dict[str, Any] | None = None
         tcfg = trial_train_config(cfg, {}, 0)
         scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
         cfg = dataclasses.replace(cfg, held_out=tuple(tuple(p) for p in scfg.evaluation.held_out))
+    for name, point in cfg.points.items():
+        if not isinstance(point, dict) or set(point) != set(cfg.space):
+            raise ConfigError(f"{source}: 'points.{name}' must set exactly the space's keys "
+                              f"{sorted(cfg.space)}")  # fmt: skip
+        trial_train_config(cfg, point, seed=0)
     for key, spec in cfg.space.items():  # every value the space can take must load
         kind, vals = next(iter(spec.items()))
         for v in vals if kind in ("grid", "choice") else [vals[0], vals[1]]:
@@ -148,7 +156,7 @@ def search_from_dict(d: dict[str, Any]) -> SearchConfig:
     """The resolved search config back from search.json (or a trial's setup)."""
     return SearchConfig(**{
         **d, "trial": TrialSettings(**d["trial"]), "scheduler": SchedulerSettings(**d["scheduler"]),
-        "held_out": tuple(tuple(p) for p in d["held_out"]),
+        "held_out": tuple(tuple(p) for p in d["held_out"]), "points": d.get("points", {}),
     })  # fmt: skip
 
 
@@ -301,7 +309,9 @@ def run_tuner(cfg: SearchConfig, out: Path, address: str | None, resume: bool):
                 num_samples=cfg.num_samples,
                 scheduler=scheduler,
                 search_alg=BasicVariantGenerator(
-                    random_state=cfg.search_seed, max_concurrent=cfg.max_concurrent
+                    random_state=cfg.search_seed,
+                    max_concurrent=cfg.max_concurrent,
+                    points_to_evaluate=[dict(p) for p in cfg.points.values()] or None,
                 ),
             ),  # fmt: skip
             run_config=tune.RunConfig(name=cfg.name, storage_path=str(exp), verbose=1),

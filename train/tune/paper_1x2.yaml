@@ -2,7 +2,10 @@
 # Base: train/configs/paper_1x2.yaml (fixed 120 s episodes, reward.after_exit ems_only, fast reset).
 # Each trial: one seed, up to 600k CAV-row steps, a held-out evaluation every 50k (the trial's
 # best is kept, selected by the paper's criterion: EMS travel time within 1 % of the shockwave
-# controller's, then CAV travel time). ASHA stops trials behind at 150k and 450k steps.
+# controller's, then CAV travel time). ASHA stops the worse two thirds at 300k steps: a first
+# search here with its first stop at 150k stopped trials before any had learned to hold (every
+# policy drives as a human for the first 150-350k steps, so a 150k rung ranks noise).
+# The first trial is the config the previous policy shipped with (paper weights 1, 0.6, 1).
 name: paper_1x2
 train_config: train/configs/paper_1x2.yaml
 space:
@@ -15,7 +18,7 @@ space:
   ppo.learning_rate: {loguniform: [0.0001, 0.001]}
   ppo.ent_coef: {choice: [0.0, 0.001, 0.005]}
   ppo.target_kl: {choice: [0.0, 0.02]}
-num_samples: 30
+num_samples: 20
 search_seed: 0
 ems_tolerance: 0.01
 trial:
@@ -23,7 +26,11 @@ trial:
   eval_every: 50000
   workers: 2
   eval_workers: 2
+points:
+  shipped_before: {reward.nu1: 1.0, reward.nu2: 0.6, reward.nu3: 1.0, ppo.gamma: 0.99,
+                   ppo.gae_lambda: 0.95,
+                   ppo.n_epochs: 5, ppo.learning_rate: 0.0003, ppo.ent_coef: 0.0, ppo.target_kl: 0.0}
 scheduler:
   type: asha
-  grace_steps: 150000
+  grace_steps: 300000
   reduction_factor: 3
