@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import signal
 from typing import Any
 
 import numpy as np
@@ -24,7 +25,25 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from marl_ems.worker_loop import Rollout, WorkerError, _worker
 
-__all__ = ["Rollout", "RolloutWorkers", "WorkerError"]
+__all__ = ["Rollout", "RolloutWorkers", "WorkerError", "death_message"]
+
+
+def death_message(i: int, proc: mp.process.BaseProcess) -> str:
+    """What is known of a worker whose pipe closed: index, pid, exit code or signal (a
+    SIGKILL, e.g. from the kernel's out-of-memory killer, leaves no output of its own)."""
+    proc.join(timeout=5)  # its exit code is known only once it is reaped
+    code = proc.exitcode
+    if code is None:
+        how = "closed its pipe but is still running"
+    elif code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        how = f"was killed by {name}" + (" (out of memory?)" if -code == signal.SIGKILL else "")
+    else:
+        how = f"exited with code {code}" + (" (its traceback, if any, is above)" if code else "")
+    return f"rollout worker {i} (pid {proc.pid}) {how}"
 
 
 class RolloutWorkers(VecEnv):
@@ -49,7 +68,7 @@ class RolloutWorkers(VecEnv):
         self._closed = False
         self._in_flight = False
         try:
-            first = [self._recv(c) for c in self._conns]
+            first = [self._recv(i) for i in range(num_workers)]
         except BaseException:
             self.close()
             raise
@@ -59,13 +78,13 @@ class RolloutWorkers(VecEnv):
         self.obs_dim = obs_dim
         super().__init__(num_workers * n, obs_space, act_space)
 
-    def _recv(self, conn) -> Any:
+    def _recv(self, i: int) -> Any:
         try:
-            status, payload = conn.recv()
+            status, payload = self._conns[i].recv()
         except (EOFError, ConnectionResetError):
-            raise WorkerError("a rollout worker died (see its output above)") from None
+            raise WorkerError(death_message(i, self._procs[i])) from None
         if status != "ok":
-            raise WorkerError(payload)
+            raise WorkerError(f"rollout worker {i} (pid {self._procs[i].pid}): {payload}")
         return payload
 
     def start(self, params: dict[str, np.ndarray], n_steps: int) -> None:
@@ -73,8 +92,11 @@ class RolloutWorkers(VecEnv):
         on (e.g. with the update); ``finish()`` waits for the rollouts."""
         if self._in_flight:
             raise RuntimeError("a rollout is already being collected: finish() it first")
-        for c in self._conns:
-            c.send(("rollout", (params, n_steps)))
+        for i, c in enumerate(self._conns):
+            try:
+                c.send(("rollout", (params, n_steps)))
+            except (BrokenPipeError, ConnectionResetError):
+                raise WorkerError(death_message(i, self._procs[i])) from None
         self._in_flight = True
 
     @property
@@ -86,7 +108,7 @@ class RolloutWorkers(VecEnv):
         if not self._in_flight:
             raise RuntimeError("no rollout is being collected: start() one first")
         self._in_flight = False
-        return [self._recv(c) for c in self._conns]
+        return [self._recv(i) for i in range(len(self._conns))]
 
     # --- the VecEnv surface SB3 touches at set-up ---------------------------------------
     def reset(self):
