@@ -138,3 +138,35 @@ def summary_table(
     out["ems_failed"] = sum(1 for r in mine if not r.get("ems_passed", True))
     out["cav_failed"] = sum(1 for r in mine if not r.get("cav_passed", True))
     return out
+
+
+# The issue-12 bar for a shipped policy, on means over the whole grid (all settings and seeds):
+TARGET_EMS_TOLERANCE = 0.01  # EMS mean travel time at most 1 % above the reference's
+TARGET_CAV_CUT = 0.09  # CAV mean travel time at least 9 % below the reference's
+
+
+def target_check(
+    rows: list[dict[str, Any]], controller: str, reference: str = "shockwave"
+) -> dict[str, Any]:
+    """Does ``controller`` keep the reference's mean EMS travel time (within 1 %), cut the mean
+    CAV travel time by >= 9 %, raise mean throughput, with zero collisions? Means of the
+    censored times (T_*_c) and of q over every row of each controller."""
+
+    def mean(c: str, m: str) -> float:
+        v = [r[m] for r in rows if r["controller"] == c and not math.isnan(r.get(m, math.nan))]
+        return float(np.mean(v)) if v else math.nan
+
+    ev, ev_ref = mean(controller, "T_ev_c"), mean(reference, "T_ev_c")
+    cav, cav_ref = mean(controller, "T_cav_c"), mean(reference, "T_cav_c")
+    q, q_ref = mean(controller, "q"), mean(reference, "q")
+    coll = int(sum(r.get("collisions", 0) or 0 for r in rows if r["controller"] == controller))
+    out = {
+        "T_ev": ev, "T_ev_ref": ev_ref, "T_ev_pct": 100.0 * (ev / ev_ref - 1.0),
+        "T_cav": cav, "T_cav_ref": cav_ref, "T_cav_pct": 100.0 * (cav / cav_ref - 1.0),
+        "q": q, "q_ref": q_ref, "q_pct": 100.0 * (q / q_ref - 1.0), "collisions": coll,
+        "ems_kept": ev <= ev_ref * (1 + TARGET_EMS_TOLERANCE),
+        "cav_cut": cav <= cav_ref * (1 - TARGET_CAV_CUT),
+        "q_raised": q > q_ref,
+    }  # fmt: skip
+    out["met"] = bool(out["ems_kept"] and out["cav_cut"] and out["q_raised"] and coll == 0)
+    return out

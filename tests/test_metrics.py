@@ -108,3 +108,22 @@ def test_episode_row_records_an_ems_that_never_passes():
     }
     row = episode_metrics(rec, ("cav_0",), 15.0)
     assert row["ems_passed"] is False and math.isnan(row["T_ev"]) and math.isnan(row["q"])
+
+
+def test_target_check_on_hand_rows():
+    from marl_ems.summary import target_check
+
+    def row(c, ev, cav, q, coll=0):
+        return {"controller": c, "T_ev_c": ev, "T_cav_c": cav, "q": q, "collisions": coll}
+
+    rows = [row("shockwave", 20.0, 30.0, 1500.0), row("shockwave", 22.0, 30.0, 1500.0),
+            row("rl", 21.1, 27.0, 1600.0), row("rl", 21.1, 27.4, 1500.0)]  # fmt: skip
+    t = target_check(rows, "rl")
+    # EMS 21.1 vs 21.0: +0.476 % (kept); CAV 27.2 vs 30: -9.33 % (cut); q 1550 vs 1500: +3.33 %
+    assert t["T_ev_pct"] == pytest.approx(0.47619, abs=1e-4) and t["ems_kept"]
+    assert t["T_cav_pct"] == pytest.approx(-9.3333, abs=1e-4) and t["cav_cut"]
+    assert t["q_pct"] == pytest.approx(3.3333, abs=1e-4) and t["q_raised"] and t["met"]
+    rows[2] = row("rl", 21.4, 27.0, 1600.0)  # EMS 21.25: +1.19 %: not kept
+    assert not target_check(rows, "rl")["ems_kept"] and not target_check(rows, "rl")["met"]
+    rows[2] = row("rl", 21.1, 27.0, 1600.0, coll=1)
+    assert target_check(rows, "rl")["cav_cut"] and not target_check(rows, "rl")["met"]
