@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
+import traceback
+import warnings
 from collections.abc import Sequence
 
-from marl_ems.config import ConfigError, load_scenario, parse_override
+from marl_ems.config import load_scenario, parse_override
+from marl_ems.errors import MarlEmsWarning
 
 
 def _overrides(items: Sequence[str] | None) -> dict:
@@ -18,6 +22,17 @@ def _fmt(t: float) -> str:
     return "never" if math.isnan(t) else f"{t:6.1f} s"
 
 
+def finite_float(text: str) -> float:
+    """argparse type: a finite number (float() alone takes 'nan' and 'inf')."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid float value: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
 def cmd_rollout(args: argparse.Namespace) -> int:
     from marl_ems.controllers import make_controller
     from marl_ems.ems_corridor_v0 import EmsCorridorEnv
@@ -25,7 +40,13 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     from marl_ems.rollout import run_episode
 
     cfg = load_scenario(args.scenario, _overrides(args.set))
-    controller = make_controller(args.controller)
+    policies = None
+    if args.controller.startswith("rl:"):  # checked against this scenario before SUMO starts
+        from marl_ems.policy import check_bundle_fits, load_bundle
+
+        policies = {args.controller: load_bundle(args.controller[3:])}
+        check_bundle_fits(policies[args.controller][1], cfg, args.controller[3:], args.strict)
+    controller = make_controller(args.controller, policies)
     env = EmsCorridorEnv(cfg, record=True, backend=args.backend)
     try:
         res = run_episode(env, controller, seed=args.seed, x_a=args.x_a, d=args.d)
@@ -64,11 +85,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             ) from None
     t = time.perf_counter()
     kwargs = dict(grid=args.grid, seeds=args.seeds, workers=args.workers, out=args.out,
-                  record=record, overrides=_overrides(args.set))  # fmt: skip
+                  record=record, overrides=_overrides(args.set), strict=args.strict)  # fmt: skip
     controllers = args.controllers.split(",")
     for scenario in args.scenario.split(","):
         if args.penetration:
-            rates = [float(v) for v in args.penetration.split(",")]
+            try:
+                rates = [finite_float(v) for v in args.penetration.split(",")]
+            except argparse.ArgumentTypeError as e:
+                raise ValueError(f"--penetration: {e}") from None
             paths = evaluate_penetration(
                 scenario, controllers, rates, max_cavs=args.max_cavs, **kwargs
             )
@@ -82,7 +106,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from marl_ems.training import default_train_config_path, load_train_config, train
+    from marl_ems.config import check_value
+    from marl_ems.training import TrainConfig, default_train_config_path, load_train_config, train
 
     if args.resume:
         bundle = train(None, args.resume, resume=True)
@@ -96,8 +121,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         ("workers", args.workers),
         ("seed", args.seed),
     ):
-        if val is not None:
-            over[key] = val
+        if val is not None:  # checked here, so an error names the flag, not the config file
+            over[key] = check_value(TrainConfig, key, val, f"--{key.replace('_', '-')}")
     if args.scenario:
         over["scenario"] = args.scenario
     path = args.config or default_train_config_path(args.scenario or "paper_1x2")
@@ -169,8 +194,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+STRICT_HELP = "refuse a policy trained on another scenario (default: warn)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="marl-ems", description=__doc__)
+    p.add_argument("--debug", action="store_true",
+                   help="show the traceback of an error (also MARL_EMS_DEBUG=1)")  # fmt: skip
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("rollout", help="run one episode and print a summary")
@@ -178,13 +208,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--scenario", default="paper_1x2", help="name (paper_1x1, paper_1x2) or YAML path"
     )
     r.add_argument(
-        "--x-a", type=float, default=None, help="m from stop line 1 (negative: downstream)"
+        "--x-a", type=finite_float, default=None, help="m from stop line 1 (negative: downstream)"
     )
-    r.add_argument("--d", type=float, default=None, help="m from stop line 1, EMS vehicle")
+    r.add_argument("--d", type=finite_float, default=None, help="m from stop line 1, EMS vehicle")
     r.add_argument("--controller", default="idle", help="idle | shockwave | rl:PATH")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--backend", choices=("libsumo", "traci"), default="libsumo")
     r.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario key")
+    r.add_argument("--strict", action="store_true", help=STRICT_HELP)
     r.set_defaults(func=cmd_rollout)
 
     e = sub.add_parser("evaluate", help="sweep (x_a, d) settings x controllers x seeds")
@@ -204,6 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--penetration", default=None, help="CAV penetration rates, e.g. 0,0.1,0.25,0.5,1"
     )
     e.add_argument("--max-cavs", type=int, default=64, help="agent slots with --penetration")
+    e.add_argument("--strict", action="store_true", help=STRICT_HELP)
     e.set_defaults(func=cmd_evaluate)
 
     t = sub.add_parser("train", help="shared-policy PPO over the CAV slots")
@@ -229,7 +261,9 @@ def build_parser() -> argparse.ArgumentParser:
     tu = sub.add_parser("tune", help="search reward weights and PPO settings on Ray Tune")
     tu.add_argument("--config", required=True, help="search YAML, e.g. train/tune/paper_1x2.yaml")
     tu.add_argument("--out", default=None, help="search folder (default: runs/tune/NAME)")
-    tu.add_argument("--address", default=None, help="Ray cluster (auto | HOST:PORT); default: local")
+    tu.add_argument(
+        "--address", default=None, help="Ray cluster (auto | HOST:PORT); default: local"
+    )
     tu.add_argument("--resume", action="store_true", help="continue the search in --out")
     tu.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a search key (trial.total_steps=4000)")  # fmt: skip
@@ -253,8 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
         "timespace", help="time-space diagram of one setting, a panel per controller"
     )
     ts.add_argument("--scenario", default="paper_1x2")
-    ts.add_argument("--x-a", type=float, required=True)
-    ts.add_argument("--d", type=float, required=True)
+    ts.add_argument("--x-a", type=finite_float, required=True)
+    ts.add_argument("--d", type=finite_float, required=True)
     ts.add_argument("--controllers", default="rl:train/policies/paper_1x2,shockwave,idle")
     ts.add_argument("--out", default="report/timespace")
     ts.set_defaults(func=cmd_timespace)
@@ -270,7 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--steps", type=int, default=40_000, help="with --train")
     b.add_argument(
-        "--penetration", type=float, default=None, help="time steps at this CAV rate vs 0"
+        "--penetration", type=finite_float, default=None, help="time steps at this CAV rate vs 0"
     )
     b.add_argument("--seeds", type=int, default=5, help="with --sweep")
     b.add_argument("--workers", type=int, default=2, help="with --sweep or --train")
@@ -280,16 +314,49 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def is_user_error(e: BaseException) -> bool:
+    """An error to report as one line: any exception class defined in marl_ems (ConfigError,
+    BundleError, CheckpointError, WorkerError, SimulationError, ...), a ValueError (bad input)
+    or an OSError (a file that cannot be read or written). Others are bugs: traceback."""
+    return isinstance(e, ValueError | OSError) or any(
+        c.__module__.split(".")[0] == "marl_ems" for c in type(e).__mro__
+    )
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    if issubclass(category, MarlEmsWarning):
+        print(f"marl-ems: warning: {message}", file=file or sys.stderr)
+    else:
+        _default_showwarning(message, category, filename, lineno, file, line)
+
+
+_default_showwarning = warnings.showwarning
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    debug = args.debug or os.environ.get("MARL_EMS_DEBUG", "") not in ("", "0")
+    warnings.showwarning = _show_warning
     try:
         return args.func(args)
-    except ConfigError as e:
-        print(f"marl-ems: error: {e}", file=sys.stderr)
-        return 2
-    except ValueError as e:
-        print(f"marl-ems: error: {e}", file=sys.stderr)
+    except KeyboardInterrupt as e:  # evaluate's says how many rows were kept
+        if debug:
+            traceback.print_exc()
+        print(f"marl-ems: interrupted{f': {e}' if str(e) else ''}", file=sys.stderr)
+        return 130
+    except Exception as e:
+        if not is_user_error(e):
+            raise
+        if debug:
+            traceback.print_exc()
+        msg = str(e) or type(e).__name__
+        if not debug:  # a worker's traceback travels in its WorkerError's message
+            head, sep, _ = msg.partition("\nTraceback (most recent call last):")
+            msg = head.rstrip() + (" (the worker's traceback: --debug)" if sep else "")
+        if isinstance(e, OSError) and e.filename and str(e.filename) not in msg:
+            msg = f"{e.filename}: {msg}"
+        print(f"marl-ems: error: {msg}", file=sys.stderr)
         return 2
 
 

@@ -2,8 +2,11 @@
 
 Results go to ``<out>/<scenario>/episodes.csv`` (one tidy row per setting x controller x seed)
 and ``manifest.json`` (resolved config, seeds, versions, git commit, wall time, status), both
-written atomically. A rerun with the same config skips rows already complete; a crashed run is
-left with ``"status": "incomplete"`` and its completed rows.
+written atomically with the modes the umask gives. A rerun with the same config skips rows
+already complete; a crashed or interrupted run is left with ``"status": "incomplete"`` and its
+completed rows. One ``evaluate`` at a time writes a results folder: it holds ``flock`` on
+``<out>/<scenario>/.lock`` for the whole call, and a second waits for it, then reads the rows
+the first wrote and adds its own.
 
 The SUMO seed of a row depends only on the scenario's ``evaluation.base_seed``, the setting's
 index and the seed index, so every controller meets the same traffic (paired comparisons) and
@@ -12,14 +15,19 @@ results do not depend on the number of workers.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
 import hashlib
 import io
 import json
 import math
 import multiprocessing as mp
 import os
+import signal
+import sys
 import tempfile
+import threading
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -29,11 +37,21 @@ from typing import Any
 import numpy as np
 
 from marl_ems.config import ScenarioConfig, load_scenario
+from marl_ems.errors import warn
 from marl_ems.versions import command_line, provenance
 
 KEY_COLUMNS = ("scenario", "controller", "setting", "x_a_req", "d_req", "seed")
 INFO_COLUMNS = ("x_a", "d", "sumo_seed", "steps")
 ANALYTIC = ("oracle",)
+
+
+class ResultsError(ValueError):
+    """A results folder that cannot be used as it is (corrupt rows or manifest)."""
+
+
+class EvaluationInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a sweep, after the rows done so far were written; the message says
+    how many and how to go on."""
 
 
 @dataclass(frozen=True)
@@ -119,10 +137,24 @@ def config_hash(cfg: ScenarioConfig) -> str:
 # --- atomic files ------------------------------------------------------------------------
 
 
+def umask_mode(directory: bool = False) -> int:
+    """The mode open() or mkdir() would give a new file (0o666) or folder (0o777) under the
+    process's umask (mkstemp and mkdtemp give 0600 and 0700 whatever the umask)."""
+    try:  # Linux >= 4.7 reports the umask without changing it (os.umask sets it to read it)
+        with open("/proc/self/status", encoding="ascii") as fh:
+            mask = next(int(ln.split()[1], 8) for ln in fh if ln.startswith("Umask:"))
+    except (OSError, StopIteration, ValueError, IndexError):
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return (0o777 if directory else 0o666) & ~mask
+
+
 def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``path`` whole or not at all (a temp file renamed over it), with the umask's mode."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
+        os.fchmod(fd, umask_mode())
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
         os.replace(tmp, path)
@@ -146,25 +178,59 @@ def rows_to_csv(rows: list[dict[str, Any]], columns: list[str]) -> str:
     return buf.getvalue()
 
 
+def _parse_value(v: str) -> Any:
+    if v in ("True", "False"):
+        return v == "True"
+    if v == "":
+        return math.nan
+    try:
+        return int(v)
+    except ValueError:
+        return float(v)  # ValueError for anything else: a corrupt field
+
+
 def read_rows(path: Path) -> list[dict[str, Any]]:
-    """Rows of an episodes.csv, numbers parsed (analysis reads results through this)."""
-    with open(path, newline="", encoding="utf-8") as fh:
-        rows = list(csv.DictReader(fh))
+    """Rows of an episodes.csv, numbers parsed (analysis reads results through this).
+
+    Every row of the project's CSVs ends with a newline, so a last line without one was cut
+    during a write: it is dropped with a warning (a rerun of the sweep recomputes it). Any
+    other malformed row is a ResultsError naming the file and the line."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise ResultsError(f"{path}: not a text CSV file ({e})") from None
+    if text and not text.endswith("\n"):
+        cut = text.rfind("\n") + 1
+        lineno = text.count("\n", 0, cut) + 1
+        warn(
+            f"{path}: line {lineno} is incomplete (cut during a write?) and is dropped: "
+            f"{text[cut:][:60]!r}"
+        )
+        text = text[:cut]
+    reader = csv.reader(io.StringIO(text, newline=""))
+    header = next(reader, None)
+    if header is None:
+        return []
     out = []
-    for r in rows:
+    for fields in reader:
+        if not fields:
+            continue  # a blank line
+        where = f"{path}, line {reader.line_num}"
+        if len(fields) != len(header):
+            raise ResultsError(
+                f"{where}: {len(fields)} fields where the header has {len(header)} (a corrupt "
+                "row: restore the file or delete it and rerun)"
+            )
         d: dict[str, Any] = {}
-        for k, v in r.items():
+        for k, v in zip(header, fields, strict=True):
             if k in ("scenario", "controller"):
                 d[k] = v
-            elif v in ("True", "False"):
-                d[k] = v == "True"
-            elif v == "":
-                d[k] = math.nan
-            else:
-                try:
-                    d[k] = int(v)
-                except ValueError:
-                    d[k] = float(v)
+                continue
+            try:
+                d[k] = _parse_value(v)
+            except ValueError:
+                raise ResultsError(f"{where}: column {k} holds {v!r}, not a number") from None
         out.append(d)
     return out
 
@@ -185,10 +251,15 @@ _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(
-    cfg: ScenarioConfig, out_dir: str, policies: dict[str, tuple[dict, dict]] | None = None
+    cfg: ScenarioConfig,
+    out_dir: str,
+    policies: dict[str, tuple[dict, dict]] | None = None,
 ) -> None:
     from marl_ems.ems_corridor_v0 import EmsCorridorEnv
 
+    # Ctrl-C is the parent's to handle (it writes the rows and stops the pool); a worker
+    # that took it too would print a KeyboardInterrupt traceback from multiprocessing.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     # One env (one libsumo) per worker process, reused for all its episodes.
     _WORKER["env"] = EmsCorridorEnv(
         cfg,
@@ -239,6 +310,7 @@ def run_task(task: Task) -> dict[str, Any]:
         path = trajectory_path(_WORKER["out"], task.controller, task.setting, task.seed)
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
+        os.fchmod(fd, umask_mode())
         os.close(fd)
         np.savez_compressed(tmp, x_a=row["x_a"], d=row["d"], controller=task.controller, **traj)
         os.replace(tmp, path)
@@ -275,9 +347,11 @@ def evaluate(
     record: str | Sequence[int] = "none",
     overrides: dict[str, Any] | None = None,
     progress: bool = True,
+    strict: bool = False,
 ) -> Path:
     """Run a sweep and return the path of its episodes.csv. Inputs are checked before any
-    simulation starts."""
+    simulation starts; a policy trained on another scenario is warned about (refused with
+    ``strict``). Ctrl-C writes the rows done and raises EvaluationInterrupted."""
     cfg = load_scenario(scenario, overrides)
     names = validate_controllers(controllers)
     pairs = parse_grid(cfg, grid)
@@ -303,12 +377,72 @@ def evaluate(
         probe.close()
     except OSError as e:
         raise ValueError(f"output folder {out_dir} is not writable: {e}") from None
+    with _results_lock(out_dir):
+        return _evaluate_locked(cfg, names, pairs, seeds, workers, out_dir, rec_settings,
+                                progress, strict)  # fmt: skip
 
+
+@contextlib.contextmanager
+def _results_lock(out_dir: Path):
+    """Hold ``flock`` on ``out_dir/.lock`` (waiting, with a message, while another evaluate
+    holds it), so two sweeps into one folder add their rows instead of replacing them."""
+    lock_path = out_dir / ".lock"
+    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, umask_mode())
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
+            print(f"{out_dir} is being written by another evaluate (pid {holder}); waiting for "
+                  "it to finish", file=sys.stderr, flush=True)  # fmt: skip
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+@contextlib.contextmanager
+def _sigint_ignored():
+    """Processes started in the block begin with SIGINT ignored (an ignored signal stays so
+    across exec), so a Ctrl-C while a worker imports cannot print a traceback from it."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # only the main thread may set handlers (and receives SIGINT)
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+def _evaluate_locked(
+    cfg: ScenarioConfig,
+    names: list[str],
+    pairs: list[tuple[float, float]],
+    seeds: int,
+    workers: int,
+    out_dir: Path,
+    rec_settings: set[int],
+    progress: bool,
+    strict: bool,
+) -> Path:
     csv_path, manifest_path = out_dir / "episodes.csv", out_dir / "manifest.json"
     chash = config_hash(cfg)
     done: dict[tuple, dict[str, Any]] = {}
+    old: dict[str, Any] = {}
+    # Read under the lock: rows another run wrote before this one started are kept.
     if manifest_path.exists() and csv_path.exists():
-        old = json.loads(manifest_path.read_text())
+        try:
+            old = json.loads(manifest_path.read_text(encoding="utf-8"))
+            if not isinstance(old, dict):
+                raise ValueError("not a JSON object")
+        except (ValueError, UnicodeDecodeError) as e:
+            raise ResultsError(
+                f"{manifest_path} is corrupt ({e}): delete it to start {out_dir} over, or "
+                "choose another --out"
+            ) from None
         if old.get("config_hash") != chash:
             raise ValueError(
                 f"{out_dir} holds results of a different configuration (hash "
@@ -338,17 +472,28 @@ def evaluate(
         if t.key(cfg.name) in done and t.record and t.controller not in ANALYTIC
         and not trajectory_path(out_dir, t.controller, t.setting, t.seed).exists()
     ]  # fmt: skip
+    sim_names = {t.controller for t in todo if t.controller not in ANALYTIC}
+    # Bundles are read (hash-checked, torch.load weights_only) once here and sent to the
+    # workers as numpy arrays, so a worker starts without importing torch.
+    policies: dict[str, tuple[dict, dict]] = {}
+    if any(n.startswith("rl:") for n in sim_names):
+        from marl_ems.policy import check_bundle_fits, load_bundle
+
+        for n in sorted(n for n in sim_names if n.startswith("rl:")):
+            policies[n] = load_bundle(n[3:])
+            check_bundle_fits(policies[n][1], cfg, n[3:], strict=strict)
+    earlier = [c for c in old.get("controllers", []) if c not in names]
     manifest: dict[str, Any] = {
         "scenario": cfg.name,
         "config_hash": chash,
         "config": cfg.to_dict(),
-        "controllers": names,
+        "controllers": earlier + names,  # those of earlier runs into this folder first
         "grid": [list(p) for p in pairs],
         "seeds": seeds,
         "sumo_seeds": "SeedSequence([evaluation.base_seed, setting, seed]) per row (column sumo_seed)",
         "workers": workers,
         "command": command_line(),
-        "rows_total": len(tasks),
+        "rows_total": len({t.key(cfg.name) for t in tasks} | set(done)),
         "rows_run": len(todo),  # the rest were complete from an earlier run
         **provenance(),
     }
@@ -382,23 +527,22 @@ def evaluate(
 
         n_proc = min(workers, len(sim_tasks))
         ctx = mp.get_context("spawn")
-        # Bundles are read (hash-checked, torch.load weights_only) once here and sent to the
-        # workers as numpy arrays, so a worker starts without importing torch.
-        from marl_ems.policy import load_bundle
-
-        policies = {n: load_bundle(n[3:]) for n in {t.controller for t in sim_tasks}
-                    if n.startswith("rl:")}  # fmt: skip
         bar = tqdm(
             total=len(sim_tasks), desc=f"{cfg.name} episodes", unit="ep", disable=not progress
         )
         try:
-            with ctx.Pool(
-                n_proc, initializer=_worker_init, initargs=(cfg, str(out_dir), policies)
-            ) as pool:
-                # Long tasks first keeps both workers busy to the end.
+            with _sigint_ignored():
+                pool = ctx.Pool(n_proc, initializer=_worker_init,
+                                initargs=(cfg, str(out_dir), policies))  # fmt: skip
+            with pool:  # leaving it terminates the workers, on any error too
                 for row in pool.imap_unordered(run_task, sim_tasks, chunksize=1):
                     add(row)
                     bar.update(1)
+        except KeyboardInterrupt:  # the rows so far are written by the finally below
+            raise EvaluationInterrupted(
+                f"{len(rows)} of {manifest['rows_total']} rows are kept in {csv_path}; run the "
+                "same command again to resume (only the missing rows run)"
+            ) from None
         finally:
             bar.close()
             flush("incomplete")

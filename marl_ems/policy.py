@@ -23,6 +23,7 @@ import numpy as np
 
 from marl_ems.config import ScenarioConfig
 from marl_ems.controllers.base import Actions, Controller
+from marl_ems.evaluate import umask_mode
 from marl_ems.observations import (
     OBS_FEATURES,
     OBS_HIGH,
@@ -108,6 +109,7 @@ def export_bundle(
     folder = Path(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    os.chmod(tmp, umask_mode(directory=True))  # mkdtemp's 0700 would hide it from colleagues
     tensors = {k: v.detach().cpu().clone() for k, v in state_dict.items()}
     torch.save(tensors, tmp / "policy.pt")
     info = {
@@ -147,32 +149,85 @@ def export_bundle(
     return folder
 
 
+def _read_sums(path: Path) -> dict[str, str]:
+    """SHA256SUMS as {file name: hex digest}; a malformed line is a corrupt bundle."""
+    try:
+        text = path.read_text(encoding="ascii")
+    except (OSError, UnicodeDecodeError) as e:
+        raise BundleError(f"{path}: cannot be read ({e})") from None
+    expected = {}
+    for i, line in enumerate(text.splitlines(), 1):
+        digest, sep, name = line.partition("  ")
+        if not sep or len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
+            raise BundleError(f"{path}: line {i} is not '<sha256>  <file>' (altered or corrupt)")
+        expected[name.strip()] = digest
+    return expected
+
+
 def load_bundle(folder: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """(parameters as numpy arrays, metadata), after checking every file's SHA-256."""
+    """(parameters as numpy arrays, metadata), after checking every file's SHA-256, that
+    policy.json is a bundle's and that every parameter is finite. Any fault is a BundleError
+    naming the file."""
     import torch
 
     folder = Path(folder)
     sums_path = folder / "SHA256SUMS"
     if not sums_path.exists():
         raise BundleError(f"{folder} is not a policy bundle (no SHA256SUMS)")
-    expected = {}
-    for line in sums_path.read_text().splitlines():
-        digest, _, name = line.partition("  ")
-        expected[name.strip()] = digest
+    expected = _read_sums(sums_path)
     for name in ("policy.pt", "policy.json"):
         path = folder / name
         if name not in expected or not path.exists():
             raise BundleError(f"{folder}: {name} is missing")
         if _sha256(path) != expected[name]:
-            raise BundleError(f"{folder}: {name} does not match its SHA-256 (altered or corrupt)")
-    meta = json.loads((folder / "policy.json").read_text())
-    if meta.get("format") != BUNDLE_FORMAT:
-        raise BundleError(f"{folder}: bundle format {meta.get('format')} is not {BUNDLE_FORMAT}")
+            raise BundleError(
+                f"{path} does not match its SHA-256 in SHA256SUMS (altered or corrupt)"
+            )
+    json_path = folder / "policy.json"
     try:
-        tensors = torch.load(folder / "policy.pt", map_location="cpu", weights_only=True)
+        meta = json.loads(json_path.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as e:
+        raise BundleError(f"{json_path}: not valid JSON ({e})") from None
+    if not isinstance(meta, dict) or meta.get("format") != BUNDLE_FORMAT:
+        got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise BundleError(f"{json_path}: bundle format {got} is not {BUNDLE_FORMAT}")
+    pt_path = folder / "policy.pt"
+    try:
+        tensors = torch.load(pt_path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unpickling problem is a bad bundle
-        raise BundleError(f"{folder}: policy.pt could not be read safely: {e}") from None
-    return {k: v.numpy() for k, v in tensors.items()}, meta
+        raise BundleError(f"{pt_path} could not be read safely: {e}") from None
+    if not isinstance(tensors, dict) or not all(
+        isinstance(v, torch.Tensor) for v in tensors.values()
+    ):
+        raise BundleError(f"{pt_path} does not hold a state dict of tensors")
+    params = {k: v.numpy() for k, v in tensors.items()}
+    bad = [k for k, v in params.items() if not np.isfinite(v).all()]
+    if bad:
+        raise BundleError(f"{pt_path}: parameters {bad} hold NaN or infinite values")
+    return params, meta
+
+
+def check_bundle_fits(
+    meta: dict[str, Any], cfg: ScenarioConfig, folder: str | os.PathLike, strict: bool = False
+) -> None:
+    """A bundle's observation must be the env's, feature for feature (its weights' shape alone
+    does not say so): BundleError otherwise. A bundle trained on another scenario is warned
+    about with both names, or refused with ``strict``."""
+    from marl_ems.errors import warn
+
+    features = observation_features(cfg)
+    theirs = meta.get("observation", {}).get("features")
+    if theirs != list(features):
+        raise BundleError(
+            f"{Path(folder) / 'policy.json'}: the policy takes the observation features "
+            f"{theirs}, scenario '{cfg.name}' gives {list(features)}"
+        )
+    trained_on = meta.get("scenario", {}).get("name")
+    if trained_on != cfg.name:
+        msg = f"policy {folder} was trained on scenario '{trained_on}', not '{cfg.name}'"
+        if strict:
+            raise BundleError(f"{msg} (refused with --strict)")
+        warn(f"{msg}; its results there may mean little")
 
 
 class LearnedController(Controller):
