@@ -1,8 +1,20 @@
 """The model-based ("Jordan") controller of the paper's appendix, extended to one CAV.
 
-Formulas (Eq. 3a-3f, 6, 7 and the two-intersection special case) are pure functions of
-distances in m and speeds in m/s; distances are measured upstream of stop line 1 like x_a and d.
-U: speed of discharging traffic, V: EMS speed, w: queue-discharge wave speed.
+Formulas (Eq. 3a-3f, 6, 7 and 8, numbered as the appendix refers to them; a sequential compile
+of the paper's tex numbers them (11a)-(16)) are pure functions of distances in m and speeds in
+m/s; distances are measured upstream of stop line 1 like x_a and d. U: speed of discharging
+traffic, V: EMS speed, w: queue-discharge wave speed, z: stop line 1 to stop line 2.
+
+Two intersections: the paper's notation table names x_o, "the adjusted lane-changing point by
+the EMS vehicle" for two intersections, but gives no equation for it, and this controller uses
+the single-intersection x_L (Eq. 3f) there too. ``adjusted_splitting_point`` derives x_o from the
+appendix's model (Eq. 3d = 3e written for stop line 2); the controller does not use it. With one
+CAV the vehicle ahead of the gap is the CAV's leader wherever the EMS vehicle changes, so in that
+model the CAV's time is the same for every change point and the EMS vehicle's is earliest with
+the CAV held at x_a (``marl_ems.oracle``): x_o would only move the hold/slow threshold, and it is
+negative for d < 44.75 m (U, V, w = 15, 35, 10; z = 195.8). Put in x_L's place for a 2-seed
+sweep of the paper_1x2 grid, it changed every row with x_a >= 0 and was slightly worse there for
+both vehicles (README), so the controller keeps x_L.
 """
 
 from __future__ import annotations
@@ -69,10 +81,21 @@ def ems_went_by(obs: np.ndarray, stop_x: float) -> bool:
     return p_ev < p_cav and (abs(float(obs[5]) - LEFT) < 1e-6 or p_ev < stop_x)
 
 
+def adjusted_splitting_point(d: float, z: float, U: float, V: float, w: float) -> float:
+    """x_o, the two-intersection split point the paper names without an equation: where the EMS
+    vehicle, changing lanes there, and the vehicle ahead of the split reach stop line 2 (z past
+    stop line 1) together, d/w + (d - x)/U + (x + z)/V = x/w + (x + z)/U (Eq. 3d = 3e at stop
+    line 2):  x_o = (d (1/w + 1/U) - z (1/U - 1/V)) / (1/w + 2/U - 1/V)
+                  = x_L - z (1/U - 1/V) / (1/w + 2/U - 1/V).
+    Negative when no split before stop line 1 gets the EMS vehicle to stop line 2 first."""
+    return (d * (1 / w + 1 / U) - z * (1 / U - 1 / V)) / (1 / w + 2 / U - 1 / V)
+
+
 def downstream_cav_need_not_wait(s: float, d: float, U: float, V: float, w: float) -> bool:
-    """Two intersections, CAV downstream (the appendix's special case): with s = z - |x_a| the
-    CAV's distance to stop line 2, it drives on if s/w + s/U <= d/w + d/V, i.e. it clears
-    intersection 2 before the EMS vehicle could reach intersection 1."""
+    """Two intersections, CAV downstream (Eq. 8): with s = z - |x_a| the CAV's distance to stop
+    line 2, it drives on if s/w + s/U <= d/w + d/V, i.e. it clears intersection 2 before the EMS
+    vehicle could reach intersection 1. (The premise, the EMS vehicle at V after stop line 1,
+    is not the appendix model's: its right-lane platoon moves at U, see ``marl_ems.oracle``.)"""
     return s / w + s / U <= d / w + d / V
 
 
@@ -80,15 +103,17 @@ def downstream_cav_need_not_wait(s: float, d: float, U: float, V: float, w: floa
 
 
 class ShockwaveController(Controller):
-    """One CAV (the one nearest the splitting point, in the EMS vehicle's adjacent lane):
+    """One CAV (the one nearest the splitting point, in the EMS vehicle's adjacent lane), with
+    x_L (Eq. 3f) at one and at two intersections (the paper's x_o has no equation; see the
+    module docstring):
 
     * x_a <= x_L: hold (v = 0) until the EMS vehicle has moved into the CAV's lane ahead of it
       (or has crossed the stop line ahead of the CAV in its own lane: then holding is pointless).
     * x_a > x_L: drive at most ``speed_margin * max_cav_speed`` (so it does not reach x_L before
       the EMS vehicle) and hold at x_L if it gets there first; normal driving (SUMO's IDM) once
       the EMS vehicle is in its lane ahead of it.
-    * 1x2, CAV downstream of intersection 1 (x_a < 0): drive normally if the special case holds,
-      else hold in the queue of intersection 2 until the EMS vehicle is in its lane ahead of it.
+    * 1x2, CAV downstream of intersection 1 (x_a < 0): drive normally if Eq. 8 holds, else hold
+      in the queue of intersection 2 until the EMS vehicle is in its lane ahead of it.
 
     Other CAVs drive by SUMO's IDM. It reads only the observation (EMS position and lane within
     V2V range) and what the context says was known at t0.
