@@ -57,7 +57,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
         f"scenario {cfg.name}  controller {controller.name}  seed {args.seed}  "
         f"SUMO --seed {rec.meta['sumo_seed']}"
     )
-    print(f"x_a = {rec.meta['x_a'][0]:g} m   d = {rec.meta['d']:g} m   (snapped to queue slots)")
+    print(f"x_a = {rec.meta['x_a'][0]:g} m   d = {rec.meta['d']:g} m   (placed as asked)")
     for vid in rec.tracks:
         times = passage_times(rec, vid)
         cols = "   ".join(f"int {k + 1}: {_fmt(t)}" for k, t in enumerate(times))
@@ -107,10 +107,20 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from marl_ems.config import check_value
-    from marl_ems.training import TrainConfig, default_train_config_path, load_train_config, train
+    from marl_ems.training import (
+        RunComplete,
+        TrainConfig,
+        default_train_config_path,
+        load_train_config,
+        train,
+    )
 
     if args.resume:
-        bundle = train(None, args.resume, resume=True)
+        try:
+            bundle = train(None, args.resume, resume=True)
+        except RunComplete as e:
+            print(f"marl-ems: {e}; its policy bundle: {e.run / 'policy'}")
+            return 0
         print(f"policy bundle: {bundle}")
         return 0
     if not args.out:
@@ -259,7 +269,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=cmd_train)
 
     tu = sub.add_parser("tune", help="search reward weights and PPO settings on Ray Tune")
-    tu.add_argument("--config", required=True, help="search YAML, e.g. train/tune/paper_1x2.yaml")
+    tu.add_argument("--config", default=None,
+                    help="search YAML, e.g. train/tune/paper_1x2.yaml (not with --resume)")  # fmt: skip
     tu.add_argument("--out", default=None, help="search folder (default: runs/tune/NAME)")
     tu.add_argument(
         "--address", default=None, help="Ray cluster (auto | HOST:PORT); default: local"

@@ -73,8 +73,9 @@ driving on ahead at the speed limit (used for training: see train/configs).
 
 ``reset(seed=s, options={"x_a": .., "d": ..})`` places the start state described above; without
 options (x_a, d) come from the scenario's ``start`` section (fixed, or sampled uniformly per
-episode from a [low, high] range with the env's seeded RNG). Requested distances snap to the
-nearest queue slot (1 + 7.5 k m); ``infos[a]["x_a"]`` and ``["d"]`` hold the actual ones. Each
+episode from a [low, high] range with the env's seeded RNG). The EMS vehicle and cav_0
+stand exactly at the requested d and x_a (their lane's queue shifts back by under 7.5 m from the
+slots 1 + 7.5 k m; sampled values are slots); ``infos[a]["x_a"]`` and ``["d"]`` hold the placed ones. Each
 episode runs SUMO with its own explicit ``--seed`` drawn from the env RNG (``infos[a]["sumo_seed"]``);
 with ``sim.fast_reset`` (training) a ``reset()`` without a seed reloads SUMO's saved empty state
 instead of restarting SUMO, its random streams running on (``sumo_seed`` -1); a seeded reset
@@ -165,7 +166,7 @@ def env(scenario: str | ScenarioConfig = "paper_1x2", **kwargs: Any):
 
 def _start_candidates(cfg: ScenarioConfig, which: str) -> list[float]:
     """Queue slots a scenario's ``start`` value can give: the value itself, or every slot
-    inside a [low, high] range (sampled uniformly per episode; positions snap to slots anyway)."""
+    inside a [low, high] range (one queue slot drawn uniformly per episode)."""
     value = getattr(cfg.start, which)
     if which == "x_a" and cfg.agents.placement != "spaced":
         return [0.0]  # x_a places no CAV here: "placed" lists positions, "penetration" draws them

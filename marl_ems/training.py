@@ -667,7 +667,7 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool) ->
             else None
         )
         if state is None and tcfg.init_policy:
-            _load_init_policy(model, tcfg)
+            _load_init_policy(model, tcfg, scfg)
         progress_rows: list[dict[str, Any]] = []
         eval_rows: list[dict[str, Any]] = []
         if state is not None:
@@ -701,12 +701,13 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool) ->
     return r
 
 
-def _load_init_policy(model, tcfg: TrainConfig) -> None:
+def _load_init_policy(model, tcfg: TrainConfig, scfg) -> None:
     import torch
 
-    from marl_ems.policy import load_bundle
+    from marl_ems.policy import check_bundle_fits, load_bundle
 
-    params, _ = load_bundle(tcfg.init_policy)
+    params, bundle_meta = load_bundle(tcfg.init_policy)
+    check_bundle_fits(bundle_meta, scfg, tcfg.init_policy)
     try:
         model.policy.load_state_dict({k: torch.as_tensor(v) for k, v in params.items()})
     except RuntimeError as e:

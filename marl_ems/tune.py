@@ -238,25 +238,34 @@ def _space(cfg: SearchConfig) -> dict[str, Any]:
     return {k: make[kind](vals) for k, spec in cfg.space.items() for kind, vals in spec.items()}
 
 
-def set_up(config: str | os.PathLike, out: str | os.PathLike | None, resume: bool,
+def set_up(config: str | os.PathLike | None, out: str | os.PathLike | None, resume: bool,
            overrides: dict[str, Any] | None) -> tuple[SearchConfig, Path]:  # fmt: skip
-    out_dir = Path(out) if out else Path("runs") / "tune"
-    meta_path = out_dir / "search.json"
+    """The resolved search config and folder. A new search writes search.json; a resumed one
+    takes its config from there (the YAML may have changed since), adding a ``resumes`` entry."""
     if resume:
+        if out is None:
+            raise ConfigError("--resume needs --out DIR, the folder of the search to continue")
+        out_dir = Path(out).resolve()
+        meta_path = out_dir / "search.json"
         if not meta_path.exists():
             raise ConfigError(f"{out_dir} holds no search (search.json) to resume")
-    elif meta_path.exists():
-        raise ConfigError(f"{out_dir} already holds a search: pass --resume or another --out")
-    cfg = load_search(config, overrides)
-    if out is None:
-        out_dir = Path("runs") / "tune" / cfg.name
-        meta_path = out_dir / "search.json"
-    out_dir = out_dir.resolve()
+        if overrides:
+            raise ConfigError("a resumed search keeps the config of its search.json: drop --set")
+        try:
+            meta = json.loads(meta_path.read_text())
+            cfg = search_from_dict(meta["search"])
+        except (ValueError, KeyError, TypeError) as e:
+            raise ConfigError(f"{meta_path} is not a readable search record ({e})") from None
+        meta.setdefault("resumes", []).append({"command": command_line(), **provenance()})
+    else:
+        if config is None:
+            raise ConfigError("--config SEARCH.yaml is required (or --resume --out DIR)")
+        cfg = load_search(config, overrides)
+        out_dir = (Path(out) if out else Path("runs") / "tune" / cfg.name).resolve()
+        if (out_dir / "search.json").exists():
+            raise ConfigError(f"{out_dir} already holds a search: pass --resume or another --out")
+        meta = {"command": command_line(), "search": asdict(cfg), **provenance()}
     out_dir.mkdir(parents=True, exist_ok=True)
-    meta = json.loads(meta_path.read_text()) if resume else {"command": command_line()}
-    if resume:
-        meta.setdefault("resumes", []).append(command_line())
-    meta.update(search=asdict(cfg), **provenance())
     atomic_write_text(out_dir / "search.json", json.dumps(meta, indent=1, sort_keys=True) + "\n")
     return cfg, out_dir
 

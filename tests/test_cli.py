@@ -29,7 +29,7 @@ def test_rollout_prints_a_summary():
     )
     assert p.returncode == 0, p.stderr
     out = p.stdout
-    assert "x_a = 38.5 m   d = 61 m" in out
+    assert "x_a = 40 m   d = 60 m" in out  # placed as asked
     assert "ems    enters the road after  int 1:" in out and "int 2:" in out
     assert "steps" in out and "wall" in out
 

@@ -198,7 +198,7 @@ def test_lean_crossing_reads_give_the_recorded_throughput(make_env, scenario):
     """Without a record the env reads only the last intersection's stop-line loops, and only
     until the green in which the EMS vehicle crossed it ends: the episode summary's throughput
     must equal the one from a record with every crossing."""
-    settings = [(1.0, 16.0), (40.0, 60.0), (20.0, 8.5)]
+    settings = [(1.0, 16.0), (38.5, 61.0), (20.0, 8.5)]
     if scenario == "paper_1x2":
         settings.append((-180.0, 31.0))
     summaries = {}
