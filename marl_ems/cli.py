@@ -174,7 +174,8 @@ def cmd_card(args: argparse.Namespace) -> int:
     from marl_ems.analysis.model_card import write_model_card
 
     notes = Path(args.notes).read_text() if args.notes else ""
-    path = write_model_card(args.policy, seeds=args.seeds, workers=args.workers, notes=notes)
+    path = write_model_card(args.policy, seeds=args.seeds, workers=args.workers, notes=notes,
+                            search=args.search, seed_search=args.seed_search)  # fmt: skip
     print(path.read_text())
     return 0
 
@@ -292,6 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
     cd.add_argument("--seeds", type=int, default=5)
     cd.add_argument("--workers", type=int, default=2)
     cd.add_argument("--notes", default=None, help="a text file appended as the card's notes")
+    cd.add_argument("--search", default=None, help="the marl-ems tune folder that chose the config")
+    cd.add_argument("--seed-search", default=None,
+                    help="a marl-ems tune folder over seeds of the config: each seed on the grid")  # fmt: skip
     cd.set_defaults(func=cmd_card)
 
     ts = sub.add_parser(

@@ -140,3 +140,18 @@ def test_bad_search_configs_are_refused_with_the_file_and_key(tmp_path: Path, te
     with pytest.raises(ConfigError) as e:
         load_search(path)
     assert needle in str(e.value) and str(path) in str(e.value)
+
+
+def test_search_and_seed_sections_of_a_model_card(search: Path, tmp_path: Path):
+    from marl_ems.analysis.model_card import search_lines
+    from marl_ems.analysis.seeds import seed_lines, seed_table
+
+    text = "\n".join(search_lines(search))
+    assert "2 trials (2 TERMINATED)" in text and "Best trial" in text
+    table = seed_table(search, "paper_1x2", seeds=1, workers=1, out=tmp_path / "grid")
+    assert [r["seed"] for r in table] == [0, 0] and {r["trial"] for r in table} == {
+        r["trial"] for r in _rows(search / "trials.csv")}  # fmt: skip
+    for r in table:  # 4k steps: a policy that cannot have learned to beat shockwave on the grid
+        assert r["T_ev_ref"] > 0 and r["met"] == (r["ems_kept"] and r["cav_cut"] and r["q_raised"])
+    lines = seed_lines(table)
+    assert lines[-1].startswith(f"{sum(r['met'] for r in table)} of 2 training seeds")

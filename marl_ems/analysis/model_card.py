@@ -16,8 +16,44 @@ from marl_ems.policy import load_bundle
 from marl_ems.summary import controller_means, fmt, summary_table
 
 
+def search_lines(search: str | os.PathLike) -> list[str]:
+    """Markdown: the ``marl-ems tune`` search that chose the config (size, best trial)."""
+    from marl_ems.analysis.pareto import read_trials
+
+    search = Path(search)
+    trials = read_trials(search / "trials.csv")
+    meta = (
+        json.loads((search / "search.json").read_text())
+        if (search / "search.json").exists()
+        else {}
+    )
+    status: dict[str, int] = {}
+    for t in trials:
+        status[t["status"]] = status.get(t["status"], 0) + 1
+    done = [t for t in trials if not math.isnan(t["score"])]
+    best = min(done, key=lambda t: t["score"]) if done else None
+    steps = sum(t["steps"] for t in trials)
+    wall = sum(float(t.get("wall_s") or 0) for t in trials if t.get("wall_s") not in ("", "nan"))
+    lines = [
+        f"Search: `{meta.get('command', 'marl-ems tune')}` ({search}/trials.csv): {len(trials)} "
+        f"trials ({', '.join(f'{n} {k}' for k, n in sorted(status.items()))}), {steps:,} training "
+        f"steps, {wall / 60:.0f} min of trial wall time, selected on the held-out settings "
+        f"{meta.get('search', {}).get('held_out', '')} by the paper's criterion (EMS travel time "
+        "within 1 % of the shockwave controller's, then CAV travel time).",
+    ]
+    if best:
+        params = {k[len("param:") :]: v for k, v in best.items() if k.startswith("param:")}
+        lines += ["", f"Best trial `{best['trial']}` (score {best['score']:.2f}, T_ev "
+                  f"{best['T_ev']:.2f} s, T_cav {best['T_cav']:.2f} s): `{json.dumps(params)}`."]  # fmt: skip
+    return lines
+
+
 def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2,
-                     results: str | os.PathLike | None = None, notes: str = "") -> Path:  # fmt: skip
+                     results: str | os.PathLike | None = None, notes: str = "",
+                     search: str | os.PathLike | None = None,
+                     seed_search: str | os.PathLike | None = None) -> Path:  # fmt: skip
+    """The card of ``policy``; with ``search`` the ``marl-ems tune`` search that chose its
+    config, with ``seed_search`` every training seed of that config on the default grid."""
     policy = Path(policy)
     _, meta = load_bundle(policy)
     scen = meta["scenario"]["name"]
@@ -101,6 +137,15 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
         "lowering CAV travel time and raising throughput in most settings, with zero collisions.",
         "",
     ]  # fmt: skip
+    if search:
+        lines += ["## The search that chose the config", "", *search_lines(search), ""]
+    if seed_search:
+        from marl_ems.analysis.seeds import seed_lines, seed_table
+
+        table = seed_table(seed_search, scen, seeds=seeds, workers=workers)
+        lines += ["## Every training seed of the config (default grid, against shockwave)", "",
+                  f"The trials of `{seed_search}/trials.csv`, each seed's best held-out policy:", "",
+                  *seed_lines(table), ""]  # fmt: skip
     if notes:
         lines += ["## Notes", "", notes.strip(), ""]
     lines += [f"Results: `{csv_path}`.", ""]
