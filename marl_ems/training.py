@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -101,6 +101,9 @@ class TrainConfig:
     # Held-out selection (best/, evals.csv's beats_shockwave, marl-ems tune): the EMS vehicle's
     # mean travel time may exceed the shockwave controller's by this fraction before it counts.
     selection_ems_tolerance: float = field(default=0.02, metadata=_rng(0.0, 1.0))
+    # paper: EMS kept (within the tolerance of shockwave), then CAV travel time; penetration
+    # (several CAVs): EMS travel time, humans' travel time no worse than under shockwave
+    selection: Literal["paper", "penetration"] = "paper"
 
 
 def load_train_config(
@@ -486,6 +489,8 @@ def _held_out_means(csv_path: Path, controller: str) -> dict[str, float]:
         "T_ev": _nanmean([r["T_ev_c"] for r in rows]),
         "T_cav": _nanmean([r["T_cav_c"] for r in rows]),
         "q": _nanmean([r.get("q", math.nan) for r in rows]),
+        # mean travel time of the humans that entered and left within the window
+        "human_tt": _nanmean([r.get("human_tt", math.nan) for r in rows]),
         "collisions": float(sum(r.get("collisions", 0) for r in rows)),
         "ems_failed": float(sum(1 for r in rows if not r["ems_passed"])),
     }
@@ -509,6 +514,34 @@ def eval_score(rl: dict[str, float], sw: dict[str, float], ems_tolerance: float 
     shockwave weighted heavily (the EMS vehicle comes first: the paper's criterion)."""
     excess = max(0.0, rl["T_ev"] - sw["T_ev"] * (1 + ems_tolerance))
     return rl["T_cav"] + 10.0 * excess + 100.0 * (rl["collisions"] + rl["ems_failed"])
+
+
+def selection_score(
+    tcfg: TrainConfig, rl: dict[str, float], refs: dict[str, dict[str, float]]
+) -> float:
+    """The held-out score that picks best/ (lower is better). ``paper``: eval_score against the
+    shockwave controller. ``penetration`` (several CAVs): EMS travel time, with mean human travel
+    time beyond the shockwave controller's weighted heavily (CAVs may help the EMS vehicle only
+    at no more cost to the other traffic than the shockwave controller's)."""
+    if tcfg.selection == "paper":
+        return eval_score(rl, refs["shockwave"], tcfg.selection_ems_tolerance)
+    excess = max(0.0, rl["human_tt"] - refs["shockwave"]["human_tt"])
+    return rl["T_ev"] + 10.0 * excess + 100.0 * (rl["collisions"] + rl["ems_failed"])
+
+
+def selection_beats(
+    tcfg: TrainConfig, rl: dict[str, float], refs: dict[str, dict[str, float]]
+) -> bool:
+    """``paper``: beats_shockwave. ``penetration``: EMS travel time below idle's, mean human
+    travel time no higher than under the shockwave controller, no collisions."""
+    if tcfg.selection == "paper":
+        return beats_shockwave(rl, refs["shockwave"], tcfg.selection_ems_tolerance)
+    return (
+        rl["T_ev"] < refs["idle"]["T_ev"]
+        and rl["human_tt"] <= refs["shockwave"]["human_tt"]
+        and rl["collisions"] == 0
+        and rl["ems_failed"] == 0
+    )
 
 
 # --- the run -----------------------------------------------------------------------------
@@ -573,7 +606,7 @@ class _Run:
     next_ckpt: float = math.inf
     next_eval: float = math.inf
     next_ckpt_wall: float = math.inf
-    sw_means: dict[str, float] | None = None
+    refs: dict[str, dict[str, float]] = field(default_factory=dict)  # held-out references
     # where the run is: a failure during "update" leaves half-updated weights (no checkpoint)
     phase: str = "set-up"
 
@@ -784,11 +817,10 @@ def evaluate_held_out(r: _Run, on_eval: Callable[[dict[str, Any]], None] | None)
     r.phase = "evaluate"
     r.next_eval += tcfg.eval_every
     rl = _evaluate_now(model, tcfg, r.scfg, r.path, r.wall())
-    tol = tcfg.selection_ems_tolerance
-    beat = beats_shockwave(rl, r.sw_means, tol)
+    beat = selection_beats(tcfg, rl, r.refs)
     if beat and r.first_beat is None:
         r.first_beat = r.wall()
-    score = eval_score(rl, r.sw_means, tol)
+    score = selection_score(tcfg, rl, r.refs)
     if score < r.best_score:
         r.best_score = score
         _export(model, r.path / "best", tcfg, r.scfg, r.wall(), r.path,
@@ -797,7 +829,7 @@ def evaluate_held_out(r: _Run, on_eval: Callable[[dict[str, Any]], None] | None)
     eval_row = {
         "steps": model.num_timesteps, "wall_s": round(r.wall(), 1),
         **{f"rl_{k}": v for k, v in rl.items()},
-        **{f"shockwave_{k}": v for k, v in r.sw_means.items()},
+        **{f"{c}_{k}": v for c, means in r.refs.items() for k, v in means.items()},
         "beats_shockwave": beat, "score": score,
     }  # fmt: skip
     r.eval_log.add(eval_row)
@@ -864,7 +896,7 @@ def train(
     try:
         r.phase = "evaluate"
         if r.tcfg.eval_every:
-            r.sw_means = _shockwave_reference(r.scfg, r.tcfg, run)
+            r.refs = _references(r.scfg, r.tcfg, run)
         while r.model.num_timesteps < r.tcfg.total_steps:
             collect_and_update(r)
             n = r.model.num_timesteps
@@ -945,12 +977,15 @@ def _export(
     return export_bundle(model.policy.state_dict(), folder, meta, scfg)
 
 
-def _shockwave_reference(scfg, tcfg: TrainConfig, run: Path) -> dict[str, float]:
+def _references(scfg, tcfg: TrainConfig, run: Path) -> dict[str, dict[str, float]]:
+    """The held-out means the selection compares with: shockwave (and idle for ``penetration``)."""
     from marl_ems.evaluate import evaluate
 
-    path = evaluate(scfg, ["shockwave"], grid="held_out", seeds=tcfg.eval_seeds,
-                    workers=tcfg.eval_workers, out=run / "evals" / "shockwave", progress=False)  # fmt: skip
-    return _held_out_means(path, "shockwave")
+    names = ["shockwave"] if tcfg.selection == "paper" else ["shockwave", "idle"]
+    folder = "shockwave" if tcfg.selection == "paper" else "references"
+    path = evaluate(scfg, names, grid="held_out", seeds=tcfg.eval_seeds,
+                    workers=tcfg.eval_workers, out=run / "evals" / folder, progress=False)  # fmt: skip
+    return {c: _held_out_means(path, c) for c in names}
 
 
 def _evaluate_now(model, tcfg: TrainConfig, scfg, run: Path, wall: float) -> dict[str, float]:

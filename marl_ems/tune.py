@@ -72,6 +72,7 @@ class SearchConfig:
     search_seed: int = field(default=0, metadata=_rng(0, 2**31 - 1))
     max_concurrent: int = field(default=0, metadata=_rng(0, 1024))  # 0: what the CPUs hold
     ems_tolerance: float = field(default=0.01, metadata=_rng(0.0, 1.0))
+    selection: Literal["paper", "penetration"] = "paper"  # training's selection, every trial
     # The held-out settings every trial is selected on; empty: the scenario's at the search's
     # start, written into search.json and every trial's command (so an edit of the scenario
     # file during a search, or after it, changes no trial).
@@ -169,6 +170,7 @@ def trial_overrides(cfg: SearchConfig, params: dict[str, Any], seed: int) -> dic
         "workers": t.workers,
         "eval_workers": t.eval_workers,
         "selection_ems_tolerance": cfg.ems_tolerance,
+        "selection": cfg.selection,
         "seed": seed,
     }
     if cfg.held_out:
@@ -201,7 +203,7 @@ def trial_dir(out: Path, trial_id: str) -> Path:
 
 
 def _tune_metrics(row: dict[str, Any]) -> dict[str, Any]:
-    keys = ("T_ev", "T_cav", "q", "collisions", "ems_failed")
+    keys = ("T_ev", "T_cav", "q", "human_tt", "collisions", "ems_failed")
     m = {k: float(row[f"rl_{k}"]) for k in keys}
     m.update(steps=int(row["steps"]), score=float(row["score"]), wall_s=float(row["wall_s"]),
              best_score=float(row["best_score"]), beats_shockwave=bool(row["beats_shockwave"]))  # fmt: skip
@@ -277,9 +279,14 @@ def references(cfg: SearchConfig, out: Path) -> Path:
 
     tcfg = trial_train_config(cfg, {}, 0)
     scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
-    csv_path = evaluate(scfg, list(REFERENCE_CONTROLLERS), grid="held_out", seeds=tcfg.eval_seeds,
+    controllers = (
+        [*REFERENCE_CONTROLLERS]
+        if scfg.agents.placement != "penetration"
+        else ["idle", "shockwave", "platoon_split"]
+    )
+    csv_path = evaluate(scfg, controllers, grid="held_out", seeds=tcfg.eval_seeds,
                         workers=cfg.trial.eval_workers, out=out / "references", progress=False)  # fmt: skip
-    rows = [{"controller": c, **_held_out_means(csv_path, c)} for c in REFERENCE_CONTROLLERS]
+    rows = [{"controller": c, **_held_out_means(csv_path, c)} for c in controllers]
     path = out / "references.csv"
     atomic_write_text(path, _csv(rows))
     return path
@@ -362,12 +369,14 @@ def trial_row(cfg: SearchConfig, trial_id: str, status: str, params: dict[str, A
         T_ev=float(best.get("rl_T_ev", math.nan)),
         T_cav=float(best.get("rl_T_cav", math.nan)),
         q=float(best.get("rl_q", math.nan)),
+        human_tt=float(best.get("rl_human_tt", math.nan)),
         collisions=int(float(best.get("rl_collisions", 0) or 0)),
         ems_failed=int(float(best.get("rl_ems_failed", 0) or 0)),
         score=float(best.get("score", math.nan)),
         beats_shockwave=bool(best.get("beats_shockwave", False)),
         shockwave_T_ev=float(best.get("shockwave_T_ev", math.nan)),
         shockwave_T_cav=float(best.get("shockwave_T_cav", math.nan)),
+        shockwave_human_tt=float(best.get("shockwave_human_tt", math.nan)),
         run_status=meta.get("status", "missing"),
         run=os.path.relpath(run, out),
         command=trial_command(cfg, params, _trial_seed(params), str(run)),
