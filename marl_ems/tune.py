@@ -413,8 +413,29 @@ def run_search(config: str | os.PathLike, out: str | os.PathLike | None = None,
         import ray  # noqa: F401
     except ImportError:
         raise ConfigError("marl-ems tune needs Ray: pip install -e '.[ray]'") from None
+    import time
+
+    t0 = time.perf_counter()
     cfg, out_dir = set_up(config, out, resume, overrides)
     if not (out_dir / "references.csv").exists():
         references(cfg, out_dir)
     results = run_tuner(cfg, out_dir, address, resume)
-    return write_trials(cfg, out_dir, results)
+    path = write_trials(cfg, out_dir, results)
+    finish(out_dir, time.perf_counter() - t0)
+    return path
+
+
+def finish(out: Path, wall_s: float) -> None:
+    """search.json gains the wall time of this invocation (``wall_s``, summed over resumes in
+    ``wall_s_total``) and the trial count; the summary is printed."""
+    from marl_ems.analysis.pareto import read_trials
+
+    meta = json.loads((out / "search.json").read_text())
+    meta.setdefault("invocations_wall_s", []).append(round(wall_s, 1))
+    meta["wall_s_total"] = round(sum(meta["invocations_wall_s"]), 1)
+    trials = read_trials(out / "trials.csv")
+    meta["trials"] = len(trials)
+    meta["trial_steps_total"] = sum(t["steps"] for t in trials)
+    atomic_write_text(out / "search.json", json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    print(f"{len(trials)} trials, {meta['trial_steps_total']:,} training steps, "
+          f"{meta['wall_s_total'] / 60:.1f} min wall time (this machine: {os.cpu_count()} CPUs)")  # fmt: skip
