@@ -92,6 +92,12 @@ _CAV_VARS = [*_OTHER_VARS, VAR_LEADER, VAR_FOLLOWER]
 _LIBSUMO_OWNER: weakref.ref | None = None
 _new = tuple.__new__  # builds a NamedTuple from a tuple without its Python-level __new__
 _SIGNAL = {"G": "G", "g": "G", "y": "y", "Y": "y"}  # anything else stops the corridor: 'r'
+# sumo-gui as a TraCI server accepts the client's connection at once but answers nothing until
+# its simulation runs: without --start it waits for a click on Play, so traci.start's first
+# command (getVersion) blocks for ever (measured under Xvfb: the env hung, a bare
+# `sumo-gui -n NET --remote-port P` only looked fine because nothing was sent to it).
+# --quit-on-end: the window closes with the client; traci.close() waits for the process to end.
+_GUI_ARGS = ("--start", "--quit-on-end")
 
 
 @contextlib.contextmanager
@@ -207,6 +213,7 @@ class SumoSimulation:
             "--no-step-log", "true",
             "--no-warnings", "true",
             "--error-log", str(self._log),
+            *(_GUI_ARGS if self.gui else ()),
             *self.extra_args,
         ]  # fmt: skip
 
@@ -247,6 +254,13 @@ class SumoSimulation:
             self._exc_types = (traci.TraCIException, traci.FatalTraCIError)
             if self._conn is not None:
                 self._close_conn()
+            if self.gui and sys.platform != "win32" and not os.environ.get("DISPLAY"):
+                # else sumo-gui exits at once and traci restarts it on a new port 60 times
+                raise SimulationError(
+                    "render_mode='human' opens sumo-gui, which needs a display, and DISPLAY is "
+                    "not set: run it on a desktop, or under a virtual display, e.g. "
+                    "xvfb-run -a -s '-screen 0 1280x1024x24' python SCRIPT"
+                )
             try:
                 traci.start(args, label=self._label)
             except self._exc_types + (OSError,) as e:
