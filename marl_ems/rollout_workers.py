@@ -11,13 +11,22 @@ Every worker runs one env (all CAV slots, one row each, one shared policy) and i
 explicitly: env seed ``seed * 1000 + i`` (its env then draws a distinct SUMO ``--seed`` per
 episode) and action-noise seed ``[seed, i]``. Workers ignore Ctrl-C (the trainer handles it
 and closes them) and report errors as text (libsumo exceptions do not pickle).
+
+Hangs: with ``rollout_timeout_s`` a worker that has sent nothing that long after its start or
+after ``start()`` is a WorkerError naming it, raised after every worker has been killed. Each
+worker is the leader of its own process group (SUMO started over traci included), so a kill
+is ``os.killpg``; on Linux a worker also dies with the process that started it (SIGKILL
+included), so no worker or SUMO outlives a killed trainer.
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 import multiprocessing as mp
+import os
 import signal
+import time
 from typing import Any
 
 import numpy as np
@@ -26,6 +35,10 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 from marl_ems.worker_loop import Rollout, WorkerError, _worker
 
 __all__ = ["Rollout", "RolloutWorkers", "WorkerError", "death_message"]
+
+# How long close() waits for workers to finish an uncollected rollout and say goodbye when no
+# rollout_timeout_s is set; then they are killed (the rollout is thrown away anyway).
+CLOSE_WAIT_S = 60.0
 
 
 def death_message(i: int, proc: mp.process.BaseProcess) -> str:
@@ -51,9 +64,25 @@ class RolloutWorkers(VecEnv):
     is driven by ``start(params, n_steps)`` and ``finish()``; per-step stepping is deliberately
     absent."""
 
-    def __init__(self, env_kwargs: dict[str, Any], num_workers: int, seed: int) -> None:
+    def __init__(
+        self,
+        env_kwargs: dict[str, Any],
+        num_workers: int,
+        seed: int,
+        rollout_timeout_s: float | None = None,
+    ) -> None:
         if num_workers < 1:
             raise ValueError(f"workers must be >= 1, got {num_workers}")
+        if rollout_timeout_s is not None and not (
+            isinstance(rollout_timeout_s, int | float)
+            and math.isfinite(rollout_timeout_s)
+            and rollout_timeout_s > 0
+        ):
+            raise ValueError(
+                f"rollout_timeout_s must be a number of seconds > 0 or None, got "
+                f"{rollout_timeout_s!r}"
+            )
+        self.rollout_timeout_s = rollout_timeout_s
         ctx = mp.get_context("spawn")
         self._conns, self._procs = [], []
         for i in range(num_workers):
@@ -67,8 +96,9 @@ class RolloutWorkers(VecEnv):
             self._procs.append(p)
         self._closed = False
         self._in_flight = False
+        self._deadline = self._deadline_from_now()  # the envs' start counts as a rollout
         try:
-            first = [self._recv(i) for i in range(num_workers)]
+            first = [self._recv(i, "while starting its env") for i in range(num_workers)]
         except BaseException:
             self.close()
             raise
@@ -78,7 +108,21 @@ class RolloutWorkers(VecEnv):
         self.obs_dim = obs_dim
         super().__init__(num_workers * n, obs_space, act_space)
 
-    def _recv(self, i: int) -> Any:
+    def _deadline_from_now(self) -> float | None:
+        t = self.rollout_timeout_s
+        return None if t is None else time.monotonic() + t
+
+    def _recv(self, i: int, during: str = "during a rollout") -> Any:
+        if self._deadline is not None and not self._conns[i].poll(
+            max(self._deadline - time.monotonic(), 0.0)
+        ):
+            pid = self._procs[i].pid
+            self.kill()
+            raise WorkerError(
+                f"rollout worker {i} (pid {pid}) sent nothing for {self.rollout_timeout_s:g} s "
+                f"{during} (rollout_timeout_s = {self.rollout_timeout_s:g}): it hangs; all "
+                f"{len(self._procs)} workers were killed"
+            )
         try:
             status, payload = self._conns[i].recv()
         except (EOFError, ConnectionResetError):
@@ -92,11 +136,14 @@ class RolloutWorkers(VecEnv):
         on (e.g. with the update); ``finish()`` waits for the rollouts."""
         if self._in_flight:
             raise RuntimeError("a rollout is already being collected: finish() it first")
+        if self._closed:
+            raise WorkerError("the rollout workers are closed (or were killed after an error)")
         for i, c in enumerate(self._conns):
             try:
                 c.send(("rollout", (params, n_steps)))
             except (BrokenPipeError, ConnectionResetError):
                 raise WorkerError(death_message(i, self._procs[i])) from None
+        self._deadline = self._deadline_from_now()
         self._in_flight = True
 
     @property
@@ -121,21 +168,46 @@ class RolloutWorkers(VecEnv):
         raise NotImplementedError("RolloutWorkers collect whole rollouts: start()/finish()")
 
     def close(self) -> None:
+        """Ask every worker to close its env (an uncollected rollout is taken and dropped
+        first); workers that do not answer within rollout_timeout_s (else CLOSE_WAIT_S) are
+        killed with their process groups."""
         if getattr(self, "_closed", True):
             return
         self._closed = True
+        wait = self.rollout_timeout_s if self.rollout_timeout_s is not None else CLOSE_WAIT_S
+        deadline = time.monotonic() + wait
+        in_flight, self._in_flight = self._in_flight, False
         for c in self._conns:
             try:
-                if self._in_flight:  # a rollout started and never collected: take it first
+                if in_flight and c.poll(max(deadline - time.monotonic(), 0.0)):
                     c.recv()
                 c.send(("close", None))
-                c.recv()
+                if c.poll(max(deadline - time.monotonic(), 0.0)):
+                    c.recv()
             except (BrokenPipeError, EOFError, OSError):
                 pass
         for p in self._procs:
-            p.join(timeout=10)
-            if p.is_alive():
-                p.terminate()
+            p.join(timeout=max(deadline - time.monotonic(), 1.0))
+        self.kill()
+
+    def kill(self) -> None:
+        """SIGKILL every worker still alive, with its process group (a SUMO it started over
+        traci), and reap them. Idempotent; the workers cannot be used afterwards."""
+        self._closed = True
+        self._in_flight = False
+        for p in self._procs:
+            if p.exitcode is not None:
+                continue
+            try:
+                os.killpg(p.pid, signal.SIGKILL)  # its group: the worker made itself leader
+            except (ProcessLookupError, PermissionError):
+                # not yet its own group (killed while starting): the worker alone
+                with contextlib.suppress(OSError):
+                    p.kill()
+        for p in self._procs:
+            p.join(timeout=5)
+        for c in self._conns:
+            c.close()
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         if attr_name == "render_mode":
