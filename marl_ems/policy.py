@@ -83,7 +83,8 @@ class NumpyActorCritic:
 # --- bundles -------------------------------------------------------------------------------
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
+    """The SHA-256 of a file's bytes, hex (bundles' SHA256SUMS, checkpoints' .sha256)."""
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         for chunk in iter(lambda: fh.read(1 << 16), b""):
@@ -135,7 +136,7 @@ def export_bundle(
         **meta,
     }
     (tmp / "policy.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
-    sums = "".join(f"{_sha256(tmp / n)}  {n}\n" for n in ("policy.pt", "policy.json"))
+    sums = "".join(f"{file_sha256(tmp / n)}  {n}\n" for n in ("policy.pt", "policy.json"))
     (tmp / "SHA256SUMS").write_text(sums)
     if folder.exists():
         old = folder.with_name(f".{folder.name}.old")
@@ -179,7 +180,7 @@ def load_bundle(folder: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[
         path = folder / name
         if name not in expected or not path.exists():
             raise BundleError(f"{folder}: {name} is missing")
-        if _sha256(path) != expected[name]:
+        if file_sha256(path) != expected[name]:
             raise BundleError(
                 f"{path} does not match its SHA-256 in SHA256SUMS (altered or corrupt)"
             )

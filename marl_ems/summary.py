@@ -160,10 +160,11 @@ def target_check(
     cav, cav_ref = mean(controller, "T_cav_c"), mean(reference, "T_cav_c")
     q, q_ref = mean(controller, "q"), mean(reference, "q")
     coll = int(sum(r.get("collisions", 0) or 0 for r in rows if r["controller"] == controller))
+    # % better than the reference (positive = better), as in every table of the project
     out = {
-        "T_ev": ev, "T_ev_ref": ev_ref, "T_ev_pct": 100.0 * (ev / ev_ref - 1.0),
-        "T_cav": cav, "T_cav_ref": cav_ref, "T_cav_pct": 100.0 * (cav / cav_ref - 1.0),
-        "q": q, "q_ref": q_ref, "q_pct": 100.0 * (q / q_ref - 1.0), "collisions": coll,
+        "T_ev": ev, "T_ev_ref": ev_ref, "T_ev_pct": pct_better(ev, ev_ref, "T_ev"),
+        "T_cav": cav, "T_cav_ref": cav_ref, "T_cav_pct": pct_better(cav, cav_ref, "T_cav"),
+        "q": q, "q_ref": q_ref, "q_pct": pct_better(q, q_ref, "q"), "collisions": coll,
         "ems_kept": ev <= ev_ref * (1 + TARGET_EMS_TOLERANCE),
         "cav_cut": cav <= cav_ref * (1 - TARGET_CAV_CUT),
         "q_raised": q > q_ref,

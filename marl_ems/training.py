@@ -32,7 +32,8 @@ from typing import Any, Literal
 import numpy as np
 
 from marl_ems.config import _rng, dataclass_from_yaml, load_scenario
-from marl_ems.evaluate import atomic_write_text, read_rows
+from marl_ems.evaluate import atomic_write_text, read_rows, umask_mode
+from marl_ems.policy import file_sha256
 from marl_ems.summary import mean_ci
 from marl_ems.versions import command_line, provenance
 
@@ -113,7 +114,7 @@ def load_train_config(
     ``scenario_overrides.`` (``scenario_overrides.reward.nu1``) adds a scenario override."""
     overrides = dict(overrides or {})
     scenario_keys = {
-        k.split(".", 1)[1]: overrides.pop(k)
+        k.replace("__", ".").split(".", 1)[1]: overrides.pop(k)
         for k in list(overrides)
         if k.replace("__", ".").startswith("scenario_overrides.")
     }
@@ -364,16 +365,6 @@ def _set_rng_states(s: dict[str, Any]) -> None:
     random.setstate((py[0], tuple(py[1]), py[2]))
 
 
-def _file_sha256(path: Path) -> str:
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def save_checkpoint(run: Path, model, norm, extra: dict[str, Any], keep: int) -> Path:
     """``checkpoints/ckpt_<steps>.pt`` and its ``.sha256`` beside it, each written atomically
     (the checksum last, so a checkpoint without one was cut short)."""
@@ -395,8 +386,8 @@ def save_checkpoint(run: Path, model, norm, extra: dict[str, Any], keep: int) ->
     os.close(fd)
     try:
         torch.save(state, tmp)
-        os.chmod(tmp, 0o666 & ~_umask())
-        digest = _file_sha256(Path(tmp))
+        os.chmod(tmp, umask_mode())
+        digest = file_sha256(Path(tmp))
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
@@ -405,12 +396,6 @@ def save_checkpoint(run: Path, model, norm, extra: dict[str, Any], keep: int) ->
         old.unlink()
         _sum_path(old).unlink(missing_ok=True)
     return path
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def _sum_path(ckpt: Path) -> Path:
@@ -435,7 +420,7 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         raise CheckpointError(f"checkpoint {path} has no checksum file {sums.name}: it may have "
                               f"been cut short while being written{hint}")  # fmt: skip
     want = sums.read_text().split()[0] if sums.read_text().split() else ""
-    if _file_sha256(path) != want:
+    if file_sha256(path) != want:
         raise CheckpointError(f"checkpoint {path} does not match its checksum ({sums.name}): "
                               f"truncated or corrupt{hint}")  # fmt: skip
     try:
@@ -730,7 +715,7 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool) ->
     n = model.num_timesteps
     r.next_ckpt = (n // tcfg.checkpoint_every + 1) * tcfg.checkpoint_every
     r.next_eval = (n // tcfg.eval_every + 1) * tcfg.eval_every if tcfg.eval_every else math.inf
-    r.next_ckpt_wall = tcfg.checkpoint_every_s or math.inf
+    r.next_ckpt_wall = r.wall() + (tcfg.checkpoint_every_s or math.inf)
     return r
 
 
@@ -759,6 +744,26 @@ def _restore(model, norm: RunningReturnNorm | None, state: dict[str, Any]) -> No
     _set_rng_states(state["rng"])
 
 
+@contextlib.contextmanager
+def _sigint_deferred():
+    """A Ctrl-C during the block is raised when the block has finished: an update interrupted
+    half-way would leave weights no checkpoint should hold."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    old = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+    if caught:
+        raise KeyboardInterrupt
+
+
 def collect_and_update(r: _Run) -> None:
     """One PPO iteration: a rollout from the workers, SB3's update, a progress row."""
     model, tcfg = r.model, r.tcfg
@@ -771,7 +776,7 @@ def collect_and_update(r: _Run) -> None:
     model._update_current_progress_remaining(model.num_timesteps, tcfg.total_steps)
     r.phase = "update"
     t_train = time.perf_counter()
-    with _unchecked_distributions():
+    with _unchecked_distributions(), _sigint_deferred():
         model.train()
     t_train = time.perf_counter() - t_train
     bad = non_finite_tensors(model.policy.state_dict())
@@ -840,7 +845,8 @@ def evaluate_held_out(r: _Run, on_eval: Callable[[dict[str, Any]], None] | None)
 def checkpoint(r: _Run) -> None:
     """A checkpoint every ``checkpoint_every`` steps and every ``checkpoint_every_s`` seconds."""
     r.phase = "checkpoint"
-    r.next_ckpt += r.tcfg.checkpoint_every
+    while r.next_ckpt <= r.model.num_timesteps:  # a wall-time checkpoint keeps the step grid
+        r.next_ckpt += r.tcfg.checkpoint_every
     r.next_ckpt_wall = r.wall() + (r.tcfg.checkpoint_every_s or math.inf)
     save_checkpoint(r.path, r.model, r.norm, r.extra(), r.tcfg.keep_checkpoints)
 
@@ -851,6 +857,8 @@ def finish(r: _Run, status: str, reason: str = "") -> Path | None:
     r.bar.close()
     try:
         bundle = None
+        # a failure inside the update may leave half-updated weights; a Ctrl-C cannot (it is
+        # deferred to the update's end, _sigint_deferred)
         consistent = not (status == "failed" and r.phase == "update")
         have = (r.path / "checkpoints" / f"ckpt_{r.model.num_timesteps:012d}.pt").exists()
         if consistent and not have:
@@ -907,9 +915,17 @@ def train(
     except KeyboardInterrupt:
         finish(r, "interrupted")
         raise
+    except SystemExit:
+        # Ray Tune ends a trial (ASHA's stop, or its step budget reached) by sys.exit(0) in
+        # tune.report: the run stopped as asked; complete if it got to total_steps
+        done = r.model.num_timesteps >= r.tcfg.total_steps and r.phase == "evaluate"
+        finish(r, "complete" if done else "stopped")
+        raise
     except BaseException as e:
         reason = f"{type(e).__name__}: {e}"
         finish(r, "failed", reason)
+        if not _is_user_error(e):
+            raise  # a bug keeps its traceback (run.json says failed all the same)
         raise TrainingFailed(
             f"training {run} failed at {r.model.num_timesteps} steps ({r.phase}): {reason}; "
             f"run.json says so; continue with marl-ems train --resume {run}"
@@ -917,6 +933,14 @@ def train(
     bundle = finish(r, "complete")
     assert bundle is not None
     return bundle
+
+
+def _is_user_error(e: BaseException) -> bool:
+    """An error with a cause a user can act on (a worker that died, bad input, a file): the
+    project's own exception classes, ValueError and OSError; anything else is a bug."""
+    return isinstance(e, ValueError | OSError) or any(
+        c.__module__.split(".")[0] == "marl_ems" for c in type(e).__mro__
+    )
 
 
 class RunComplete(Exception):

@@ -184,7 +184,8 @@ def trial_train_config(cfg: SearchConfig, params: dict[str, Any], seed: int) -> 
 
 
 def trial_command(cfg: SearchConfig, params: dict[str, Any], seed: int, out: str) -> str:
-    """The ``marl-ems train`` command that reruns a trial bit for bit (same weights)."""
+    """The ``marl-ems train`` command (run from the repository's root) that reruns a trial bit
+    for bit (same weights) into ``out``."""
     over = trial_overrides(cfg, params, seed)
     sets = " ".join(f"--set {shlex.quote(f'{k}={json.dumps(v)}')}" for k, v in over.items())
     cfg_path = os.path.relpath(cfg.train_config, REPO)
@@ -353,12 +354,25 @@ def _best_eval(run: Path) -> dict[str, Any]:
     return min(rows, key=lambda r: (float(r["score"]), int(r["steps"])))
 
 
+def _settled_meta(run: Path, wait_s: float = 120.0) -> dict[str, Any]:
+    """The trial's run.json once its run has finished writing it: Tune counts a trial done when
+    its last report returns, while train() may still be exporting and closing its workers."""
+    import time
+
+    deadline = time.monotonic() + wait_s
+    while True:
+        meta = json.loads((run / "run.json").read_text()) if (run / "run.json").exists() else {}
+        if meta.get("status") != "running" or time.monotonic() > deadline:
+            return meta
+        time.sleep(0.2)
+
+
 def trial_row(cfg: SearchConfig, trial_id: str, status: str, params: dict[str, Any],
               out: Path) -> dict[str, Any]:  # fmt: skip
     """One trials.csv row: identity, parameters, the best held-out evaluation, the command."""
     run = trial_dir(out, trial_id)
+    meta = _settled_meta(run)
     best = _best_eval(run)
-    meta = json.loads((run / "run.json").read_text()) if (run / "run.json").exists() else {}
     evals = read_rows(run / "evals.csv") if (run / "evals.csv").exists() else []
     row: dict[str, Any] = {"trial": trial_id, "status": status, "seed": _trial_seed(params)}
     row.update({f"param:{k}": params[k] for k in sorted(params)})
@@ -379,7 +393,9 @@ def trial_row(cfg: SearchConfig, trial_id: str, status: str, params: dict[str, A
         shockwave_human_tt=float(best.get("shockwave_human_tt", math.nan)),
         run_status=meta.get("status", "missing"),
         run=os.path.relpath(run, out),
-        command=trial_command(cfg, params, _trial_seed(params), str(run)),
+        command=trial_command(
+            cfg, params, _trial_seed(params), f"runs/rerun/{cfg.name}/{trial_id}"
+        ),
     )
     return row
 

@@ -119,9 +119,10 @@ def test_target_check_on_hand_rows():
     rows = [row("shockwave", 20.0, 30.0, 1500.0), row("shockwave", 22.0, 30.0, 1500.0),
             row("rl", 21.1, 27.0, 1600.0), row("rl", 21.1, 27.4, 1500.0)]  # fmt: skip
     t = target_check(rows, "rl")
-    # EMS 21.1 vs 21.0: +0.476 % (kept); CAV 27.2 vs 30: -9.33 % (cut); q 1550 vs 1500: +3.33 %
-    assert t["T_ev_pct"] == pytest.approx(0.47619, abs=1e-4) and t["ems_kept"]
-    assert t["T_cav_pct"] == pytest.approx(-9.3333, abs=1e-4) and t["cav_cut"]
+    # positive = better: EMS 21.1 vs 21.0: -0.476 % (within 1 %: kept); CAV 27.2 vs 30:
+    # +9.33 % (cut); q 1550 vs 1500: +3.33 %
+    assert t["T_ev_pct"] == pytest.approx(-0.47619, abs=1e-4) and t["ems_kept"]
+    assert t["T_cav_pct"] == pytest.approx(9.3333, abs=1e-4) and t["cav_cut"]
     assert t["q_pct"] == pytest.approx(3.3333, abs=1e-4) and t["q_raised"] and t["met"]
     rows[2] = row("rl", 21.4, 27.0, 1600.0)  # EMS 21.25: +1.19 %: not kept
     assert not target_check(rows, "rl")["ems_kept"] and not target_check(rows, "rl")["met"]

@@ -188,3 +188,28 @@ def test_a_killed_worker_fails_the_run_without_a_final_policy_and_resume_continu
     meta = json.loads((run / "run.json").read_text())
     assert meta["status"] == "complete" and (bundle / "SHA256SUMS").exists()
     assert "failure" not in meta
+
+
+def test_penetration_selection_on_hand_values():
+    from marl_ems.training import selection_beats, selection_score
+
+    tcfg = short_cfg(selection="penetration")
+    refs = {"shockwave": {"T_ev": 28.5, "human_tt": 64.0}, "idle": {"T_ev": 35.2, "human_tt": 61.8}}
+    rl = {"T_ev": 30.0, "T_cav": 9.0, "human_tt": 63.0, "collisions": 0.0, "ems_failed": 0.0}
+    assert selection_score(tcfg, rl, refs) == 30.0  # humans within shockwave's: EMS time only
+    assert selection_beats(tcfg, rl, refs)  # 30.0 < idle's 35.2, 63.0 <= 64.0
+    rl["human_tt"] = 64.5  # 0.5 s over shockwave's: + 10 x 0.5
+    assert selection_score(tcfg, rl, refs) == pytest.approx(35.0) and not selection_beats(
+        tcfg, rl, refs
+    )
+    paper = short_cfg(selection_ems_tolerance=0.01)
+    refs["shockwave"].update(T_cav=30.0)
+    rl.update(T_ev=28.9, T_cav=25.0)  # 28.9 > 28.5 x 1.01 = 28.785 by 0.115: + 1.15
+    assert selection_score(paper, rl, refs) == pytest.approx(26.15)
+    assert not selection_beats(paper, rl, refs)
+
+
+def test_scenario_overrides_take_either_separator():
+    a = short_cfg(**{"scenario_overrides.reward.nu1": 0.5})
+    b = short_cfg(**{"scenario_overrides__reward__nu1": 0.5})
+    assert a.scenario_overrides["reward.nu1"] == b.scenario_overrides["reward.nu1"] == 0.5

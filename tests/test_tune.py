@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -51,7 +52,7 @@ def test_two_trial_search_writes_tidy_rows(search: Path):
     rows = _rows(search / "trials.csv")
     assert len(rows) == 2
     assert sorted(r["param:reward.nu1"] for r in rows) == ["0.5", "1.0"]
-    for r in rows:
+    for r in rows:  # ASHA ended both at its max_t: by sys.exit in tune.report, yet complete
         assert r["status"] == "TERMINATED" and r["run_status"] == "complete"
         assert int(r["steps"]) >= 4096 and int(r["best_steps"]) in (2048, 4096)
         assert float(r["T_ev"]) > 0 and float(r["T_cav"]) > 0
@@ -69,10 +70,12 @@ def test_two_trial_search_writes_tidy_rows(search: Path):
 def test_a_trial_reruns_from_its_row_with_identical_weights(search: Path, tmp_path: Path):
     row = _rows(search / "trials.csv")[0]
     rerun = tmp_path / "rerun"
-    cmd = row["command"].replace(str(search / row["run"]), str(rerun))
-    assert cmd.startswith("marl-ems train ") and str(rerun) in cmd
-    args = __import__("shlex").split(cmd)[1:]
-    r = _cli(*args)
+    args = shlex.split(row["command"])
+    assert args[:2] == ["marl-ems", "train"] and args[args.index("--out") + 1].startswith(
+        "runs/rerun/"
+    )
+    args[args.index("--out") + 1] = str(rerun)
+    r = _cli(*args[1:])
     assert r.returncode == 0, r.stderr[-3000:]
     a, b = _weights(search / row["run"] / "policy"), _weights(rerun / "policy")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

@@ -16,6 +16,15 @@ from marl_ems.policy import load_bundle
 from marl_ems.summary import controller_means, fmt, summary_table
 
 
+def _criterion(search: dict[str, Any]) -> str:
+    if search.get("selection", "paper") == "penetration":
+        return ("EMS travel time, the humans' mean travel time no higher than under the shockwave "
+                "controller")  # fmt: skip
+    tol = 100 * float(search.get("ems_tolerance", 0.01))
+    return (f"the paper's criterion (EMS travel time within {tol:g} % of the shockwave "
+            "controller's, then CAV travel time)")  # fmt: skip
+
+
 def search_lines(search: str | os.PathLike) -> list[str]:
     """Markdown: the ``marl-ems tune`` search that chose the config (size, best trial)."""
     from marl_ems.analysis.pareto import read_trials
@@ -38,8 +47,7 @@ def search_lines(search: str | os.PathLike) -> list[str]:
         f"Search: `{meta.get('command', 'marl-ems tune')}` ({search}/trials.csv): {len(trials)} "
         f"trials ({', '.join(f'{n} {k}' for k, n in sorted(status.items()))}), {steps:,} training "
         f"steps, {wall / 60:.0f} min of trial wall time, selected on the held-out settings "
-        f"{meta.get('search', {}).get('held_out', '')} by the paper's criterion (EMS travel time "
-        "within 1 % of the shockwave controller's, then CAV travel time).",
+        f"{meta.get('search', {}).get('held_out', '')} by {_criterion(meta.get('search', {}))}.",
     ]
     if best:
         params = {k[len("param:") :]: v for k, v in best.items() if k.startswith("param:")}

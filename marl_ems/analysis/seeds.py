@@ -12,7 +12,7 @@ from typing import Any
 
 from marl_ems.analysis.pareto import read_trials
 from marl_ems.evaluate import evaluate, read_rows
-from marl_ems.summary import target_check
+from marl_ems.summary import TARGET_CAV_CUT, TARGET_EMS_TOLERANCE, target_check
 
 
 def seed_table(search: str | os.PathLike, scenario: str, seeds: int = 5, workers: int = 2,
@@ -46,6 +46,7 @@ def seed_lines(table: list[dict[str, Any]]) -> list[str]:
             f"{r['q_pct']:+.1f} % | {r['collisions']} | {'yes' if r['met'] else 'no'} |"
         )
     lines += ["", f"{met} of {len(table)} training seeds meet the bar (EMS mean travel time within "
-              "1 % of the shockwave controller's, CAV mean at least 9 % lower, throughput higher, "
-              "zero collisions; means over the default grid and its evaluation seeds)."]  # fmt: skip
+              f"{100 * TARGET_EMS_TOLERANCE:g} % of the shockwave controller's, CAV mean at least "
+              f"{100 * TARGET_CAV_CUT:g} % lower, throughput higher, zero collisions; means over the "
+              "default grid and its evaluation seeds; % positive = better)."]  # fmt: skip
     return lines

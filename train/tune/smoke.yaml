@@ -12,5 +12,6 @@ trial:
   eval_every: 2048
   workers: 1
   eval_workers: 1
-scheduler:
-  type: none
+scheduler:              # ASHA with its only rung at the budget: Tune ends each trial there
+  type: asha            # (sys.exit in tune.report), the path every ASHA-stopped trial takes
+  grace_steps: 4096
