@@ -120,7 +120,7 @@ def test_a_bad_timeout_is_refused_before_any_worker_starts(bad):
         RolloutWorkers({}, 1, seed=0, rollout_timeout_s=bad)
 
 
-def test_a_sigkilled_trainer_leaves_no_worker_or_sumo(tmp_path):
+def test_a_sigkilled_trainer_leaves_no_worker_or_sumo_even_with_a_hung_worker(tmp_path):
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "marl_ems.cli", "train", "--scenario", "paper_1x1",
            "--total-steps", "400000", "--workers", "2", "--out", str(run),
@@ -136,8 +136,13 @@ def test_a_sigkilled_trainer_leaves_no_worker_or_sumo(tmp_path):
             time.sleep(0.2)
         assert proc.poll() is None, proc.stderr.read().decode()
         assert len(progress.read_text().splitlines()) >= 2
-        workers = children(proc.pid)
-        assert len([w for w in workers if alive(w)]) >= 2, in_session(proc.pid)
+        # the rollout workers (multiprocessing's resource tracker is a child too)
+        workers = [c for c in children(proc.pid) if alive(c)
+                   and b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]  # fmt: skip
+        assert len(workers) == 2, in_session(proc.pid)
+        # One worker hangs as well (stopped): it will never read the closed pipe. (The kernel
+        # ends it: its process group is orphaned with a stopped member, and parent death.)
+        os.kill(workers[0], signal.SIGSTOP)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
         deadline = time.monotonic() + 15
@@ -150,3 +155,44 @@ def test_a_sigkilled_trainer_leaves_no_worker_or_sumo(tmp_path):
                 os.kill(int(line.split()[0]), signal.SIGKILL)
         proc.wait(timeout=10)
         proc.stderr.close()
+
+
+PARENT = r"""
+import sys
+from marl_ems.config import load_scenario
+from marl_ems.policy import load_bundle
+from marl_ems.rollout_workers import RolloutWorkers
+
+params = load_bundle(sys.argv[1])[0]
+cfg = load_scenario("paper_1x1", {"sim.horizon": 200, "sim.end_on_clear": False})
+workers = RolloutWorkers({"scenario": cfg}, 2, seed=0)
+workers.start(params, 200_000)  # a minute or more of stepping
+print(*[p.pid for p in workers._procs], flush=True)
+sys.stdin.read()  # until killed
+"""
+
+
+def test_workers_of_a_parent_killed_mid_rollout_stop_at_once_not_at_the_rollouts_end():
+    # Without the parent-death signal the workers step on to the rollout's end (they notice
+    # the dead parent only when they send it): a minute of CPU for nobody, or for ever if hung.
+    proc = subprocess.Popen(
+        [sys.executable, "-c", PARENT, str(ROOT / "train" / "policies" / "paper_1x1")],
+        cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    pids: list[int] = []
+    try:
+        pids = [int(x) for x in proc.stdout.readline().split()]
+        assert len(pids) == 2 and all(alive(p) for p in pids)
+        time.sleep(1.0)  # the rollout is well under way
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 5
+        while any(alive(p) for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [p for p in pids if alive(p)]
+    finally:
+        for p in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p, signal.SIGKILL)
+        proc.kill()
+        proc.wait(timeout=10)
