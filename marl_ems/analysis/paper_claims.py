@@ -18,11 +18,13 @@ from typing import Any
 import numpy as np
 
 from marl_ems.analysis.figures import setting_label, short_name
-from marl_ems.summary import by_setting, compare, mean_ci, pct_better
+from marl_ems.summary import TARGET_EMS_TOLERANCE, by_setting, compare, mean_ci, pct_better
 
 # The operational test of "keeping the EMS vehicle travel time as same as the model-based
-# controller": the grid mean of the per-setting EMS % differences is -1 % or better.
-EMS_KEPT_PCT = -1.0
+# controller": the grid mean of the per-setting EMS % differences (as the paper's heatmaps
+# show them) is -1 % or better, the tolerance of the shipped-policy bar (summary.target_check,
+# which compares the grid's mean travel times instead).
+EMS_KEPT_PCT = -100.0 * TARGET_EMS_TOLERANCE
 # A CAV "waits" when its travel time is at least this many times its time driving as a human
 # (the idle controller, same seed). In the shipped 1x2 sweep a CAV that holds downstream takes
 # 2.3-3.7x idle's time and one that drives on 1.00x: 1.5 sits well between.
