@@ -191,7 +191,11 @@ def cmd_timespace(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from marl_ems.bench import bench_env, bench_sweep, bench_train
 
-    if args.penetration:
+    if args.soak is not None:
+        from marl_ems.bench import bench_soak
+
+        bench_soak(args.scenario, n=args.soak, workers=args.workers)
+    elif args.penetration:
         from marl_ems.bench import bench_penetration
 
         bench_penetration(args.scenario, rate=args.penetration, episodes=args.episodes)
@@ -321,8 +325,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--penetration", type=finite_float, default=None, help="time steps at this CAV rate vs 0"
     )
+    b.add_argument("--soak", type=int, nargs="?", const=1000, default=None, metavar="N",
+                   help="N episodes (default 1000) through one env and the evaluate pool: "
+                   "memory at start/middle/end, SUMO processes before/after, episodes/s")  # fmt: skip
     b.add_argument("--seeds", type=int, default=5, help="with --sweep")
-    b.add_argument("--workers", type=int, default=2, help="with --sweep or --train")
+    b.add_argument("--workers", type=int, default=2, help="with --sweep, --train or --soak")
     b.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="with --train: override a training key (ppo.overlap_update=true)")  # fmt: skip
     b.set_defaults(func=cmd_bench)
