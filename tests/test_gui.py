@@ -15,13 +15,10 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-pytestmark = [
-    pytest.mark.gui,
-    pytest.mark.skipif(
-        shutil.which("xvfb-run") is None or shutil.which("import") is None,
-        reason="needs xvfb-run and ImageMagick's import (apt-get install xvfb imagemagick)",
-    ),
-]
+needs_xvfb = pytest.mark.skipif(
+    shutil.which("xvfb-run") is None or shutil.which("import") is None,
+    reason="needs xvfb-run and ImageMagick's import (apt-get install xvfb imagemagick)",
+)
 
 SCRIPT = r"""
 import os, subprocess, sys, time
@@ -82,6 +79,17 @@ def test_two_road_rows_on_hand_images():
     assert two_road_rows(np.zeros((100, 100, 3), np.uint8)) == 0  # a blank (black) screen
 
 
+def test_without_a_display_the_error_says_how_to_get_one(monkeypatch, make_env):
+    from marl_ems.sim.adapter import SimulationError
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    env = make_env("paper_1x2", render_mode="human")
+    with pytest.raises(SimulationError, match="DISPLAY is not set.*xvfb-run"):
+        env.reset(seed=0)
+
+
+@pytest.mark.gui
+@needs_xvfb
 def test_sumo_gui_shows_the_network_under_xvfb(tmp_path):
     from PIL import Image
 
