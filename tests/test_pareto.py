@@ -50,7 +50,9 @@ def test_pareto_data_from_files(tmp_path):
     assert [p["trial"] for p in data["front"]] == ["t4", "t0", "t1"]
     assert data["best"]["trial"] == "t1"  # lowest score 2.0
     assert data["by_status"] == {"TERMINATED": 4, "EARLY_STOPPED": 1, "ERROR": 1}
-    assert data["references"]["shockwave"] == {"T_ev": 21.0, "T_cav": 33.0, "q": 1500.0}
+    sw = data["references"]["shockwave"]
+    assert {k: sw[k] for k in ("T_ev", "T_cav", "q")} == {"T_ev": 21.0, "T_cav": 33.0, "q": 1500.0}
+    assert math.isnan(sw["human_tt"])  # a references.csv without the column
     paths = plot_pareto(data, "t", tmp_path / "pareto")
     assert [p.suffix for p in paths] == [".png", ".svg"] and paths[0].stat().st_size > 1000
 
@@ -64,3 +66,19 @@ def test_bad_files_are_named(tmp_path):
         read_trials(tmp_path / "t2.csv")
     with pytest.raises(ValueError, match="no such file"):
         read_references(tmp_path / "none.csv")
+
+
+def test_front_over_humans_travel_time_for_several_cavs():
+    trials = [
+        {"trial": "a", "status": "TERMINATED", "T_ev": 30.0, "T_cav": 9.0, "human_tt": 63.0,
+         "q": 1800.0, "score": 30.0, "collisions": 0},
+        {"trial": "b", "status": "TERMINATED", "T_ev": 32.0, "T_cav": 8.0, "human_tt": 64.0,
+         "q": 1800.0, "score": 32.0, "collisions": 0},
+        {"trial": "c", "status": "TERMINATED", "T_ev": 34.0, "T_cav": 9.0, "human_tt": 62.0,
+         "q": 1800.0, "score": 34.0, "collisions": 0},
+    ]  # fmt: skip
+    data = pareto_data(trials, [], y="human_tt")
+    # b (32, 64) is dominated by a (30, 63); a and c trade EMS time for the humans' time
+    assert [p["trial"] for p in data["front"]] == ["a", "c"] and data["y"] == "human_tt"
+    # over the CAV's time b is on the front instead of c
+    assert [p["trial"] for p in pareto_data(trials, [])["front"]] == ["a", "b"]

@@ -15,6 +15,8 @@ from marl_ems.analysis.figures import _plt, save
 TRIAL_COLUMNS = ("trial", "status", "T_ev", "T_cav", "q", "collisions", "score", "steps")
 REFERENCE_COLUMNS = ("controller", "T_ev", "T_cav", "q")
 _FLOATS = ("T_ev", "T_cav", "q", "score")
+_METRICS = ("T_ev", "T_cav", "q", "human_tt")  # human_tt: searches of several CAVs
+Y_LABEL = {"T_cav": "CAV travel time (s)", "human_tt": "humans' mean travel time (s)"}
 _INTS = ("collisions", "steps")
 
 
@@ -53,6 +55,7 @@ def read_trials(path: str | Path) -> list[dict[str, Any]]:
         try:
             for k in _FLOATS:
                 r[k] = _float(raw[k])
+            r["human_tt"] = _float(raw.get("human_tt", "") or "")
             for k in _INTS:
                 f = _float(raw[k])
                 r[k] = 0 if math.isnan(f) else int(f)
@@ -66,11 +69,12 @@ def read_trials(path: str | Path) -> list[dict[str, Any]]:
 
 
 def read_references(path: str | Path) -> list[dict[str, Any]]:
+    """references.csv rows: controller, T_ev, T_cav, q (and human_tt where written) as floats."""
     out = []
     for n, raw in enumerate(_read(Path(path), REFERENCE_COLUMNS), start=2):
         try:
             out.append({"controller": raw["controller"],
-                        **{k: _float(raw[k]) for k in ("T_ev", "T_cav", "q")}})  # fmt: skip
+                        **{k: _float(raw.get(k, "") or "") for k in _METRICS}})  # fmt: skip
         except ValueError as e:
             raise ValueError(f"{path}, line {n}: {e}") from None
     return out
@@ -94,56 +98,65 @@ def params_of(trial: dict[str, Any]) -> dict[str, Any]:
     return {k[len("param:") :]: v for k, v in trial.items() if k.startswith("param:")}
 
 
-def pareto_data(trials_rows: list[dict[str, Any]], ref_rows: list[dict[str, Any]]) -> dict:
-    """points: the trials with both times (dicts: trial, status, T_ev, T_cav, q, score,
-    collisions); front: the non-dominated points (minimizing T_ev and T_cav), increasing T_ev;
-    references: controller -> {T_ev, T_cav, q}; best: the trial of lowest finite score (or
-    None); counts: n_trials (all rows) and by_status."""
+def pareto_data(trials_rows: list[dict[str, Any]], ref_rows: list[dict[str, Any]],
+                y: str = "T_cav") -> dict:  # fmt: skip
+    """points: the trials with both coordinates (dicts: trial, status, T_ev, T_cav, human_tt,
+    q, score, collisions); front: the non-dominated points (minimizing T_ev and ``y``: the CAV's
+    travel time, or ``human_tt`` for several CAVs), increasing T_ev; references: controller ->
+    its metrics; best: the trial of lowest finite score (or None); counts: n_trials (all rows)
+    and by_status; y: the second coordinate."""
+    keys = ("trial", "status", "T_ev", "T_cav", "human_tt", "q", "score", "collisions")
     points = [
-        {k: t.get(k) for k in ("trial", "status", "T_ev", "T_cav", "q", "score", "collisions")}
+        {k: t.get(k, math.nan) for k in keys}
         for t in trials_rows
-        if not (math.isnan(t["T_ev"]) or math.isnan(t["T_cav"]))
+        if not (math.isnan(t["T_ev"]) or math.isnan(t.get(y, math.nan)))
     ]
-    idx = pareto_front([(p["T_ev"], p["T_cav"]) for p in points])
+    idx = pareto_front([(p["T_ev"], p[y]) for p in points])
     scored = [t for t in trials_rows if not math.isnan(t["score"])]
     best = min(scored, key=lambda t: (t["score"], str(t["trial"]))) if scored else None
     by_status: dict[str, int] = {}
     for t in trials_rows:
         by_status[t["status"]] = by_status.get(t["status"], 0) + 1
-    refs = {r["controller"]: {k: r[k] for k in ("T_ev", "T_cav", "q")} for r in ref_rows}
+    refs = {r["controller"]: {k: r.get(k, math.nan) for k in _METRICS} for r in ref_rows}
     return {"points": points, "front": [points[i] for i in idx], "references": refs,
-            "best": best, "n_trials": len(trials_rows), "by_status": by_status}  # fmt: skip
+            "best": best, "n_trials": len(trials_rows), "by_status": by_status, "y": y}  # fmt: skip
 
 
-_REF_STYLE = {"idle": ("s", "#7f7f7f"), "shockwave": ("D", "#1f77b4"), "oracle": ("*", "#2ca02c")}
+_REF_STYLE = {
+    "idle": ("s", "#7f7f7f"),
+    "shockwave": ("D", "#1f77b4"),
+    "oracle": ("*", "#2ca02c"),
+    "platoon_split": ("^", "#9467bd"),
+}
 
 
 def plot_pareto(data: dict, title: str, path_stem: Path) -> list[Path]:
     """Trials as dots, the front as a step line, the references as labelled markers."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 4.8))
+    y = data.get("y", "T_cav")
     pts = data["points"]
     if pts:
-        ax.scatter([p["T_ev"] for p in pts], [p["T_cav"] for p in pts], s=14, color="#ff7f0e",
+        ax.scatter([p["T_ev"] for p in pts], [p[y] for p in pts], s=14, color="#ff7f0e",
                    alpha=0.6, label=f"trials ({len(pts)})")  # fmt: skip
     front = data["front"]
     if front:
-        ax.step([p["T_ev"] for p in front], [p["T_cav"] for p in front], where="post",
+        ax.step([p["T_ev"] for p in front], [p[y] for p in front], where="post",
                 color="#d62728", lw=1.6, label="non-dominated front")  # fmt: skip
     best = data.get("best")
-    if best is not None and not (math.isnan(best["T_ev"]) or math.isnan(best["T_cav"])):
-        ax.scatter([best["T_ev"]], [best["T_cav"]], s=90, facecolors="none", edgecolors="k",
+    if best is not None and not (math.isnan(best["T_ev"]) or math.isnan(best.get(y, math.nan))):
+        ax.scatter([best["T_ev"]], [best[y]], s=90, facecolors="none", edgecolors="k",
                    lw=1.4, label=f"best score ({best['trial']})")  # fmt: skip
     for name, ref in data["references"].items():
-        if math.isnan(ref["T_ev"]) or math.isnan(ref["T_cav"]):
+        if math.isnan(ref["T_ev"]) or math.isnan(ref[y]):
             continue
         marker, color = _REF_STYLE.get(name, ("o", "k"))
-        ax.scatter([ref["T_ev"]], [ref["T_cav"]], marker=marker, s=70, color=color, zorder=3,
+        ax.scatter([ref["T_ev"]], [ref[y]], marker=marker, s=70, color=color, zorder=3,
                    label=name)  # fmt: skip
-        ax.annotate(name, (ref["T_ev"], ref["T_cav"]), textcoords="offset points",
+        ax.annotate(name, (ref["T_ev"], ref[y]), textcoords="offset points",
                     xytext=(6, 4), fontsize=8, color=color)  # fmt: skip
     ax.set_xlabel("EMS travel time (s)")
-    ax.set_ylabel("CAV travel time (s)")
+    ax.set_ylabel(Y_LABEL.get(y, y))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
     ax.set_title(title, fontsize=9)
