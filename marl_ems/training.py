@@ -91,6 +91,9 @@ class TrainConfig:
     # also a checkpoint after this many seconds of training (0: by steps only), so a run
     # killed before its first step-checkpoint loses at most this much
     checkpoint_every_s: float = field(default=300.0, metadata=_rng(0.0, 10**7))
+    # a rollout worker silent this long after a rollout's start is killed with all workers
+    # (the run fails, naming it); 0: wait for ever
+    rollout_timeout_s: float = field(default=300.0, metadata=_rng(0.0, 10**7))
     keep_checkpoints: int = field(default=2, metadata=_rng(1, 100))
     eval_every: int = field(default=50_000, metadata=_rng(0, 10**10))  # 0: no periodic eval
     eval_seeds: int = field(default=2, metadata=_rng(1, 100))
@@ -675,7 +678,8 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool) ->
     worker_seed = tcfg.seed + 7919 * len(meta.get("resumes", []))
     from marl_ems.rollout_workers import RolloutWorkers
 
-    workers = RolloutWorkers({"scenario": scfg}, tcfg.workers, worker_seed)
+    workers = RolloutWorkers({"scenario": scfg}, tcfg.workers, worker_seed,
+                             rollout_timeout_s=tcfg.rollout_timeout_s or None)  # fmt: skip
     try:
         model = make_model(tcfg, workers)
         model.set_logger(configure(str(run / "tb"), ["tensorboard"] if _has_tensorboard() else []))
