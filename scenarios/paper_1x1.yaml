@@ -82,6 +82,15 @@ evaluation:
     - [38.5, 61]       # green, hold
     - [46, 61]         # green, hold, just before x_L
     - [53.5, 61]       # green, slow
-  held_out: [[8.5, 23.5], [38.5, 38.5], [23.5, 53.5], [53.5, 76]]  # for evaluation in training
+  # Selection (evaluation during training, marl-ems tune): settings outside the grid over its
+  # range of d (the earlier four reached d = 76, beyond the grid), one beside the EMS vehicle.
+  held_out:
+    - [8.5, 23.5]
+    - [16, 31]
+    - [23.5, 38.5]
+    - [23.5, 46]
+    - [8.5, 53.5]
+    - [31, 61]
+    - [23.5, 23.5]     # x_a = d, beside the EMS vehicle
   episode_steps: 240      # 120 s: every controller is measured on the same window
   base_seed: 20240        # SUMO seeds of sweeps derive from this, the setting and the seed index

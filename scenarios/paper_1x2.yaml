@@ -87,7 +87,20 @@ evaluation:
     - [-172.3, 23.5]   # yellow, s 23.5: 3.92 s > 3.02 s
     - [-191, 8.5]      # purple, s 4.8: 0.80 s <= 1.09 s; the paper's Fig. 12 (idle = shockwave)
     - [-179.8, 23.5]   # purple, s 16: 2.67 s <= 3.02 s, near the Eq. 8 border (idle = shockwave)
-  # For evaluation during training: settings outside the grid, both regions, both queues.
-  held_out: [[8.5, 23.5], [38.5, 38.5], [23.5, 61], [-179.8, 16], [-194.8, 23.5], [-187.3, 38.5]]
+  # Selection (evaluation during training, marl-ems tune): settings outside the grid in the
+  # grid's regions and about its proportions (5 green, 3 yellow, 2 purple), d <= 38.5 like the
+  # grid. The earlier six (3 of them with d >= 38.5, where holding matters least) ranked a
+  # policy that gave up 5.6 % of the EMS time on the grid above one that kept it.
+  held_out:
+    - [8.5, 23.5]      # green
+    - [8.5, 31]        # green
+    - [16, 31]         # green
+    - [8.5, 38.5]      # green
+    - [23.5, 38.5]     # green
+    - [-179.8, 16]     # yellow, s 16 > 0.771 d: Eq. 8 fails
+    - [-187.3, 1]      # yellow
+    - [-172.3, 1]      # yellow
+    - [-194.8, 23.5]   # purple, s 1 <= 0.771 d: Eq. 8 holds
+    - [-187.3, 16]     # purple
   episode_steps: 240      # 120 s: every controller is measured on the same window
   base_seed: 20240        # SUMO seeds of sweeps derive from this, the setting and the seed index
