@@ -160,7 +160,13 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    from marl_ems.tune import run_search
+    from marl_ems.tune import rerank, run_search
+
+    if args.rerank:
+        if not args.out:
+            raise ValueError("--rerank needs --out DIR, the search folder")
+        print(f"reranked: {rerank(args.out)}")
+        return 0
 
     csv_path = run_search(args.config, out=args.out, address=args.address, resume=args.resume,
                           overrides=_overrides(args.set))  # fmt: skip
@@ -281,6 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--address", default=None, help="Ray cluster (auto | HOST:PORT); default: local"
     )
     tu.add_argument("--resume", action="store_true", help="continue the search in --out")
+    tu.add_argument("--rerank", action="store_true",
+                    help="re-evaluate each trial's best/ on the scenario's held-out settings now")  # fmt: skip
     tu.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a search key (trial.total_steps=4000)")  # fmt: skip
     tu.set_defaults(func=cmd_tune)

@@ -421,6 +421,50 @@ def write_trials(cfg: SearchConfig, out: Path, results) -> Path:
     return path
 
 
+def rerank(out: str | os.PathLike, workers: int = 2) -> Path:
+    """Every trial's selected policy (``best/``) evaluated again on the held-out settings the
+    scenario file names now (e.g. after they were made representative), against the same
+    references, scored by the search's own selection: ``reranked.csv``, best first. The search
+    and its trials are not changed; a rerun reuses the evaluated rows."""
+    from marl_ems.evaluate import evaluate
+    from marl_ems.training import _held_out_means, selection_beats, selection_score
+
+    out = Path(out).resolve()
+    meta = json.loads((out / "search.json").read_text())
+    cfg = search_from_dict(meta["search"])
+    base = trial_train_config(cfg, {}, 0)
+    held = load_scenario(base.scenario).evaluation.held_out  # the file's, not the pinned ones
+    cfg_now = dataclasses.replace(cfg, held_out=tuple(tuple(p) for p in held))
+    from marl_ems.analysis.pareto import read_trials
+
+    rows = []
+    for t in read_trials(out / "trials.csv"):
+        bundle = out / t["run"] / "best"
+        if not (bundle / "SHA256SUMS").exists():
+            continue
+        params = {k[len("param:") :]: v for k, v in t.items() if k.startswith("param:")}
+        tcfg = trial_train_config(cfg_now, params, int(float(t["seed"])))
+        scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
+        refs_names = ["shockwave"] + (["idle"] if tcfg.selection == "penetration" else [])
+        rl = f"rl:{bundle}"
+        path = evaluate(scfg, [rl, *refs_names], grid="held_out", seeds=tcfg.eval_seeds,
+                        workers=workers, out=out / "rerank" / t["trial"], progress=False)  # fmt: skip
+        means = _held_out_means(path, rl)
+        refs = {c: _held_out_means(path, c) for c in refs_names}
+        rows.append({"trial": t["trial"], "status": t["status"], "seed": t["seed"],
+                     **{k: v for k, v in t.items() if k.startswith("param:")},
+                     **means, "score": selection_score(tcfg, means, refs),
+                     "beats_shockwave": selection_beats(tcfg, means, refs),
+                     "first_score": t["score"], "run": t["run"],
+                     **{f"{c}_{k}": v for c in refs for k, v in refs[c].items()}})  # fmt: skip
+    rows.sort(key=lambda r: (math.isnan(r["score"]), r["score"], r["trial"]))
+    path = out / "reranked.csv"
+    atomic_write_text(path, _csv(rows))
+    meta["reranked_on"] = [list(p) for p in held]
+    atomic_write_text(out / "search.json", json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    return path
+
+
 def run_search(config: str | os.PathLike, out: str | os.PathLike | None = None,
                address: str | None = None, resume: bool = False,
                overrides: dict[str, Any] | None = None) -> Path:  # fmt: skip

@@ -158,3 +158,14 @@ def test_search_and_seed_sections_of_a_model_card(search: Path, tmp_path: Path):
         assert r["T_ev_ref"] > 0 and r["met"] == (r["ems_kept"] and r["cav_cut"] and r["q_raised"])
     lines = seed_lines(table)
     assert lines[-1].startswith(f"{sum(r['met'] for r in table)} of 2 training seeds")
+
+
+def test_rerank_scores_every_trials_policy_on_the_held_out_settings_of_now(search: Path):
+    from marl_ems.tune import rerank
+
+    rows = _rows(rerank(search, workers=1))
+    assert {r["trial"] for r in rows} == {r["trial"] for r in _rows(search / "trials.csv")}
+    # the pinned held-out settings are the scenario's own here, so the scores are the same
+    first = {r["trial"]: float(r["score"]) for r in _rows(search / "trials.csv")}
+    assert all(float(r["score"]) == pytest.approx(first[r["trial"]]) for r in rows)
+    assert float(rows[0]["score"]) <= float(rows[1]["score"])
