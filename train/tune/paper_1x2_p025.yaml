@@ -15,7 +15,7 @@ space:
   ppo.gamma: {choice: [0.99, 0.995]}
   ppo.learning_rate: {loguniform: [0.0001, 0.001]}
   ppo.ent_coef: {choice: [0.0, 0.001]}
-num_samples: 10
+num_samples: 8
 search_seed: 0
 ems_tolerance: 0.01
 selection: penetration
