@@ -100,7 +100,8 @@ def test_reproduce_quick_end_to_end(tmp_path):
     assert links and all((md.parent / link).exists() for link in links)
     assert any("timespace" in link for link in links) and any("heatmap" in link for link in links)
     assert "## The paper's claims: verdicts" in text and "- paper_1x2: " in text
-    assert text.count("### The paper vs the project") == 2 and text.count("### Search") == 2
+    assert text.count("### The paper vs the project") == 2
+    assert text.count("### Search") == 3  # both scenarios and the penetration config
     assert "x_a = -191 m" in text  # the failure case's row, named by the paper's value
     html = (md.parent / "index.html").read_text()
     assert html.count("data:image/png;base64,") == len(links)

@@ -8,6 +8,7 @@ Figure and table functions read result files only.
 from __future__ import annotations
 
 import base64
+import csv
 import html
 import json
 import math
@@ -112,16 +113,19 @@ def scenario_claims(scen: str, info: dict[str, Any]) -> list[dict[str, Any]]:
     return paper_claims_table(rows, scen, learned[0] if learned else None)
 
 
-def search_section(scen: str, search_dir: Path, fig_dir: Path) -> tuple[list[str], list[Path]]:
-    """The search's Pareto figure, trial count and best trial, or a line saying none is shipped."""
+def search_section(scen: str, search_dir: Path, fig_dir: Path,
+                   y: str = "T_cav") -> tuple[list[str], list[Path]]:  # fmt: skip
+    """The search's Pareto figure (EMS time against ``y``: the CAV's time, or ``human_tt`` for
+    several CAVs), trial count and best trial, or a line saying none is shipped."""
     lines = ["### Search", ""]
     trials_csv, refs_csv = search_dir / "trials.csv", search_dir / "references.csv"
     if not trials_csv.exists():
         return lines + [f"No search shipped (no `{_shown(trials_csv)}`).", ""], []
     trials = read_trials(trials_csv)
     refs = read_references(refs_csv) if refs_csv.exists() else []
-    data = pareto_data(trials, refs)
-    title = f"{scen}: search trials, EMS vs CAV travel time (held-out settings)"
+    data = pareto_data(trials, refs, y=y)
+    what = "CAV travel time" if y == "T_cav" else "humans' mean travel time"
+    title = f"{scen}: search trials, EMS vs {what} (held-out settings)"
     paths = plot_pareto(data, title, fig_dir / f"{scen}_pareto")
     statuses = ", ".join(f"{n} {k}" for k, n in sorted(data["by_status"].items()))
     lines += [f"{data['n_trials']} trials ({statuses}); {len(data['points'])} with a held-out "
@@ -136,6 +140,15 @@ def search_section(scen: str, search_dir: Path, fig_dir: Path) -> tuple[list[str
                   f"({best['status']}, {best['steps']} steps): T_ev {fmt(best['T_ev'], '.1f')} s, "
                   f"T_cav {fmt(best['T_cav'], '.1f')} s, q {fmt(best['q'], '.0f')} veh/h/lane, "
                   f"{best['collisions']} collisions; parameters: {params}.", ""]  # fmt: skip
+    reranked = search_dir / "reranked.csv"
+    if reranked.exists():
+        with open(reranked, newline="", encoding="utf-8") as fh:
+            first = next(csv.DictReader(fh), None)
+        if first:
+            lines += [f"Re-ranked on the scenario's present held-out settings (`marl-ems tune "
+                      f"--rerank`, `{_shown(reranked)}`): best trial `{first['trial']}` (score "
+                      f"{float(first['score']):.3g}, T_ev {float(first['T_ev']):.1f} s, T_cav "
+                      f"{float(first['T_cav']):.1f} s).", ""]  # fmt: skip
     lines += [f"![{title}](figures/{paths[0].name})", "",
               f"Trials: `{_shown(trials_csv)}`.", ""]  # fmt: skip
     return lines, paths
@@ -268,7 +281,11 @@ def penetration_section(info: dict[str, Any], fig_dir: Path) -> tuple[list[str],
              "human travel time counts the vehicles that entered and left within the window.", "",
              f"![{title}](figures/{paths[0].name})", "",
              f"CAVs that found no free slot (drove as humans): {overflow} in {len(rows)} episodes.", ""]  # fmt: skip
-    return lines, paths
+    name = f"{info['scenario']}_p025"
+    more, figs = search_section(
+        name, info.get("search_dir") or search_path(name), fig_dir, "human_tt"
+    )
+    return lines + more, paths + figs
 
 
 def write_report(sweeps: dict[str, dict[str, Any]], out: Path, command: str, wall_s: float,
