@@ -53,6 +53,16 @@ def done_run(tmp_path_factory) -> Path:
     return run
 
 
+def _interrupted_copy(done: Path, tmp_path: Path) -> Path:
+    """A copy of a complete run marked interrupted, so that --resume tries its checkpoint."""
+    run = tmp_path / "copy"
+    shutil.copytree(done, run)
+    meta = json.loads((run / "run.json").read_text())
+    meta["status"] = "interrupted"
+    (run / "run.json").write_text(json.dumps(meta))
+    return run
+
+
 def test_step_functions_give_the_weights_of_the_single_train_function(tmp_path):
     # The digest was printed at commit 7ee2f4a (train() one function) by
     #   marl-ems train --scenario paper_1x2 --seed 3 --total-steps 8192 --set eval_every=4096
@@ -67,11 +77,7 @@ def test_step_functions_give_the_weights_of_the_single_train_function(tmp_path):
 
 
 def test_checkpoints_carry_a_checksum_and_flipped_bytes_are_refused(done_run, tmp_path):
-    run = tmp_path / "copy"
-    shutil.copytree(done_run, run)
-    meta = json.loads((run / "run.json").read_text())
-    meta["status"] = "interrupted"  # so that --resume tries the checkpoint
-    (run / "run.json").write_text(json.dumps(meta))
+    run = _interrupted_copy(done_run, tmp_path)  # so that --resume tries the checkpoint
     last = sorted((run / "checkpoints").glob("ckpt_*.pt"))[-1]
     assert (last.parent / (last.name + ".sha256")).exists()
     data = bytearray(last.read_bytes())
@@ -85,11 +91,7 @@ def test_checkpoints_carry_a_checksum_and_flipped_bytes_are_refused(done_run, tm
 
 
 def test_a_checkpoint_with_a_nan_weight_is_refused_even_with_a_valid_checksum(done_run, tmp_path):
-    run = tmp_path / "copy"
-    shutil.copytree(done_run, run)
-    meta = json.loads((run / "run.json").read_text())
-    meta["status"] = "interrupted"
-    (run / "run.json").write_text(json.dumps(meta))
+    run = _interrupted_copy(done_run, tmp_path)
     last = sorted((run / "checkpoints").glob("ckpt_*.pt"))[-1]
     state = torch.load(last, weights_only=True)
     name = next(k for k in state["policy"] if k.endswith("weight"))
@@ -122,11 +124,7 @@ def test_resuming_a_complete_run_changes_nothing(done_run):
 
 
 def test_resume_restores_the_trainer_exactly_and_says_what_it_does_not(done_run, tmp_path):
-    run = tmp_path / "copy"
-    shutil.copytree(done_run, run)
-    meta = json.loads((run / "run.json").read_text())
-    meta["status"] = "interrupted"
-    (run / "run.json").write_text(json.dumps(meta))
+    run = _interrupted_copy(done_run, tmp_path)
     last = sorted((run / "checkpoints").glob("ckpt_*.pt"))[-1]
     saved = torch.load(last, weights_only=True)["policy"]
     # total_steps reached: the resumed run restores, trains nothing, exports the restored weights
