@@ -15,16 +15,16 @@ space:
   ppo.gamma: {choice: [0.99, 0.995]}
   ppo.learning_rate: {loguniform: [0.0001, 0.001]}
   ppo.ent_coef: {choice: [0.0, 0.001]}
-num_samples: 8
+num_samples: 6
 search_seed: 0
 ems_tolerance: 0.01
 selection: penetration
 trial:
-  total_steps: 2400000         # CAV-row steps: 24 rows per env step (100k env steps)
+  total_steps: 1600000         # CAV-row steps: 24 rows per env step (67k env steps)
   eval_every: 400000
   workers: 2
   eval_workers: 2
 scheduler:
   type: asha
-  grace_steps: 1200000
+  grace_steps: 800000
   reduction_factor: 3
