@@ -1,5 +1,5 @@
-# Five training seeds of the shipped paper_1x2 config (train/configs/paper_1x2.yaml, the best
-# trial of train/tune/paper_1x2.yaml): marl-ems tune --config train/tune/paper_1x2_seeds.yaml.
+# Five training seeds of the shipped paper_1x2 config (train/configs/paper_1x2.yaml, the trial
+# of train/tune/paper_1x2.yaml ranked first on the held-out settings): marl-ems tune --config train/tune/paper_1x2_seeds.yaml.
 # Each seed's best held-out policy is then evaluated on the default grid by
 # marl-ems card --policy train/policies/paper_1x2 --seed-search train/search/paper_1x2_seeds.
 name: paper_1x2_seeds
