@@ -160,8 +160,13 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    from marl_ems.tune import rerank, run_search
+    from marl_ems.tune import collect, rerank, run_search
 
+    if args.collect:
+        if not args.out:
+            raise ValueError("--collect needs --out DIR, the search folder")
+        print(f"trials: {collect(args.out)}")
+        return 0
     if args.rerank:
         if not args.out:
             raise ValueError("--rerank needs --out DIR, the search folder")
@@ -287,6 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--address", default=None, help="Ray cluster (auto | HOST:PORT); default: local"
     )
     tu.add_argument("--resume", action="store_true", help="continue the search in --out")
+    tu.add_argument("--collect", action="store_true",
+                    help="write trials.csv from the saved Tune experiment, running nothing")  # fmt: skip
     tu.add_argument("--rerank", action="store_true",
                     help="re-evaluate each trial's best/ on the scenario's held-out settings now")  # fmt: skip
     tu.add_argument("--set", action="append", metavar="KEY=VALUE",

@@ -412,6 +412,8 @@ def _trial_id(result) -> str:
 def write_trials(cfg: SearchConfig, out: Path, results) -> Path:
     rows = []
     for r in results:
+        if r.config is None:  # a trial a stopped search never started: nothing to record
+            continue
         reached = bool(r.metrics) and r.metrics.get("steps", 0) >= cfg.trial.total_steps
         status = "ERROR" if r.error else "TERMINATED" if reached else "EARLY_STOPPED"
         rows.append(trial_row(cfg, _trial_id(r), status, dict(r.config), out))
@@ -419,6 +421,24 @@ def write_trials(cfg: SearchConfig, out: Path, results) -> Path:
     path = out / "trials.csv"
     atomic_write_text(path, _csv(rows))
     return path
+
+
+def collect(out: str | os.PathLike) -> Path:
+    """trials.csv of a search from its saved Tune experiment, running nothing (after a search
+    was stopped, or crashed before writing it)."""
+    from ray import tune
+
+    out = Path(out).resolve()
+    meta_path = out / "search.json"
+    if not meta_path.exists():
+        raise ConfigError(f"{out} holds no search (search.json)")
+    cfg = search_from_dict(json.loads(meta_path.read_text())["search"])
+    exp = out / "tune" / cfg.name
+    if not tune.Tuner.can_restore(str(exp)):
+        raise ConfigError(f"{exp} holds no Tune experiment to collect")
+    setup = {"search": asdict(cfg), "out": str(out)}
+    tuner = tune.Tuner.restore(str(exp), tune.with_parameters(run_trial, setup=setup))
+    return write_trials(cfg, out, tuner.get_results())
 
 
 def rerank(out: str | os.PathLike, workers: int = 2) -> Path:

@@ -108,6 +108,9 @@ def test_ctrl_c_then_resume_finishes_every_trial(tmp_path: Path):
     p.send_signal(signal.SIGINT)
     p.wait(timeout=120)
     assert not (out / "trials.csv").exists() or len(_rows(out / "trials.csv")) <= 2
+    r = _cli("tune", "--out", str(out), "--collect")  # what the stopped search holds, no run
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert 1 <= len(_rows(out / "trials.csv")) <= 2
     r = _cli("tune", "--out", str(out), "--resume")  # the config of its search.json
     assert r.returncode == 0, r.stderr[-3000:]
     rows = _rows(out / "trials.csv")
