@@ -171,3 +171,24 @@ def target_check(
     }  # fmt: skip
     out["met"] = bool(out["ems_kept"] and out["cav_cut"] and out["q_raised"] and coll == 0)
     return out
+
+
+def same_rows(rows: list[dict[str, Any]], a: str, b: str,
+              metrics: tuple[str, ...] = ("T_ev_c", "T_cav_c", "q")) -> bool:  # fmt: skip
+    """Controllers ``a`` and ``b`` gave the same numbers in every (setting, seed) they share
+    (to 1e-6; nan equal to nan): e.g. a learned policy that drives exactly as the idle one."""
+
+    def key(r: dict[str, Any]) -> tuple:
+        return int(r["setting"]), int(r["seed"])
+
+    ra = {key(r): r for r in rows if r["controller"] == a}
+    rb = {key(r): r for r in rows if r["controller"] == b}
+    shared = set(ra) & set(rb)
+    if not shared:
+        return False
+    for k in shared:
+        for m in metrics:
+            x, y = float(ra[k].get(m, math.nan)), float(rb[k].get(m, math.nan))
+            if not ((math.isnan(x) and math.isnan(y)) or abs(x - y) <= 1e-6):
+                return False
+    return True

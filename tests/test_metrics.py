@@ -128,3 +128,28 @@ def test_target_check_on_hand_rows():
     assert not target_check(rows, "rl")["ems_kept"] and not target_check(rows, "rl")["met"]
     rows[2] = row("rl", 21.1, 27.0, 1600.0, coll=1)
     assert target_check(rows, "rl")["cav_cut"] and not target_check(rows, "rl")["met"]
+
+
+def test_same_rows_on_hand_rows():
+    from marl_ems.summary import same_rows
+
+    def row(c, setting, seed, ev, cav=10.0, q=float("nan")):
+        return {
+            "controller": c,
+            "setting": setting,
+            "seed": seed,
+            "T_ev_c": ev,
+            "T_cav_c": cav,
+            "q": q,
+        }
+
+    rows = [
+        row("idle", 0, 0, 14.2),
+        row("idle", 1, 0, 15.0),
+        row("rl", 0, 0, 14.2),
+        row("rl", 1, 0, 15.0),
+    ]
+    assert same_rows(rows, "rl", "idle")  # q nan in both counts as equal
+    rows[3] = row("rl", 1, 0, 15.1)
+    assert not same_rows(rows, "rl", "idle")
+    assert not same_rows(rows, "rl", "shockwave")  # nothing shared

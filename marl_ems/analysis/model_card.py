@@ -13,7 +13,7 @@ from typing import Any
 
 from marl_ems.evaluate import atomic_write_text, evaluate, read_rows
 from marl_ems.policy import load_bundle
-from marl_ems.summary import controller_means, fmt, summary_table
+from marl_ems.summary import controller_means, fmt, same_rows, summary_table
 
 
 def _criterion(search: dict[str, Any]) -> str:
@@ -127,7 +127,10 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
         coll = sum(int(r.get("collisions", 0) or 0) for r in mine) if c != "oracle" else "n/a"
         ev = sum(1 for r in mine if not r.get("ems_passed", True))
         cv = sum(1 for r in mine if not r.get("cav_passed", True))
-        name = "DRL (this policy)" if c == rl else c
+        name = c
+        if c == rl:
+            name = ("DRL (this policy; every row equals idle's: it drives as a human)"
+                    if same_rows(rows, rl, "idle") else "DRL (this policy)")  # fmt: skip
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {coll} | {ev} | {cv} |")
     s = summary_table(rows, rl, "shockwave")
     lines += [

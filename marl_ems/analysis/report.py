@@ -41,7 +41,7 @@ from marl_ems.analysis.pareto import (
 )
 from marl_ems.config import load_scenario
 from marl_ems.evaluate import atomic_write_text, evaluate, read_rows, trajectory_path
-from marl_ems.summary import TIME_METRICS, controller_means, fmt, summary_table
+from marl_ems.summary import TIME_METRICS, controller_means, fmt, same_rows, summary_table
 from marl_ems.versions import command_line, provenance
 
 SCENARIOS = ("paper_1x1", "paper_1x2")
@@ -166,6 +166,11 @@ def scenario_section(
     cfg = info["cfg"]
     lines = [f"## {scen}", ""]
     figs: list[Path] = []
+    for c in (c for c in controllers if c.startswith("rl:")):
+        if same_rows(rows, c, "idle"):
+            lines += [f"**The shipped policy `{short_name(c)}` drives as a human: every row of it "
+                      "equals the idle controller's. Its DRL rows below are the idle baseline, "
+                      "not a result; the search that found nothing better is under Search.**", ""]  # fmt: skip
     if claims is None:
         claims = scenario_claims(scen, info)
     lines += ["### The paper vs the project", "", *claims_markdown(claims), "", CLAIMS_NOTE, ""]
