@@ -176,7 +176,8 @@ def target_check(
 def same_rows(rows: list[dict[str, Any]], a: str, b: str,
               metrics: tuple[str, ...] = ("T_ev_c", "T_cav_c", "q")) -> bool:  # fmt: skip
     """Controllers ``a`` and ``b`` gave the same numbers in every (setting, seed) they share
-    (to 1e-6; nan equal to nan): e.g. a learned policy that drives exactly as the idle one."""
+    (to a relative 1e-6; nan equal to nan): e.g. a learned policy that drives as the idle one
+    (its commands can differ from SUMO's own by rounding: q then differs by about 1e-8)."""
 
     def key(r: dict[str, Any]) -> tuple:
         return int(r["setting"]), int(r["seed"])
@@ -189,6 +190,6 @@ def same_rows(rows: list[dict[str, Any]], a: str, b: str,
     for k in shared:
         for m in metrics:
             x, y = float(ra[k].get(m, math.nan)), float(rb[k].get(m, math.nan))
-            if not ((math.isnan(x) and math.isnan(y)) or abs(x - y) <= 1e-6):
+            if not ((math.isnan(x) and math.isnan(y)) or abs(x - y) <= 1e-6 * max(1.0, abs(y))):
                 return False
     return True
