@@ -424,8 +424,8 @@ def write_trials(cfg: SearchConfig, out: Path, results) -> Path:
 
 
 def collect(out: str | os.PathLike) -> Path:
-    """trials.csv of a search from its saved Tune experiment, running nothing (after a search
-    was stopped, or crashed before writing it)."""
+    """trials.csv of a search from its saved Tune experiment, running no trial (after a search
+    was stopped, or crashed before writing it); references.csv too if it is missing."""
     from ray import tune
 
     out = Path(out).resolve()
@@ -436,6 +436,8 @@ def collect(out: str | os.PathLike) -> Path:
     exp = out / "tune" / cfg.name
     if not tune.Tuner.can_restore(str(exp)):
         raise ConfigError(f"{exp} holds no Tune experiment to collect")
+    if not (out / "references.csv").exists():  # e.g. removed to redo it with today's oracle
+        references(cfg, out)
     setup = {"search": asdict(cfg), "out": str(out)}
     tuner = tune.Tuner.restore(str(exp), tune.with_parameters(run_trial, setup=setup))
     return write_trials(cfg, out, tuner.get_results())
