@@ -264,9 +264,11 @@ def test_model_card_of_a_shipped_policy(tmp_path):
     shutil.copytree(ROOT / "train" / "policies" / "paper_1x1", bundle,
                     ignore=shutil.ignore_patterns("evaluation", "MODEL_CARD.md"))  # fmt: skip
     card = write_model_card(bundle, seeds=1, workers=2).read_text()
-    for needle in ("## Training", "total steps", "| DRL (this policy) |", "| shockwave |",
+    for needle in ("## Training", "total steps", "| DRL (this policy", "| shockwave |",
                    "| oracle |", "25 % or more better in", "collisions: 0"):  # fmt: skip
         assert needle in card, needle
+    # the shipped 1x1 policy drives as a human (its search found nothing better): the card says so
+    assert "every row equals idle's: it drives as a human" in card
     for other in ("paper_1x2", "paper_1x2_p025", "paper_1x2_2cav"):  # every shipped bundle
         load_bundle(ROOT / "train" / "policies" / other)
 
