@@ -857,10 +857,12 @@ def checkpoint(r: _Run) -> None:
 
 def finish(r: _Run, status: str, reason: str = "") -> Path | None:
     """Close the run: a last checkpoint (unless the weights may be half-updated), policy/ only
-    for a complete run, the workers stopped, run.json's status (with the reason of a failure)."""
+    for a complete run, run.json's status (with the reason of a failure), then the workers
+    stopped. run.json is written before the workers are closed: a Ray Tune trial's process may
+    be torn down soon after the trial is told to stop."""
     r.bar.close()
+    bundle = None
     try:
-        bundle = None
         # a failure inside the update may leave half-updated weights; a Ctrl-C cannot (it is
         # deferred to the update's end, _sigint_deferred)
         consistent = not (status == "failed" and r.phase == "update")
@@ -871,7 +873,6 @@ def finish(r: _Run, status: str, reason: str = "") -> Path | None:
             bundle = _export(r.model, r.path / "policy", r.tcfg, r.scfg, r.wall(), r.path,
                              {"command": r.meta["command"], "first_beats_shockwave_wall_s": r.first_beat})  # fmt: skip
     finally:
-        r.workers.close()
         r.meta.update(status=status, steps=r.model.num_timesteps, wall_s=round(r.wall(), 1),
                       first_beats_shockwave_wall_s=r.first_beat)  # fmt: skip
         if reason:
@@ -881,6 +882,7 @@ def finish(r: _Run, status: str, reason: str = "") -> Path | None:
                 "at_steps": r.model.num_timesteps,
             }
         _write_meta(r)
+        r.workers.close()
     return bundle
 
 

@@ -222,7 +222,20 @@ def run_trial(config: dict[str, Any], setup: dict[str, Any]) -> None:
     if run.exists():  # an unfinished trial of an interrupted search restarts from scratch
         shutil.rmtree(run)
     tcfg = trial_train_config(cfg, config, _trial_seed(config))
-    train(tcfg, run, progress=False, on_eval=lambda row: tune.report(_tune_metrics(row)))
+    last: list[dict[str, Any]] = []
+
+    def report(row: dict[str, Any]) -> None:
+        # The evaluation at the end of the budget is reported after train() has returned: Tune
+        # ends a trial that reached its budget at that report (sys.exit in tune.report) and may
+        # tear the process down while train() is still exporting policy/ and closing workers.
+        if int(row["steps"]) >= tcfg.total_steps:
+            last.append(row)
+        else:
+            tune.report(_tune_metrics(row))
+
+    train(tcfg, run, progress=False, on_eval=report)
+    if last:
+        tune.report(_tune_metrics(last[-1]))
 
 
 # --- the search ------------------------------------------------------------------------------

@@ -69,7 +69,11 @@ def test_step_functions_give_the_weights_of_the_single_train_function(tmp_path):
     #     --set checkpoint_every=4096 --set eval_seeds=1 --out RUN
     # (twice, same digest); this is the same run, in-process, after the split into steps.
     over = {"seed": 3, "total_steps": 8192, "eval_every": 4096, "checkpoint_every": 4096,
-            "eval_seeds": 1}  # fmt: skip
+            "eval_seeds": 1,
+            # train/configs/paper_1x2.yaml's values at that commit (the search changed them)
+            "ppo.n_epochs": 5, "ppo.learning_rate": 0.0003, "ppo.gae_lambda": 0.95,
+            "ppo.ent_coef": 0.0, "scenario_overrides.reward.nu1": 1.0,
+            "scenario_overrides.reward.nu2": 0.6, "scenario_overrides.reward.nu3": 1.0}  # fmt: skip
     tcfg = load_train_config(default_train_config_path("paper_1x2"), over)
     bundle = train(tcfg, tmp_path / "run", progress=False)
     got = digest(torch.load(bundle / "policy.pt", weights_only=True))
