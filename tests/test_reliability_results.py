@@ -133,8 +133,9 @@ def test_two_concurrent_evaluates_keep_every_row(tmp_path):
     assert any("shockwave" in o and "idle" in o for o in outs)  # the later one shows both
 
 
-def _sweep_args(out: Path) -> tuple[str, ...]:  # long enough to interrupt (20 settings x 5)
-    return ("evaluate", "--controllers", "idle", "--seeds", "5", "--workers", "2",
+def _sweep_args(out: Path) -> tuple[str, ...]:
+    # long enough to interrupt on an idle machine too (20 settings x 40 seeds: about 30 s)
+    return ("evaluate", "--controllers", "idle", "--seeds", "40", "--workers", "2",
             "--out", str(out))  # fmt: skip
 
 
@@ -143,7 +144,7 @@ def test_ctrl_c_keeps_the_rows_and_says_so(tmp_path):
     p = start_cli(*_sweep_args(tmp_path), log=log)
     csv_path = tmp_path / "paper_1x2" / "episodes.csv"
     wait_for(lambda: csv_path.exists() and len(children(p.pid)) >= 3, 120, "the workers")
-    time.sleep(4)  # some episodes done
+    time.sleep(2)  # some episodes done (the first rows land within a second or two)
     left = children(p.pid)  # two workers and multiprocessing's resource tracker
     os.killpg(p.pid, signal.SIGINT)  # what a terminal's Ctrl-C sends: the whole group
     p.communicate(timeout=60)
@@ -155,7 +156,7 @@ def test_ctrl_c_keeps_the_rows_and_says_so(tmp_path):
     kept = int(line[0].split("interrupted: ")[1].split()[0])
     m = json.loads((tmp_path / "paper_1x2" / "manifest.json").read_text())
     assert m["status"] == "incomplete" and m["rows_done"] == kept == len(read_rows(csv_path))
-    assert 0 < kept < 100
+    assert 0 < kept < 800
     wait_for(lambda: not any(alive(c) for c in left), 10, f"processes {left} to end")
 
 
