@@ -17,49 +17,13 @@ from pathlib import Path
 
 import pytest
 from conftest import ROOT
+from proctable import alive, children, in_session
 
 from marl_ems.config import load_scenario
 from marl_ems.policy import load_bundle
 from marl_ems.rollout_workers import RolloutWorkers, WorkerError
 
 pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
-
-
-def _stat(pid: int) -> list[str] | None:
-    """Fields of /proc/PID/stat after the command name (state, ppid, pgrp, session, ...);
-    None for a process that is gone."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except (FileNotFoundError, ProcessLookupError):
-        return None
-
-
-def alive(pid: int) -> bool:
-    st = _stat(pid)
-    return st is not None and st[0] not in ("Z", "X")  # a zombie runs nothing
-
-
-def children(pid: int) -> list[int]:
-    return [int(d.name) for d in Path("/proc").iterdir()
-            if d.name.isdigit() and (st := _stat(int(d.name))) and int(st[1]) == pid]  # fmt: skip
-
-
-def in_session(sid: int) -> list[str]:
-    """Living processes of session ``sid``, as 'pid command line'."""
-    out = []
-    for d in Path("/proc").iterdir():
-        if (
-            d.name.isdigit()
-            and (st := _stat(int(d.name)))
-            and int(st[3]) == sid
-            and alive(int(d.name))
-        ):
-            try:
-                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            except OSError:
-                cmd = "?"
-            out.append(f"{d.name} {cmd}")
-    return out
 
 
 @pytest.fixture(scope="module")

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 from conftest import ROOT
+from proctable import alive, descendants
 
 from marl_ems.errors import MarlEmsWarning
 from marl_ems.evaluate import ResultsError, evaluate, read_rows
@@ -30,33 +31,6 @@ def start_cli(*args: str, log: Path) -> subprocess.Popen:
         [sys.executable, "-m", "marl_ems.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
         stderr=open(log, "w"), text=True, start_new_session=True,  # noqa: SIM115
     )  # fmt: skip
-
-
-def children(pid: int) -> list[int]:
-    """Every live descendant of ``pid`` (from /proc: ppid is field 4 of /proc/N/stat)."""
-    kids: dict[int, list[int]] = {}
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if fields[0] != "Z":
-                kids.setdefault(int(fields[1]), []).append(int(d.name))
-    out, todo = [], [pid]
-    while todo:
-        for k in kids.get(todo.pop(), []):
-            out.append(k)
-            todo.append(k)
-    return out
-
-
-def alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
 
 
 def wait_for(cond, timeout: float, what: str) -> None:
@@ -143,9 +117,9 @@ def test_ctrl_c_keeps_the_rows_and_says_so(tmp_path):
     log = tmp_path / "err"
     p = start_cli(*_sweep_args(tmp_path), log=log)
     csv_path = tmp_path / "paper_1x2" / "episodes.csv"
-    wait_for(lambda: csv_path.exists() and len(children(p.pid)) >= 3, 120, "the workers")
+    wait_for(lambda: csv_path.exists() and len(descendants(p.pid)) >= 3, 120, "the workers")
     time.sleep(2)  # some episodes done (the first rows land within a second or two)
-    left = children(p.pid)  # two workers and multiprocessing's resource tracker
+    left = descendants(p.pid)  # two workers and multiprocessing's resource tracker
     os.killpg(p.pid, signal.SIGINT)  # what a terminal's Ctrl-C sends: the whole group
     p.communicate(timeout=60)
     err = log.read_text()
@@ -162,9 +136,9 @@ def test_ctrl_c_keeps_the_rows_and_says_so(tmp_path):
 
 def test_a_killed_evaluate_leaves_no_worker_or_sumo(tmp_path):
     p = start_cli(*_sweep_args(tmp_path), log=tmp_path / "err")
-    wait_for(lambda: len(children(p.pid)) >= 3, 120, "the workers")
+    wait_for(lambda: len(descendants(p.pid)) >= 3, 120, "the workers")
     time.sleep(2)  # the workers are stepping SUMO
-    left = children(p.pid)
+    left = descendants(p.pid)
     os.kill(p.pid, signal.SIGKILL)
     p.wait(timeout=10)
     wait_for(lambda: not any(alive(c) for c in left), 10, f"processes {left} to end")

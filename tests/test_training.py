@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import ROOT
+from proctable import in_group
 
 from marl_ems.policy import BundleError, LearnedController, export_bundle, load_bundle
 from marl_ems.training import (
@@ -108,18 +109,6 @@ def test_same_seed_same_weights(tmp_path):
     assert not all(torch.equal(ta[k], tc[k]) for k in ta)
 
 
-def _procs_in_group(pgid: int) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                if os.getpgid(int(d.name)) == pgid:
-                    out.append(int(d.name))
-            except ProcessLookupError:
-                pass
-    return out
-
-
 def test_ctrl_c_saves_then_resume_finishes(tmp_path):
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "marl_ems.cli", "train", "--scenario", "paper_1x1",
@@ -136,9 +125,9 @@ def test_ctrl_c_saves_then_resume_finishes(tmp_path):
     assert proc.returncode == 130, err
     assert "resume with" in err
     deadline = time.time() + 10  # exiting children may take a moment to be reaped
-    while _procs_in_group(proc.pid) and time.time() < deadline:
+    while in_group(proc.pid) and time.time() < deadline:
         time.sleep(0.2)
-    assert _procs_in_group(proc.pid) == []  # no worker (and no SUMO) left behind
+    assert in_group(proc.pid) == []  # no worker (and no SUMO) left behind
     meta = json.loads((run / "run.json").read_text())
     assert meta["status"] == "interrupted"
     saved = sorted((run / "checkpoints").glob("*.pt"))

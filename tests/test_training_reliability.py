@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from proctable import children
 
 from marl_ems.training import (
     CheckpointError,
@@ -148,19 +149,6 @@ def test_wall_time_checkpoints(tmp_path):
     assert steps == [1024, 2048, 3072, 4096]  # every rollout (2 workers x 512), and the last
 
 
-def _children(pid: int) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                stat = (d / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                out.append(int(d.name))
-    return out
-
-
 def test_a_killed_worker_fails_the_run_without_a_final_policy_and_resume_continues(tmp_path):
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "marl_ems.cli", "train", "--scenario", "paper_1x1",
@@ -172,7 +160,7 @@ def test_a_killed_worker_fails_the_run_without_a_final_policy_and_resume_continu
     while not list((run / "checkpoints").glob("*.sha256")) and time.time() < deadline:
         time.sleep(0.2)
     workers = [
-        c for c in _children(proc.pid) if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()
+        c for c in children(proc.pid) if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()
     ]
     assert len(workers) >= 2, workers
     os.kill(workers[0], signal.SIGKILL)
