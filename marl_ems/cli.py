@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import os
 import sys
@@ -73,7 +74,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import time
 
-    from marl_ems.evaluate import evaluate, evaluate_penetration, sweep_summary
+    from marl_ems.evaluate import backend_session, sweep_summary
 
     record: str | list[int] = args.record
     if args.record not in ("none", "all"):
@@ -85,24 +86,47 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             ) from None
     t = time.perf_counter()
     kwargs = dict(grid=args.grid, seeds=args.seeds, workers=args.workers, out=args.out,
-                  record=record, overrides=_overrides(args.set), strict=args.strict)  # fmt: skip
+                  record=record, overrides=_overrides(args.set), strict=args.strict,
+                  backend=args.backend, address=args.address)  # fmt: skip
     controllers = args.controllers.split(",")
+    with backend_session(args.backend, args.address, args.workers):  # Ray starts once
+        paths = _evaluate_scenarios(args, controllers, kwargs)
+    for path in paths:
+        print(f"{path}  ({path.parent / 'manifest.json'})")
+        print(sweep_summary(path))
+    print(f"wall {time.perf_counter() - t:.1f} s")
+    return 0
+
+
+def _evaluate_scenarios(args: argparse.Namespace, controllers: list[str], kwargs: dict) -> list:
+    from marl_ems.evaluate import evaluate, evaluate_penetration
+
+    paths = []
     for scenario in args.scenario.split(","):
         if args.penetration:
             try:
                 rates = [finite_float(v) for v in args.penetration.split(",")]
             except argparse.ArgumentTypeError as e:
                 raise ValueError(f"--penetration: {e}") from None
-            paths = evaluate_penetration(
+            paths += evaluate_penetration(
                 scenario, controllers, rates, max_cavs=args.max_cavs, **kwargs
             )
         else:
-            paths = [evaluate(scenario, controllers, **kwargs)]
-        for path in paths:
-            print(f"{path}  ({path.parent / 'manifest.json'})")
-            print(sweep_summary(path))
-    print(f"wall {time.perf_counter() - t:.1f} s")
-    return 0
+            paths.append(evaluate(scenario, controllers, **kwargs))
+    return paths
+
+
+def _run_backend(run: str, asked: str) -> str:
+    """The backend a run folder was trained with (run.json's ``backend``; sb3 before it was
+    recorded): --resume continues with it whatever --backend says."""
+    import json
+    from pathlib import Path
+
+    try:
+        meta = json.loads((Path(run) / "run.json").read_text())
+    except (OSError, ValueError):
+        return asked  # train() names what is wrong with the folder
+    return str(meta.get("backend", "sb3")) if isinstance(meta, dict) else asked
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -115,6 +139,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         train,
     )
 
+    backend = args.backend
+    if args.resume:
+        backend = _run_backend(args.resume, args.backend)
+    if backend == "rllib":
+        from marl_ems.rllib_train import train_rllib as train  # noqa: F811 - same signature
+
+        train = functools.partial(train, address=args.address)
     if args.resume:
         try:
             bundle = train(None, args.resume, resume=True)
@@ -153,7 +184,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from marl_ems.analysis.report import reproduce
 
     t = time.perf_counter()
-    path = reproduce(quick=args.quick, out=args.out, results=args.results, workers=args.workers)
+    path = reproduce(quick=args.quick, out=args.out, results=args.results, workers=args.workers,
+                     backend=args.backend, address=args.address)  # fmt: skip
     print(f"report: {path} and {path.with_suffix('.html')}")
     print(f"wall time {time.perf_counter() - t:.1f} s")
     return 0
@@ -214,13 +246,27 @@ def cmd_bench(args: argparse.Namespace) -> int:
         bench_train(args.scenario, steps=args.steps, workers=args.workers,
                     overrides=_overrides(args.set))  # fmt: skip
     elif args.sweep:
-        bench_sweep(args.scenario, seeds=args.seeds, workers=args.workers)
+        bench_sweep(args.scenario, seeds=args.seeds, workers=args.workers, backend=args.backend,
+                    address=args.address)  # fmt: skip
+    elif args.backend != "local" or args.address:
+        raise ValueError("--backend and --address go with bench --sweep")
     else:
         bench_env(args.scenario, episodes=args.episodes)
     return 0
 
 
 STRICT_HELP = "refuse a policy trained on another scenario (default: warn)"
+
+
+BACKEND_HELP = ("local: a pool of --workers processes, one SUMO each; ray: a Ray task per "
+                "episode (the [ray] extra)")  # fmt: skip
+
+
+def _add_backend(parser: argparse.ArgumentParser, help: str = BACKEND_HELP) -> None:
+    parser.add_argument("--backend", choices=("local", "ray"), default="local", help=help)
+    parser.add_argument("--address", default=None,
+                        help="with --backend ray: Ray cluster (auto | HOST:PORT); default: a "
+                        "local Ray with --workers CPUs")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -262,6 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument("--max-cavs", type=int, default=64, help="agent slots with --penetration")
     e.add_argument("--strict", action="store_true", help=STRICT_HELP)
+    _add_backend(e)
     e.set_defaults(func=cmd_evaluate)
 
     t = sub.add_parser("train", help="shared-policy PPO over the CAV slots")
@@ -276,6 +323,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--resume", default=None, metavar="RUN", help="continue runs/NAME from its last checkpoint"
     )
+    t.add_argument("--backend", choices=("sb3", "rllib"), default="sb3",
+                   help="sb3: the project's rollout workers and SB3's PPO update; rllib: RLlib "
+                   "PPO (new API stack) with policy mapping by agent kind (the [ray] extra)")  # fmt: skip
+    t.add_argument("--address", default=None,
+                   help="with --backend rllib: Ray cluster (auto | HOST:PORT); default: local")  # fmt: skip
     t.add_argument(
         "--set",
         action="append",
@@ -305,6 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default="report")
     rp.add_argument("--results", default="results")
     rp.add_argument("--workers", type=int, default=2)
+    _add_backend(rp)
     rp.set_defaults(func=cmd_reproduce)
 
     cd = sub.add_parser("card", help="evaluate a policy bundle and write its MODEL_CARD.md")
@@ -347,6 +400,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--workers", type=int, default=2, help="with --sweep, --train or --soak")
     b.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="with --train: override a training key (ppo.overlap_update=true)")  # fmt: skip
+    _add_backend(b, "with --sweep: ray times the sweep on the local pool and then on Ray "
+                 "(same --workers) and prints Ray's overhead per episode")  # fmt: skip
     b.set_defaults(func=cmd_bench)
     return p
 

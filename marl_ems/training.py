@@ -79,6 +79,28 @@ class PPOConfig:
 
 
 @dataclass(frozen=True)
+class RllibConfig:
+    """What only ``marl-ems train --backend rllib`` reads (RLlib PPO, new API stack). The PPO
+    settings come from ``ppo:`` (translated key by key: marl_ems.rllib_train.ppo_settings)."""
+
+    # Ray actors, one SUMO each, that sample; 0: sampling in the driver process
+    num_env_runners: int = field(default=1, metadata=_rng(0, 256))
+    # sub-envs per env runner: libsumo runs one simulation per process, so more than 1 needs
+    # env_backend traci (slower per step, marl-ems bench)
+    envs_per_env_runner: int = field(default=1, metadata=_rng(1, 64))
+    env_backend: Literal["libsumo", "traci"] = "libsumo"
+    # agent-name prefix -> policy: every agent whose name starts with the prefix is served by
+    # that policy (one shared policy per agent kind)
+    policy_mapping: dict[str, str] = field(default_factory=lambda: {"cav_": "cav", "tls_": "tls"})
+    # RLlib clips the value loss at this (0: no clipping, as stable-baselines3's default)
+    vf_clip_param: float = field(default=0.0, metadata=_rng(0.0, 10**9))
+    # RLlib's KL penalty (adaptive coefficient towards kl_target); off as in SB3's PPO
+    use_kl_loss: bool = False
+    kl_coeff: float = field(default=0.2, metadata=_rng(0.0, 100.0))
+    kl_target: float = field(default=0.01, metadata=_rng(0.0, 10.0, lo_open=True))
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     scenario: str = "paper_1x2"
     # Scenario overrides for training, e.g. start.x_a / start.d ranges sampled per episode.
@@ -108,6 +130,7 @@ class TrainConfig:
     # paper: EMS kept (within the tolerance of shockwave), then CAV travel time; penetration
     # (several CAVs): EMS travel time, humans' travel time no worse than under shockwave
     selection: Literal["paper", "penetration"] = "paper"
+    rllib: RllibConfig = field(default_factory=RllibConfig)
 
 
 def load_train_config(

@@ -1,0 +1,796 @@
+"""``marl-ems train --backend rllib``: RLlib PPO (new API stack) with one policy per agent kind.
+
+The same training YAML as the SB3 path (``ppo:`` translated key by key, ``rllib:`` for what only
+RLlib has), the same run folder (run.json, progress.csv, evals.csv, best/, policy/) and the same
+bundles: the RLModule has stable-baselines3's MlpPolicy layout (separate tanh MLPs for policy
+and value, a linear head each, a state-independent log-std), so its weights export under SB3's
+names and ``rl:RUN/policy`` evaluates exactly like an SB3-trained policy.
+
+* Agents map to policies by name prefix (``rllib.policy_mapping``: every ``cav_*`` -> ``cav``,
+  every ``tls_*`` -> ``tls``); ``policy/`` is the ``cav`` policy's bundle, ``policy_<id>/`` any
+  other's.
+* Env runners are Ray actors with one SUMO each (libsumo runs one simulation per process: more
+  than one sub-env per runner is refused unless ``rllib.env_backend: traci``). The env runner
+  with index i resets its first episode with seed ``seed + i`` (RLlib's rule); later episodes
+  draw their SUMO seeds from the env's own seeded RNG, as in the SB3 path.
+* ``ppo.normalize_reward``: each env runner divides its rewards by the running std of the
+  discounted return (the SB3 path's scaling, kept per env runner, not saved in checkpoints).
+* Checkpoints are RLlib's (``Algorithm.save_to_path``), written to a temp folder and renamed,
+  with a SHA256SUMS over their files checked before ``--resume`` restores one.
+* Ctrl-C during an iteration is deferred to its end (then a checkpoint, status ``interrupted``).
+
+Ray is imported only here (and in marl_ems.tune / marl_ems.evaluate_ray).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from marl_ems.config import ConfigError, ScenarioConfig, load_scenario
+from marl_ems.evaluate import atomic_write_text, umask_mode
+from marl_ems.policy import file_sha256
+from marl_ems.training import (
+    RESUME_NOTE,
+    CheckpointError,
+    CsvLog,
+    RunComplete,
+    TrainConfig,
+    TrainingFailed,
+    _bundle_meta,
+    _held_out_means,
+    _is_user_error,
+    _references,
+    _sigint_deferred,
+    load_train_config_from_dict,
+    non_finite_tensors,
+    selection_beats,
+    selection_score,
+)
+from marl_ems.versions import command_line, provenance
+
+CKPT_STATE = "marl_ems_state.json"  # the project's part of an RLlib checkpoint
+
+# SB3 MlpPolicy names of the RLModule's parameters (the bundle's layout)
+_SB3_NAMES = (
+    ("encoder.actor_encoder.net.mlp.", "mlp_extractor.policy_net."),
+    ("encoder.critic_encoder.net.mlp.", "mlp_extractor.value_net."),
+    ("pi.net.mlp.0.", "action_net."),
+    ("vf.net.mlp.0.", "value_net."),
+)
+
+
+# --- the training config, translated ---------------------------------------------------------
+
+
+def ppo_settings(tcfg: TrainConfig, num_agents: int) -> dict[str, Any]:
+    """RLlib PPOConfig.training() keywords from the ``ppo:`` section. The SB3 path's rollout is
+    ``n_steps`` per CAV row per worker, so a train batch is n_steps x agents x env runners (in
+    agent steps, which RLlib counts here as the SB3 path counts CAV rows). Settings RLlib has no
+    equivalent of are refused rather than silently dropped."""
+    p, r = tcfg.ppo, tcfg.rllib
+    for key, value, default in (
+        ("ppo.mask_inactive", p.mask_inactive, False),
+        ("ppo.overlap_update", p.overlap_update, False),
+        ("ppo.target_kl", p.target_kl, 0.0),
+    ):
+        if value != default:
+            raise ConfigError(
+                f"{key}: {value!r} has no RLlib equivalent (--backend rllib); set it to "
+                f"{default!r} or train with --backend sb3"
+            )
+    samplers = max(1, r.num_env_runners) * r.envs_per_env_runner
+    return {
+        "lr": p.learning_rate,
+        "gamma": p.gamma,
+        "lambda_": p.gae_lambda,
+        "clip_param": p.clip_range,
+        "entropy_coeff": p.ent_coef,
+        "vf_loss_coeff": p.vf_coef,
+        "vf_clip_param": r.vf_clip_param or math.inf,
+        "grad_clip": p.max_grad_norm,
+        "grad_clip_by": "global_norm",  # SB3's clip_grad_norm_
+        "num_epochs": p.n_epochs,
+        "minibatch_size": p.batch_size,
+        "train_batch_size_per_learner": p.n_steps * num_agents * samplers,
+        "use_kl_loss": r.use_kl_loss,
+        "kl_coeff": r.kl_coeff,
+        "kl_target": r.kl_target,
+    }
+
+
+def policy_for(agent: str, mapping: dict[str, str]) -> str:
+    """The policy of an agent: the mapping's longest prefix that the name starts with."""
+    best = ""
+    for prefix in mapping:
+        if agent.startswith(prefix) and len(prefix) >= len(best):
+            best = prefix
+    if not best and "" not in mapping:
+        raise ConfigError(
+            f"rllib.policy_mapping: agent '{agent}' matches no prefix of {sorted(mapping)}"
+        )
+    return mapping[best]
+
+
+def check_rllib_config(tcfg: TrainConfig, agents: list[str]) -> dict[str, str]:
+    """{agent: policy id} after checking what RLlib and libsumo allow."""
+    r = tcfg.rllib
+    if r.envs_per_env_runner > 1 and r.env_backend == "libsumo":
+        raise ConfigError(
+            f"rllib.envs_per_env_runner: {r.envs_per_env_runner} sub-envs in one env runner "
+            "need rllib.env_backend: traci (libsumo runs one simulation per process); or raise "
+            "rllib.num_env_runners instead"
+        )
+    for k, v in r.policy_mapping.items():
+        if not isinstance(k, str) or not isinstance(v, str) or not v:
+            raise ConfigError(f"rllib.policy_mapping: {k!r}: {v!r} must map a name prefix to a "
+                              "policy id (strings)")  # fmt: skip
+    return {a: policy_for(a, r.policy_mapping) for a in agents}
+
+
+# --- the env, as RLlib takes it ------------------------------------------------------------
+
+
+class _ReturnScale:
+    """The SB3 path's reward scaling for one env runner: rewards / running std of the
+    discounted return (per agent row, statistics pooled), clipped to +-10."""
+
+    def __init__(self, gamma: float, clip: float = 10.0, eps: float = 1e-8):
+        self.gamma, self.clip, self.eps = gamma, clip, eps
+        self.count, self.mean, self.m2 = 1e-4, 0.0, 1e-4  # RunningMeanStd's start (var 1)
+        self.ret: dict[str, float] = {}
+
+    def new_episode(self) -> None:
+        self.ret.clear()
+
+    def __call__(self, rewards: dict[str, float]) -> dict[str, float]:
+        for a, r in rewards.items():
+            g = self.ret.get(a, 0.0) * self.gamma + r
+            self.ret[a] = g
+            # one-sample merge into (count, mean, M2), as RunningMeanStd's batch update
+            self.count += 1.0
+            delta = g - self.mean
+            self.mean += delta / self.count
+            self.m2 += delta * (g - self.mean)
+        std = math.sqrt(self.m2 / self.count + self.eps)
+        c = self.clip
+        return {a: min(c, max(-c, r / std)) for a, r in rewards.items()}
+
+
+def _env_class():
+    """The MultiAgentEnv class (defined on first use: RLlib is imported only here)."""
+    from ray.rllib.env.multi_agent_env import MultiAgentEnv
+
+    class CorridorMultiAgentEnv(MultiAgentEnv):
+        """``EmsCorridorEnv`` as an RLlib MultiAgentEnv, without PettingZoo's wrapper: SUMO
+        starts at the first reset (RLlib's seeded one), not when the env is built; every agent
+        slot is in every step (inactive slots carry zero observations, as in the SB3 path)."""
+
+        def __init__(self, config: dict[str, Any] | None = None):
+            super().__init__()
+            from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+
+            config = dict(config or {})
+            self.env = EmsCorridorEnv(config["scenario"], backend=config.get("backend", "libsumo"))
+            self.possible_agents = list(self.env.possible_agents)
+            self.agents = list(self.possible_agents)
+            self.observation_spaces = {a: self.env.observation_space(a) for a in self.agents}
+            self.action_spaces = {a: self.env.action_space(a) for a in self.agents}
+            gamma = config.get("normalize_gamma")
+            self._scale = _ReturnScale(gamma) if gamma is not None else None
+            self._raw = 0.0
+            self.last_summary: dict[str, Any] | None = None
+
+        def reset(self, *, seed: int | None = None, options: dict | None = None):
+            obs, infos = self.env.reset(seed=seed, options=options)
+            self.agents = list(self.possible_agents)
+            self._raw = 0.0
+            if self._scale is not None:
+                self._scale.new_episode()
+            return obs, infos
+
+        def step(self, actions: dict[str, Any]):
+            obs, rew, term, trunc, infos = self.env.step(actions)
+            self._raw += sum(rew.values())
+            if self._scale is not None:
+                rew = self._scale(rew)
+            done = not self.env.agents
+            term = dict(term)
+            trunc = dict(trunc)
+            term["__all__"] = done and any(term.values())
+            trunc["__all__"] = done and not term["__all__"]
+            if done:
+                first = self.possible_agents[0]
+                self.last_summary = {
+                    "r": self._raw / len(self.possible_agents),
+                    **infos[first].get("episode_summary", {}),
+                }
+            return obs, rew, term, trunc, infos
+
+        def close(self) -> None:
+            self.env.close()
+
+    return CorridorMultiAgentEnv
+
+
+def _callbacks_class():
+    from ray.rllib.callbacks.callbacks import RLlibCallback
+
+    class CorridorMetrics(RLlibCallback):
+        """Episode facts (the project's progress columns) into RLlib's metrics, per iteration."""
+
+        def on_episode_end(self, *, episode, env_runner=None, metrics_logger=None, env=None,
+                           env_index=0, rl_module=None, **kwargs) -> None:  # fmt: skip
+            if metrics_logger is None or env is None:
+                return
+            summary = env.envs[env_index].unwrapped.last_summary or {}
+            for key in ("r", "T_ev", "T_cav", "q", "collisions"):
+                v = summary.get(key)
+                if isinstance(v, int | float) and not (isinstance(v, float) and math.isnan(v)):
+                    metrics_logger.log_value(("marl_ems", key), float(v), reduce="mean",
+                                             window=10**6)  # fmt: skip
+            metrics_logger.log_value(("marl_ems", "episodes"), 1, reduce="sum")
+
+    return CorridorMetrics
+
+
+def _module_class():
+    """The PPO RLModule with SB3's layout and a lean sampling forward pass."""
+    import torch
+    from ray.rllib.algorithms.ppo.torch.default_ppo_torch_rl_module import (
+        DefaultPPOTorchRLModule,
+    )
+    from ray.rllib.core.columns import Columns
+
+    class CorridorPPOModule(DefaultPPOTorchRLModule):
+        """RLlib's default PPO module (``free_log_std``, separate encoders: SB3's MlpPolicy),
+        whose sampling pass calls the actor MLP and the head directly. RLlib's generic pass
+        switches the module to eval() and back at every step and maps its encoder over a
+        nested dict; this network has no dropout or batch norm, so the mode changes nothing."""
+
+        def setup(self) -> None:
+            super().setup()
+            init = float(self.model_config.get("log_std_init", 0.0))
+            with torch.no_grad():
+                self.pi.log_std.fill_(init)
+
+        def _lean(self, batch: dict[str, Any], **kwargs: Any) -> dict[str, Any]:
+            with torch.no_grad():
+                mean = self.pi.net.mlp(self.encoder.actor_encoder.net.mlp(batch[Columns.OBS]))
+                clip = self.pi.log_std_clip_param_const
+                log_std = torch.clamp(self.pi.log_std, -clip, clip).expand_as(mean)
+                return {Columns.ACTION_DIST_INPUTS: torch.cat([mean, log_std], dim=-1)}
+
+        def forward_exploration(self, batch: dict[str, Any], **kwargs: Any) -> dict[str, Any]:
+            return self._lean(batch)
+
+        def forward_inference(self, batch: dict[str, Any], **kwargs: Any) -> dict[str, Any]:
+            return self._lean(batch)
+
+    return CorridorPPOModule
+
+
+# --- the algorithm -----------------------------------------------------------------------
+
+
+def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int):
+    """The RLlib PPOConfig of a run (new API stack)."""
+    from ray.rllib.algorithms.ppo import PPOConfig
+    from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
+    from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
+    from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+
+    from marl_ems.start_state import cav_id
+
+    r = tcfg.rllib
+    agents = [cav_id(i) for i in range(scfg.agents.num_cavs)]
+    mapping = check_rllib_config(tcfg, agents)
+    policies = sorted(set(mapping.values()))
+    model = DefaultModelConfig(
+        fcnet_hiddens=list(tcfg.ppo.net_arch),
+        fcnet_activation="tanh",
+        vf_share_layers=False,
+        head_fcnet_hiddens=[],
+        free_log_std=True,
+    )
+    module_cls = _module_class()
+    specs = {
+        pid: RLModuleSpec(
+            module_class=module_cls,
+            model_config={**asdict(model), "log_std_init": tcfg.ppo.log_std_init},
+        )
+        for pid in policies
+    }
+    prefixes = dict(r.policy_mapping)
+
+    def mapping_fn(agent_id: str, episode: Any = None, **kwargs: Any) -> str:
+        return policy_for(agent_id, prefixes)
+
+    env_config = {
+        "scenario": scfg,
+        "backend": r.env_backend,
+        "normalize_gamma": tcfg.ppo.gamma if tcfg.ppo.normalize_reward else None,
+    }
+    return (
+        PPOConfig()
+        .environment(_env_class(), env_config=env_config, disable_env_checking=True)
+        .framework("torch", torch_compile_learner=False)
+        .multi_agent(
+            policies=set(policies), policy_mapping_fn=mapping_fn, policies_to_train=policies
+        )  # fmt: skip
+        .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs=specs))
+        .env_runners(
+            num_env_runners=r.num_env_runners,
+            num_envs_per_env_runner=r.envs_per_env_runner,
+            num_cpus_per_env_runner=1,
+            rollout_fragment_length="auto",
+            batch_mode="truncate_episodes",
+        )
+        .learners(num_learners=0)  # the update in the driver, as the SB3 path's
+        .training(**ppo_settings(tcfg, len(agents)))
+        .multi_agent(count_steps_by="agent_steps")
+        .callbacks(_callbacks_class())
+        .fault_tolerance(restart_failed_env_runners=False)
+        .reporting(metrics_num_episodes_for_smoothing=1)
+        .debugging(seed=seed, log_level="ERROR")
+    )
+
+
+def sb3_state_dict(module_state: dict[str, Any]) -> dict[str, Any]:
+    """An RLModule's weights under SB3 MlpPolicy's names (the bundle layout); buffers that are
+    constants of RLlib's heads are left out."""
+    out: dict[str, Any] = {}
+    for k, v in module_state.items():
+        if k == "pi.log_std":
+            out["log_std"] = v
+            continue
+        for src, dst in _SB3_NAMES:
+            if k.startswith(src):
+                out[dst + k[len(src) :]] = v
+                break
+    return out
+
+
+# --- the run -----------------------------------------------------------------------------
+
+
+@dataclass
+class _RllibRun:
+    path: Path
+    tcfg: TrainConfig
+    scfg: ScenarioConfig
+    meta: dict[str, Any]
+    algo: Any
+    policies: list[str]
+    progress_log: CsvLog
+    eval_log: CsvLog
+    bar: Any
+    started_ray: bool
+    steps: int = 0
+    iteration: int = 0
+    wall_before: float = 0.0
+    t0: float = 0.0
+    best_score: float = math.inf
+    first_beat: float | None = None
+    next_ckpt: float = math.inf
+    next_eval: float = math.inf
+    next_ckpt_wall: float = math.inf
+    refs: dict[str, dict[str, float]] = field(default_factory=dict)
+    phase: str = "set-up"
+
+    def wall(self) -> float:
+        return self.wall_before + time.perf_counter() - self.t0
+
+    def state(self) -> dict[str, Any]:
+        return {"steps": self.steps, "iteration": self.iteration, "wall_s": self.wall(),
+                "best_score": self.best_score, "first_beat_wall_s": self.first_beat}  # fmt: skip
+
+    def module_state(self, pid: str) -> dict[str, Any]:
+        return self.algo.get_module(pid).state_dict()
+
+
+def _ckpt_dir(run: Path) -> Path:
+    return run / "checkpoints"
+
+
+def latest_checkpoint(run: Path) -> Path:
+    ckpts = sorted(p for p in _ckpt_dir(run).glob("iter_*") if p.is_dir())
+    if not ckpts:
+        raise CheckpointError(f"{run} has no RLlib checkpoint (checkpoints/iter_*) to resume")
+    return ckpts[-1]
+
+
+def _tree_sums(folder: Path) -> str:
+    lines = []
+    for p in sorted(q for q in folder.rglob("*") if q.is_file() and q.name != "SHA256SUMS"):
+        lines.append(f"{file_sha256(p)}  {p.relative_to(folder).as_posix()}\n")
+    return "".join(lines)
+
+
+def save_checkpoint(r: _RllibRun) -> Path:
+    """RLlib's checkpoint of the algorithm, the project's state beside it and a SHA256SUMS,
+    written into a temp folder that is renamed into place; the oldest beyond keep removed."""
+    ckdir = _ckpt_dir(r.path)
+    ckdir.mkdir(parents=True, exist_ok=True)
+    final = ckdir / f"iter_{r.steps:012d}"
+    tmp = Path(tempfile.mkdtemp(prefix=".iter.", dir=ckdir))
+    try:
+        os.chmod(tmp, umask_mode(directory=True))
+        r.algo.save_to_path(str(tmp))
+        atomic_write_text(tmp / CKPT_STATE, json.dumps(r.state(), indent=1) + "\n")
+        atomic_write_text(tmp / "SHA256SUMS", _tree_sums(tmp))
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    for old in sorted(p for p in ckdir.glob("iter_*") if p.is_dir())[: -r.tcfg.keep_checkpoints]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def check_checkpoint(path: Path) -> dict[str, Any]:
+    """The project's state of an RLlib checkpoint after checking every file's SHA-256
+    (CheckpointError naming the first bad file)."""
+    sums = path / "SHA256SUMS"
+    if not sums.exists():
+        raise CheckpointError(f"{path}: no SHA256SUMS (not a complete checkpoint)")
+    listed = {}
+    for i, line in enumerate(sums.read_text().splitlines(), 1):
+        digest, sep, name = line.partition("  ")
+        if not sep or len(digest) != 64:
+            raise CheckpointError(f"{sums}: line {i} is not '<sha256>  <file>' (corrupt)")
+        listed[name] = digest
+    for name, digest in listed.items():
+        f = path / name
+        if not f.is_file():
+            raise CheckpointError(f"{path}: {name} is missing")
+        if file_sha256(f) != digest:
+            raise CheckpointError(f"{f} does not match its SHA-256 (truncated or altered)")
+    if CKPT_STATE not in listed:
+        raise CheckpointError(f"{path}: {CKPT_STATE} is missing")
+    return json.loads((path / CKPT_STATE).read_text())
+
+
+def _write_meta(r: _RllibRun) -> None:
+    atomic_write_text(
+        r.path / "run.json", json.dumps(r.meta, indent=1, sort_keys=True, default=str) + "\n"
+    )
+
+
+def _init_ray(address: str | None, num_env_runners: int) -> bool:
+    """Connect to ``address`` or start a local Ray (with a CPU per env runner and one for the
+    driver); True if this call started it."""
+    import ray
+
+    if ray.is_initialized():
+        return False
+    kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
+                              "configure_logging": False}  # fmt: skip
+    if address:
+        kwargs["address"] = address
+    else:
+        kwargs["num_cpus"] = max(num_env_runners, 1) + 1
+    try:
+        ray.init(**kwargs)
+    except (ConnectionError, RuntimeError, ValueError) as e:
+        raise ValueError(f"cannot start or reach Ray at {address or 'local'}: {e}") from None
+    return True
+
+
+def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
+           address: str | None) -> _RllibRun:  # fmt: skip
+    """Run folder and run.json, Ray, the algorithm (new, or restored from the last checkpoint),
+    logs and the progress bar."""
+    import csv
+
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise ValueError("--backend rllib needs Ray: pip install -e '.[ray]'") from None
+    state: dict[str, Any] | None = None
+    ckpt: Path | None = None
+    if resume:
+        meta = json.loads((run / "run.json").read_text())
+        if meta.get("backend") != "rllib":
+            raise CheckpointError(f"{run} was not trained with --backend rllib")
+        tcfg = load_train_config_from_dict(meta["train_config"])
+        # a run stopped before its first checkpoint starts over (with its own config)
+        has = any(p.is_dir() for p in _ckpt_dir(run).glob("iter_*"))
+        ckpt = latest_checkpoint(run) if has else None
+        state = check_checkpoint(ckpt) if ckpt is not None else None
+        meta.setdefault("resumes", []).append(
+            {"from_checkpoint": ckpt.name if ckpt else None,
+             "at_steps": state["steps"] if state else 0,
+             "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "command": command_line()}
+        )  # fmt: skip
+        meta["resumed"] = True
+    else:
+        assert tcfg is not None
+        if (run / "run.json").exists():
+            raise ValueError(
+                f"{run} already holds a run: pass --resume {run} or choose another --out"
+            )
+        meta = {"train_config": asdict(tcfg), "resumed": False, "command": command_line()}
+    scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
+    from marl_ems.start_state import cav_id
+
+    agents = [cav_id(i) for i in range(scfg.agents.num_cavs)]
+    mapping = check_rllib_config(tcfg, agents)
+    ppo_settings(tcfg, len(agents))  # refuse untranslatable settings before Ray starts
+    seed = tcfg.seed + 7919 * len(meta.get("resumes", []))
+    meta.update(scenario_config=scfg.to_dict(), **provenance(), status="running", backend="rllib")
+    meta.pop("failure", None)
+    meta["policy_mapping"] = mapping
+    meta["seeds"] = {
+        "rllib_seed": seed,
+        "env_runner_first_reset": "rllib_seed + env runner index (RLlib), later episodes from "
+        "the env's own seeded RNG",
+        "learner_torch_numpy_python": "rllib_seed (RLlib seeds the driver's learner)",
+    }
+    meta["resume_exact"] = False
+    meta["resume_note"] = RESUME_NOTE.replace("the trainer's torch/numpy/python RNGs, ", "") + (
+        "; with --backend rllib: RLlib's checkpoint (modules, optimizer, counters); the env "
+        "runners' reward scaling starts over"
+    )
+    run.mkdir(parents=True, exist_ok=True)
+    started = _init_ray(address, tcfg.rllib.num_env_runners)
+    try:
+        import ray
+
+        meta["ray"] = {"address": address or "local",
+                       "cluster_cpus": ray.cluster_resources().get("CPU")}  # fmt: skip
+        atomic_write_text(
+            run / "run.json", json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n"
+        )
+        algo = algorithm_config(tcfg, scfg, seed).build_algo()
+        if ckpt is not None:
+            algo.restore_from_path(str(ckpt))
+    except BaseException:
+        if started:
+            import ray
+
+            ray.shutdown()
+        raise
+    progress_rows: list[dict[str, Any]] = []
+    eval_rows: list[dict[str, Any]] = []
+    steps = int(state["steps"]) if state else 0
+    if state is not None:
+        for name, rows in (("progress.csv", progress_rows), ("evals.csv", eval_rows)):
+            if (run / name).exists():
+                with open(run / name, newline="") as fh:
+                    rows.extend(r for r in csv.DictReader(fh) if int(r["steps"]) <= steps)
+    from tqdm import tqdm
+
+    bar = tqdm(total=tcfg.total_steps, initial=steps, unit="step", disable=not progress,
+               desc=f"train {scfg.name} (rllib)", smoothing=0.1)  # fmt: skip
+    r = _RllibRun(run, tcfg, scfg, meta, algo, sorted(set(mapping.values())),
+                  CsvLog(run / "progress.csv", progress_rows), CsvLog(run / "evals.csv", eval_rows),
+                  bar, started, steps=steps)  # fmt: skip
+    if state is not None:
+        r.iteration = int(state.get("iteration", 0))
+        r.wall_before = float(state.get("wall_s", 0.0))
+        r.best_score = float(state.get("best_score", math.inf))
+        r.first_beat = state.get("first_beat_wall_s")
+    r.t0 = time.perf_counter()
+    te, tc = tcfg.eval_every, tcfg.checkpoint_every
+    r.next_ckpt = (steps // tc + 1) * tc
+    r.next_eval = (steps // te + 1) * te if te else math.inf
+    r.next_ckpt_wall = r.wall() + (tcfg.checkpoint_every_s or math.inf)
+    return r
+
+
+def _get(result: dict[str, Any], *keys: str, default: float = math.nan) -> Any:
+    cur: Any = result
+    for k in keys:
+        if not isinstance(cur, dict) or k not in cur:
+            return default
+        cur = cur[k]
+    return cur
+
+
+def train_iteration(r: _RllibRun) -> None:
+    """One RLlib iteration (sample, then the PPO update) and its progress row."""
+    r.phase = "iteration"
+    t = time.perf_counter()
+    with _sigint_deferred():
+        result = r.algo.train()
+    if os.environ.get("MARL_EMS_DUMP_RESULT"):
+        Path(os.environ["MARL_EMS_DUMP_RESULT"]).write_text(
+            json.dumps({k: v for k, v in result.items() if k != "config"}, indent=1, default=str)
+        )
+    dt = time.perf_counter() - t
+    r.iteration += 1
+    before = r.steps
+    # agent steps, summed over agents: the SB3 path's count of CAV-row steps
+    per_agent = _get(result, "env_runners", "num_agent_steps_sampled_lifetime", default={})
+    r.steps = int(sum(per_agent.values())) if isinstance(per_agent, dict) else r.steps
+    for pid in r.policies:
+        bad = non_finite_tensors(r.module_state(pid))
+        if bad:
+            raise TrainingFailed(f"policy '{pid}' became non-finite at {r.steps} steps "
+                                 f"({', '.join(bad[:3])}); nothing of this update is saved")  # fmt: skip
+    r.phase = "logging"
+    sample_s = _get(result, "timers", "env_runner_sampling_timer")
+    update_s = _get(result, "timers", "learner_update_timer")
+    n_new = r.steps - before
+    mm = _get(result, "env_runners", "marl_ems", default={})
+    mm = mm if isinstance(mm, dict) else {}
+    row = {
+        "steps": r.steps,
+        "wall_s": round(r.wall(), 2),
+        "steps_per_s": round(n_new / dt, 1) if dt > 0 else math.nan,
+        "collect_s": round(float(sample_s), 3) if not math.isnan(sample_s) else math.nan,
+        "update_s": round(float(update_s), 3) if not math.isnan(update_s) else math.nan,
+        # agent steps sampled per second of sampling, all env runners together
+        "sample_steps_per_s": round(n_new / sample_s, 1) if sample_s and sample_s > 0 else math.nan,
+        "episodes": int(mm.get("episodes", 0) or 0),
+        "ep_reward": float(mm.get("r", math.nan)),
+        "T_ev": float(mm.get("T_ev", math.nan)),
+        "T_cav": float(mm.get("T_cav", math.nan)),
+        "q": float(mm.get("q", math.nan)),
+        "collisions": float(mm.get("collisions", math.nan)),
+        "iteration": r.iteration,
+    }
+    r.progress_log.add(row)
+    r.bar.update(n_new)
+    r.bar.set_postfix(steps_s=f"{row['steps_per_s']:.0f}", T_cav=f"{row['T_cav']:.1f}",
+                      T_ev=f"{row['T_ev']:.1f}")  # fmt: skip
+
+
+def export_policies(r: _RllibRun, folder: Path, facts: dict[str, Any] | None = None) -> Path:
+    """Each policy as a bundle: ``folder`` for ``cav``, ``folder_<id>`` for any other."""
+    from marl_ems.policy import export_bundle
+
+    meta = _bundle_meta(r.tcfg, r.scfg, r.steps, r.wall(), r.path)
+    meta["training"].update(backend="rllib", **(facts or {}))
+    out = folder
+    for pid in r.policies:
+        target = folder if pid == "cav" else folder.with_name(f"{folder.name}_{pid}")
+        state = sb3_state_dict(r.module_state(pid))
+        export_bundle(state, target, {**meta, "policy_id": pid}, r.scfg)
+        if pid == "cav":
+            out = target
+    return out
+
+
+def evaluate_held_out(r: _RllibRun, on_eval: Callable[[dict[str, Any]], None] | None) -> None:
+    """The held-out settings against the shockwave controller; a better score exports best/."""
+    from marl_ems.evaluate import evaluate
+
+    r.phase = "evaluate"
+    r.next_eval += r.tcfg.eval_every
+    bundle = export_policies(r, r.path / "evals" / "current_policy")
+    name = f"rl:{bundle}"
+    path = evaluate(r.scfg, [name], grid="held_out", seeds=r.tcfg.eval_seeds,
+                    workers=r.tcfg.eval_workers, out=r.path / "evals" / f"step_{r.steps:012d}",
+                    progress=False)  # fmt: skip
+    rl = _held_out_means(path, name)
+    beat = selection_beats(r.tcfg, rl, r.refs)
+    if beat and r.first_beat is None:
+        r.first_beat = r.wall()
+    score = selection_score(r.tcfg, rl, r.refs)
+    if score < r.best_score:
+        r.best_score = score
+        export_policies(r, r.path / "best", {
+            "command": r.meta["command"], "first_beats_shockwave_wall_s": r.first_beat,
+            "selected_by": f"held-out score {score:.2f} at {r.steps} steps"})  # fmt: skip
+    row = {
+        "steps": r.steps, "wall_s": round(r.wall(), 1),
+        **{f"rl_{k}": v for k, v in rl.items()},
+        **{f"{c}_{k}": v for c, means in r.refs.items() for k, v in means.items()},
+        "beats_shockwave": beat, "score": score,
+    }  # fmt: skip
+    r.eval_log.add(row)
+    if on_eval is not None:
+        on_eval({**row, "best_score": r.best_score})
+
+
+def checkpoint(r: _RllibRun) -> None:
+    r.phase = "checkpoint"
+    while r.next_ckpt <= r.steps:
+        r.next_ckpt += r.tcfg.checkpoint_every
+    r.next_ckpt_wall = r.wall() + (r.tcfg.checkpoint_every_s or math.inf)
+    save_checkpoint(r)
+
+
+def finish(r: _RllibRun, status: str, reason: str = "") -> Path | None:
+    """A last checkpoint (unless the update may be half-done), policy/ for a complete run,
+    run.json, then the algorithm and (if this run started it) Ray stopped."""
+    r.bar.close()
+    bundle = None
+    try:
+        consistent = not (status == "failed" and r.phase == "iteration")
+        if consistent and r.steps and not (_ckpt_dir(r.path) / f"iter_{r.steps:012d}").exists():
+            save_checkpoint(r)
+        if status == "complete":
+            bundle = export_policies(r, r.path / "policy", {
+                "command": r.meta["command"], "first_beats_shockwave_wall_s": r.first_beat})  # fmt: skip
+    finally:
+        r.meta.update(status=status, steps=r.steps, iterations=r.iteration,
+                      wall_s=round(r.wall(), 1), first_beats_shockwave_wall_s=r.first_beat)  # fmt: skip
+        if reason:
+            r.meta["failure"] = {"reason": reason, "phase": r.phase, "at_steps": r.steps}
+        _write_meta(r)
+        with contextlib.suppress(Exception):
+            r.algo.stop()
+        if r.started_ray:
+            import ray
+
+            ray.shutdown()
+    return bundle
+
+
+def train_rllib(
+    tcfg: TrainConfig | None,
+    out: str | os.PathLike,
+    resume: bool = False,
+    progress: bool = True,
+    on_eval: Callable[[dict[str, Any]], None] | None = None,
+    address: str | None = None,
+) -> Path:
+    """Train (or resume) with RLlib into run folder ``out``; returns the ``cav`` policy's
+    bundle. The same contract as marl_ems.training.train (statuses, errors, RunComplete)."""
+    run = Path(out)
+    if resume:
+        if not (run / "run.json").exists():
+            raise CheckpointError(f"{run} is not a training run (no run.json) to resume")
+        meta = json.loads((run / "run.json").read_text())
+        if meta.get("status") == "complete" and (run / "policy" / "SHA256SUMS").exists():
+            raise RunComplete(run)
+    try:
+        r = set_up(tcfg, run, resume, progress, address)
+    except KeyboardInterrupt:
+        _mark_interrupted_in_set_up(run)
+        raise
+    try:
+        r.phase = "evaluate"
+        if r.tcfg.eval_every:
+            r.refs = _references(r.scfg, r.tcfg, run)
+        while r.steps < r.tcfg.total_steps:
+            train_iteration(r)
+            if r.steps >= r.next_eval or (r.tcfg.eval_every and r.steps >= r.tcfg.total_steps):
+                evaluate_held_out(r, on_eval)
+            if r.steps >= r.next_ckpt or r.wall() >= r.next_ckpt_wall:
+                checkpoint(r)
+    except KeyboardInterrupt:
+        finish(r, "interrupted")
+        raise
+    except BaseException as e:
+        reason = f"{type(e).__name__}: {e}"
+        finish(r, "failed", reason)
+        if not _is_user_error(e) and not _is_ray_error(e):
+            raise
+        raise TrainingFailed(
+            f"training {run} failed at {r.steps} steps ({r.phase}): {reason}; run.json says "
+            f"so; continue with marl-ems train --resume {run}"
+        ) from e
+    bundle = finish(r, "complete")
+    assert bundle is not None
+    return bundle
+
+
+def _mark_interrupted_in_set_up(run: Path) -> None:
+    """Ctrl-C before the first iteration: run.json says so (``--resume`` starts it over)."""
+    path = run / "run.json"
+    with contextlib.suppress(OSError, ValueError):
+        meta = json.loads(path.read_text())
+        meta.update(status="interrupted", steps=meta.get("steps", 0))
+        meta["failure"] = {"reason": "interrupted during set-up", "phase": "set-up"}
+        atomic_write_text(path, json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n")
+
+
+def _is_ray_error(e: BaseException) -> bool:
+    """An env runner that died or raised (a SUMO failure inside it): a run failure to report
+    in one line, not a bug of this module."""
+    return type(e).__module__.split(".")[0] == "ray"
