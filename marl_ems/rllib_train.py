@@ -36,6 +36,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from marl_ems.config import ConfigError, ScenarioConfig, load_scenario
 from marl_ems.evaluate import atomic_write_text, umask_mode
 from marl_ems.policy import file_sha256
@@ -251,21 +253,48 @@ def _module_class():
     )
     from ray.rllib.core.columns import Columns
 
+    from marl_ems.policy import NumpyActorCritic
+
     class CorridorPPOModule(DefaultPPOTorchRLModule):
-        """RLlib's default PPO module (``free_log_std``, separate encoders: SB3's MlpPolicy),
-        whose sampling pass calls the actor MLP and the head directly. RLlib's generic pass
-        switches the module to eval() and back at every step and maps its encoder over a
-        nested dict; this network has no dropout or batch norm, so the mode changes nothing."""
+        """RLlib's default PPO module (``free_log_std``, separate encoders: SB3's MlpPolicy).
+        Its sampling pass (env runners) is the project's numpy forward of the same weights,
+        on the numpy batch of the lean connectors: RLlib's generic pass switches the module to
+        eval() and back at every step and maps its encoder over a nested dict, which cost more
+        than SUMO's step. The numpy copy is refreshed whenever weights are loaded (RLlib syncs
+        env runners through set_state); training (forward_train) is RLlib's torch pass."""
 
         def setup(self) -> None:
             super().setup()
             init = float(self.model_config.get("log_std_init", 0.0))
             with torch.no_grad():
                 self.pi.log_std.fill_(init)
+            self._np_net: NumpyActorCritic | None = None
 
-        def _lean(self, batch: dict[str, Any], **kwargs: Any) -> dict[str, Any]:
+        def _numpy_net(self) -> NumpyActorCritic:
+            if self._np_net is None:
+                state = {k: v.detach().cpu().numpy() for k, v in self.state_dict().items()}
+                self._np_net = NumpyActorCritic(sb3_state_dict(state))
+                clip = float(self.pi.log_std_clip_param_const)
+                self._np_net.log_std = np.clip(self._np_net.log_std, -clip, clip)
+            return self._np_net
+
+        def set_state(self, state: Any) -> None:
+            super().set_state(state)
+            self._np_net = None
+
+        def load_state_dict(self, *args: Any, **kwargs: Any) -> Any:
+            self._np_net = None
+            return super().load_state_dict(*args, **kwargs)
+
+        def _lean(self, batch: dict[str, Any]) -> dict[str, Any]:
+            obs = batch[Columns.OBS]
+            if isinstance(obs, np.ndarray):  # from LeanEnvToModule
+                net = self._numpy_net()
+                mean = net.mean(obs)
+                log_std = np.broadcast_to(net.log_std, mean.shape)
+                return {Columns.ACTION_DIST_INPUTS: np.concatenate([mean, log_std], axis=-1)}
             with torch.no_grad():
-                mean = self.pi.net.mlp(self.encoder.actor_encoder.net.mlp(batch[Columns.OBS]))
+                mean = self.pi.net.mlp(self.encoder.actor_encoder.net.mlp(obs))
                 clip = self.pi.log_std_clip_param_const
                 log_std = torch.clamp(self.pi.log_std, -clip, clip).expand_as(mean)
                 return {Columns.ACTION_DIST_INPUTS: torch.cat([mean, log_std], dim=-1)}
@@ -279,6 +308,72 @@ def _module_class():
     return CorridorPPOModule
 
 
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def _connector_classes():
+    """The env runners' connectors: observations to the module's batch and its Gaussian's
+    samples back to the agents, in numpy, in place of RLlib's default pipelines (nine
+    connectors, each timed in the metrics, converting to torch and back every step). Valid for
+    what this env gives: flat Box observations and Box(-1, 1) actions, every agent every step."""
+    from ray.rllib.connectors.connector_v2 import ConnectorV2
+    from ray.rllib.core.columns import Columns
+
+    rows_key = "marl_ems_rows"
+
+    class LeanEnvToModule(ConnectorV2):
+        """Each ongoing episode's last observation per agent, stacked per policy."""
+
+        def __call__(self, *, rl_module, batch, episodes, explore=None, shared_data=None,
+                     **kwargs):  # fmt: skip
+            rows: dict[str, list[tuple[int, str]]] = {}
+            obs: dict[str, list[np.ndarray]] = {}
+            for i, ep in enumerate(episodes):
+                if ep.is_done:
+                    continue
+                for aid, o in ep.get_observations(-1).items():
+                    mid = ep.module_for(aid)
+                    rows.setdefault(mid, []).append((i, aid))
+                    obs.setdefault(mid, []).append(o)
+            if shared_data is not None:
+                shared_data[rows_key] = rows
+            return {m: {Columns.OBS: np.asarray(v, dtype=np.float32)} for m, v in obs.items()}
+
+    class LeanModuleToEnv(ConnectorV2):
+        """Actions sampled from the diagonal Gaussian (mean and log-std, as RLlib's
+        TorchDiagGaussian; the mean when not exploring), with their log-probabilities and the
+        distribution inputs that PPO's loss reads from the episodes. Unclipped samples go to
+        the env (it clips to [-1, 1]), as in the SB3 path. The noise comes from numpy's global
+        generator, which RLlib seeds per env runner."""
+
+        def __call__(self, *, rl_module, batch, episodes, explore=None, shared_data=None,
+                     **kwargs):  # fmt: skip
+            rows = shared_data[rows_key]
+            n = len(episodes)
+            acts: list[dict] = [{} for _ in range(n)]
+            logps: list[dict] = [{} for _ in range(n)]
+            dists: list[dict] = [{} for _ in range(n)]
+            for mid, data in batch.items():
+                logits = np.asarray(data[Columns.ACTION_DIST_INPUTS], dtype=np.float32)
+                k = logits.shape[1] // 2
+                mean, log_std = logits[:, :k], logits[:, k:]
+                if explore:
+                    noise = np.random.standard_normal(mean.shape).astype(np.float32)
+                    act = mean + np.exp(log_std) * noise
+                else:
+                    noise = np.zeros_like(mean)
+                    act = mean
+                logp = (-0.5 * noise * noise - log_std - _HALF_LOG_2PI).sum(axis=-1)
+                for j, (i, aid) in enumerate(rows[mid]):
+                    acts[i][aid] = act[j]
+                    logps[i][aid] = logp[j]
+                    dists[i][aid] = logits[j]
+            return {Columns.ACTIONS: acts, Columns.ACTION_LOGP: logps,
+                    Columns.ACTION_DIST_INPUTS: dists}  # fmt: skip
+
+    return LeanEnvToModule, LeanModuleToEnv
+
+
 # --- the algorithm -----------------------------------------------------------------------
 
 
@@ -288,6 +383,7 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int):
     from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
     from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
     from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+    from ray.rllib.policy.policy import PolicySpec
 
     from marl_ems.start_state import cav_id
 
@@ -303,9 +399,18 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int):
         free_log_std=True,
     )
     module_cls = _module_class()
+    import gymnasium
+
+    from marl_ems.observations import observation_bounds
+
+    low, high = observation_bounds(scfg)
+    obs_space = gymnasium.spaces.Box(low, high, dtype=np.float32)
+    act_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
     specs = {
         pid: RLModuleSpec(
             module_class=module_cls,
+            observation_space=obs_space,
+            action_space=act_space,
             model_config={**asdict(model), "log_std_init": tcfg.ppo.log_std_init},
         )
         for pid in policies
@@ -315,6 +420,7 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int):
     def mapping_fn(agent_id: str, episode: Any = None, **kwargs: Any) -> str:
         return policy_for(agent_id, prefixes)
 
+    to_module, to_env = _connector_classes()
     env_config = {
         "scenario": scfg,
         "backend": r.env_backend,
@@ -325,10 +431,19 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int):
         .environment(_env_class(), env_config=env_config, disable_env_checking=True)
         .framework("torch", torch_compile_learner=False)
         .multi_agent(
-            policies=set(policies), policy_mapping_fn=mapping_fn, policies_to_train=policies
+            policies={
+                p: PolicySpec(observation_space=obs_space, action_space=act_space) for p in policies
+            },
+            policy_mapping_fn=mapping_fn,
+            policies_to_train=policies,
+            count_steps_by="agent_steps",
         )  # fmt: skip
         .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs=specs))
         .env_runners(
+            env_to_module_connector=lambda env=None, spaces=None, device=None: to_module(),
+            module_to_env_connector=lambda env=None, spaces=None: to_env(),
+            add_default_connectors_to_env_to_module_pipeline=False,
+            add_default_connectors_to_module_to_env_pipeline=False,
             num_env_runners=r.num_env_runners,
             num_envs_per_env_runner=r.envs_per_env_runner,
             num_cpus_per_env_runner=1,
@@ -337,7 +452,6 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int):
         )
         .learners(num_learners=0)  # the update in the driver, as the SB3 path's
         .training(**ppo_settings(tcfg, len(agents)))
-        .multi_agent(count_steps_by="agent_steps")
         .callbacks(_callbacks_class())
         .fault_tolerance(restart_failed_env_runners=False)
         .reporting(metrics_num_episodes_for_smoothing=1)
