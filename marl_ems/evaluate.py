@@ -29,7 +29,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -250,52 +250,51 @@ def _sort_key(r: dict[str, Any]) -> tuple:
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(
-    cfg: ScenarioConfig,
-    out_dir: str,
-    policies: dict[str, tuple[dict, dict]] | None = None,
-) -> None:
+def eval_env(cfg: ScenarioConfig):
+    """The env a sweep worker runs every episode in (one libsumo per process, reused)."""
     from marl_ems.ems_corridor_v0 import EmsCorridorEnv
 
-    # Ctrl-C is the parent's to handle (it writes the rows and stops the pool); a worker
-    # that took it too would print a KeyboardInterrupt traceback from multiprocessing.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    # One env (one libsumo) per worker process, reused for all its episodes.
-    _WORKER["env"] = EmsCorridorEnv(
+    return EmsCorridorEnv(
         cfg,
         record=True,
         end_on_clear=False,
         horizon=cfg.evaluation.episode_steps,
         fast_reset=False,  # every episode is repeatable from its own SUMO seed
     )
+
+
+def _worker_init(cfg: ScenarioConfig, policies: dict[str, tuple[dict, dict]] | None = None) -> None:
+    # Ctrl-C is the parent's to handle (it writes the rows and stops the pool); a worker
+    # that took it too would print a KeyboardInterrupt traceback from multiprocessing.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _WORKER["env"] = eval_env(cfg)
     _WORKER["cfg"] = cfg
-    _WORKER["out"] = Path(out_dir)
     _WORKER["controllers"] = {}
     _WORKER["policies"] = policies or {}
 
 
-def _controller(name: str):
+def cached_controller(cache: dict[str, Any], name: str, policies: dict[str, tuple[dict, dict]]):
     from marl_ems.controllers import make_controller
 
-    cache = _WORKER["controllers"]
     if name not in cache:  # bundles come read and checked by the parent: no torch here
-        cache[name] = make_controller(name, _WORKER["policies"])
+        cache[name] = make_controller(name, policies)
     return cache[name]
 
 
-def run_task(task: Task) -> dict[str, Any]:
-    """One episode in this worker (raises RuntimeError with SUMO's message on failure)."""
+def episode_row(
+    cfg: ScenarioConfig, env, controller, task: Task
+) -> tuple[dict[str, Any], dict | None]:
+    """One episode in ``env``: its row and, for a recorded task, its corridor trajectories
+    (arrays for the driver to save; raises RuntimeError with SUMO's message on failure)."""
     from marl_ems.metrics import episode_metrics
     from marl_ems.records import corridor_trajectories
     from marl_ems.rollout import run_episode
 
-    cfg: ScenarioConfig = _WORKER["cfg"]
-    env = _WORKER["env"]
     env.record_corridor = task.record  # read at the next reset
     try:
         res = run_episode(
-            env, _controller(task.controller), seed=task.sumo_seed, x_a=task.x_a_req,
-            d=task.d_req, sumo_seed=task.sumo_seed,
+            env, controller, seed=task.sumo_seed, x_a=task.x_a_req, d=task.d_req,
+            sumo_seed=task.sumo_seed,
         )  # fmt: skip
     except Exception as e:  # libsumo exceptions do not pickle: send the message
         raise RuntimeError(f"{task}: {type(e).__name__}: {e}") from None
@@ -305,16 +304,30 @@ def run_task(task: Task) -> dict[str, Any]:
     row.update(episode_metrics(rec, tuple(env.possible_agents), cfg.network.speed_limit))
     if cfg.agents.placement == "penetration":
         row.update(penetration=cfg.agents.penetration, cav_overflow=rec.meta["cav_overflow"])
-    if task.record:
-        traj = corridor_trajectories(env.episode_snapshots)
-        path = trajectory_path(_WORKER["out"], task.controller, task.setting, task.seed)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
+    traj = corridor_trajectories(env.episode_snapshots) if task.record else None
+    return row, traj
+
+
+def run_task(task: Task) -> tuple[dict[str, Any], dict | None]:
+    """One episode in this pool worker: (row, trajectories or None)."""
+    ctrl = cached_controller(_WORKER["controllers"], task.controller, _WORKER["policies"])
+    return episode_row(_WORKER["cfg"], _WORKER["env"], ctrl, task)
+
+
+def save_trajectory(out_dir: Path, row: dict[str, Any], traj: dict) -> None:
+    """Write the trajectories of a row's episode atomically (by the driver: on a cluster,
+    the workers' disks are not its disk)."""
+    path = trajectory_path(out_dir, row["controller"], row["setting"], row["seed"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
+    try:
         os.fchmod(fd, umask_mode())
         os.close(fd)
-        np.savez_compressed(tmp, x_a=row["x_a"], d=row["d"], controller=task.controller, **traj)
+        np.savez_compressed(tmp, x_a=row["x_a"], d=row["d"], controller=row["controller"], **traj)
         os.replace(tmp, path)
-    return row
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def trajectory_path(out_dir: Path, controller: str, setting: int, seed: int) -> Path:
@@ -348,10 +361,16 @@ def evaluate(
     overrides: dict[str, Any] | None = None,
     progress: bool = True,
     strict: bool = False,
+    backend: str = "local",
+    address: str | None = None,
 ) -> Path:
     """Run a sweep and return the path of its episodes.csv. Inputs are checked before any
     simulation starts; a policy trained on another scenario is warned about (refused with
-    ``strict``). Ctrl-C writes the rows done and raises EvaluationInterrupted."""
+    ``strict``). Ctrl-C writes the rows done and raises EvaluationInterrupted.
+
+    ``backend``: ``local`` (a pool of ``workers`` processes) or ``ray`` (a Ray task per
+    episode: a local Ray with ``workers`` CPUs, or the cluster at ``address``)."""
+    check_backend(backend, address)
     cfg = load_scenario(scenario, overrides)
     names = validate_controllers(controllers)
     pairs = parse_grid(cfg, grid)
@@ -379,7 +398,36 @@ def evaluate(
         raise ValueError(f"output folder {out_dir} is not writable: {e}") from None
     with _results_lock(out_dir):
         return _evaluate_locked(cfg, names, pairs, seeds, workers, out_dir, rec_settings,
-                                progress, strict)  # fmt: skip
+                                progress, strict, backend, address)  # fmt: skip
+
+
+BACKENDS = ("local", "ray")
+
+
+def check_backend(backend: str, address: str | None) -> None:
+    """A known backend, ``address`` only with Ray, and Ray installed when asked for."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend '{backend}': choose one of {', '.join(BACKENDS)}")
+    if address is not None and backend != "ray":
+        raise ValueError("--address names a Ray cluster: it needs --backend ray")
+    if backend == "ray":
+        from marl_ems.evaluate_ray import check_ray
+
+        check_ray(address)
+
+
+@contextlib.contextmanager
+def backend_session(backend: str, address: str | None, workers: int):
+    """Keep one Ray session over several sweeps (a penetration study, ``reproduce``), so
+    that Ray and its workers start once; nothing for the local pool."""
+    check_backend(backend, address)
+    if backend != "ray":
+        yield
+        return
+    from marl_ems.evaluate_ray import ray_session
+
+    with ray_session(address, workers):
+        yield
 
 
 @contextlib.contextmanager
@@ -427,6 +475,8 @@ def _evaluate_locked(
     rec_settings: set[int],
     progress: bool,
     strict: bool,
+    backend: str = "local",
+    address: str | None = None,
 ) -> Path:
     csv_path, manifest_path = out_dir / "episodes.csv", out_dir / "manifest.json"
     chash = config_hash(cfg)
@@ -492,6 +542,7 @@ def _evaluate_locked(
         "seeds": seeds,
         "sumo_seeds": "SeedSequence([evaluation.base_seed, setting, seed]) per row (column sumo_seed)",
         "workers": workers,
+        "backend": backend,
         "command": command_line(),
         "rows_total": len({t.key(cfg.name) for t in tasks} | set(done)),
         "rows_run": len(todo),  # the rest were complete from an earlier run
@@ -525,17 +576,22 @@ def _evaluate_locked(
     if sim_tasks:
         from tqdm import tqdm
 
-        n_proc = min(workers, len(sim_tasks))
-        ctx = mp.get_context("spawn")
+        if backend == "ray":
+            from marl_ems.evaluate_ray import run_ray
+
+            # the cluster's address and resources, tasks per node: in the manifest
+            manifest["ray"] = {}
+            results = run_ray(cfg, sim_tasks, workers, policies, address, manifest["ray"])
+        else:
+            results = _run_pool(cfg, sim_tasks, workers, policies)
         bar = tqdm(
             total=len(sim_tasks), desc=f"{cfg.name} episodes", unit="ep", disable=not progress
         )
         try:
-            with _sigint_ignored():
-                pool = ctx.Pool(n_proc, initializer=_worker_init,
-                                initargs=(cfg, str(out_dir), policies))  # fmt: skip
-            with pool:  # leaving it terminates the workers, on any error too
-                for row in pool.imap_unordered(run_task, sim_tasks, chunksize=1):
+            with contextlib.closing(results):  # closing it stops the workers, on errors too
+                for row, traj in results:
+                    if traj is not None:  # written before its row: a row means its file exists
+                        save_trajectory(out_dir, row, traj)
                     add(row)
                     bar.update(1)
         except KeyboardInterrupt:  # the rows so far are written by the finally below
@@ -549,6 +605,22 @@ def _evaluate_locked(
     manifest["episodes_per_s"] = round(len(sim_tasks) / max(time.perf_counter() - t_start, 1e-9), 2)
     flush("complete")
     return csv_path
+
+
+def _run_pool(
+    cfg: ScenarioConfig,
+    tasks: list[Task],
+    workers: int,
+    policies: dict[str, tuple[dict, dict]],
+) -> Iterator[tuple[dict[str, Any], dict | None]]:
+    """(row, trajectories or None) of every task, in the order they finish, from a pool of
+    ``workers`` spawned processes (one SUMO each); closing the generator terminates them."""
+    ctx = mp.get_context("spawn")
+    with _sigint_ignored():
+        pool = ctx.Pool(min(workers, len(tasks)), initializer=_worker_init,
+                        initargs=(cfg, policies))  # fmt: skip
+    with pool:  # leaving it terminates the workers, on any error too
+        yield from pool.imap_unordered(run_task, tasks, chunksize=1)
 
 
 def evaluate_penetration(
@@ -567,12 +639,14 @@ def evaluate_penetration(
     for p in rates:
         if not 0.0 <= p <= 1.0:
             raise ValueError(f"penetration rates must lie in [0, 1], got {p}")
-    for p in rates:
-        over = dict(overrides or {})
-        over.update({"agents.placement": "penetration", "agents.penetration": float(p),
-                     "agents.num_cavs": max_cavs})  # fmt: skip
-        paths.append(evaluate(scenario, controllers, out=Path(out) / f"penetration_{p:g}",
-                              overrides=over, **kwargs))  # fmt: skip
+    with backend_session(kwargs.get("backend", "local"), kwargs.get("address"),
+                         kwargs.get("workers", 2)):  # fmt: skip
+        for p in rates:
+            over = dict(overrides or {})
+            over.update({"agents.placement": "penetration", "agents.penetration": float(p),
+                         "agents.num_cavs": max_cavs})  # fmt: skip
+            paths.append(evaluate(scenario, controllers, out=Path(out) / f"penetration_{p:g}",
+                                  overrides=over, **kwargs))  # fmt: skip
     return paths
 
 
