@@ -89,7 +89,8 @@ def quick_grid(grid: list[tuple[float, float]]) -> list[tuple[float, float]]:
     return [tuple(grid[i]) for i in keep]
 
 
-def run_sweeps(results: Path, quick: bool, workers: int) -> dict[str, dict[str, Any]]:
+def run_sweeps(results: Path, quick: bool, workers: int, backend: str = "local",
+               address: str | None = None) -> dict[str, dict[str, Any]]:  # fmt: skip
     out = {}
     for scen in SCENARIOS:
         cfg = load_scenario(scen)
@@ -102,7 +103,8 @@ def run_sweeps(results: Path, quick: bool, workers: int) -> dict[str, dict[str, 
             controllers.insert(0, f"rl:{pol}")
         sub = results / ("quick" if quick else "full")
         csv_path = evaluate(scen, controllers, grid=grid, seeds=1 if quick else 5, workers=workers,
-                            out=sub, record=named_indices(grid))  # fmt: skip
+                            out=sub, record=named_indices(grid), backend=backend,
+                            address=address)  # fmt: skip
         out[scen] = {"csv": csv_path, "controllers": controllers, "grid": grid, "cfg": cfg}
     return out
 
@@ -250,7 +252,8 @@ METRIC_TITLE = {"T_cav": "CAV travel time", "T_ev": "EMS travel time", "q": "thr
 PENETRATION_RATES = (0.0, 0.1, 0.25, 0.5, 1.0)
 
 
-def run_penetration(results: Path, quick: bool, workers: int) -> dict[str, Any]:
+def run_penetration(results: Path, quick: bool, workers: int, backend: str = "local",
+                    address: str | None = None) -> dict[str, Any]:  # fmt: skip
     """paper_1x2 at several CAV penetration rates: idle, shockwave, platoon_split and the
     single-CAV policy run by every CAV (does a policy trained alone generalize to many?)."""
     from marl_ems.evaluate import evaluate_penetration
@@ -265,7 +268,8 @@ def run_penetration(results: Path, quick: bool, workers: int) -> dict[str, Any]:
             controllers.insert(0, f"rl:{pol}")
     sub = results / ("quick" if quick else "full")
     evaluate_penetration(scen, controllers, rates, out=sub, grid=quick_grid(grid) if quick else grid,
-                         seeds=1 if quick else 5, workers=workers)  # fmt: skip
+                         seeds=1 if quick else 5, workers=workers, backend=backend,
+                         address=address)  # fmt: skip
     return {"results": sub, "scenario": scen, "rates": rates}
 
 
@@ -386,10 +390,16 @@ def timespace(scenario: str, x_a: float, d: float, controllers: list[str], out: 
 
 
 def reproduce(quick: bool = False, out: str | os.PathLike = "report",
-              results: str | os.PathLike = "results", workers: int = 2) -> Path:  # fmt: skip
+              results: str | os.PathLike = "results", workers: int = 2, backend: str = "local",
+              address: str | None = None) -> Path:  # fmt: skip
+    """The sweeps (``backend`` ``ray``: as Ray tasks, on the cluster at ``address`` if given;
+    one Ray session for all of them), the figures and the report."""
+    from marl_ems.evaluate import backend_session
+
     t = time.perf_counter()
-    sweeps = run_sweeps(Path(results), quick, workers)
-    pen = run_penetration(Path(results), quick, workers)
+    with backend_session(backend, address, workers):
+        sweeps = run_sweeps(Path(results), quick, workers, backend, address)
+        pen = run_penetration(Path(results), quick, workers, backend, address)
     command = command_line()
     return write_report(sweeps, Path(out), command, time.perf_counter() - t, pen)
 
