@@ -16,7 +16,8 @@ names and ``rl:RUN/policy`` evaluates exactly like an SB3-trained policy.
 * ``ppo.normalize_reward``: each env runner divides its rewards by the running std of the
   discounted return (the SB3 path's scaling, kept per env runner, not saved in checkpoints).
 * Checkpoints are RLlib's (``Algorithm.save_to_path``), written to a temp folder and renamed,
-  with a SHA256SUMS over their files checked before ``--resume`` restores one.
+  with a SHA256SUMS over their files checked before ``--resume`` restores one. They are
+  pickles (RLlib's format): resume only runs of your own; share the bundles.
 * Ctrl-C during an iteration is deferred to its end (then a checkpoint, status ``interrupted``).
 
 Ray is imported only here (and in marl_ems.tune / marl_ems.evaluate_ray).
