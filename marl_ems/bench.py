@@ -3,6 +3,7 @@
 ``bench_env``: env steps/s over 600-step episodes next to raw libsumo stepping of the same
 generated scenario and start state, measured in the same process, and the env's reset time.
 ``bench_soak``: memory and processes over many episodes (one env, then the evaluate pool).
+``bench_sweep``: the default sweep's wall time, on the local pool and (``backend="ray"``) on Ray.
 """
 
 from __future__ import annotations
@@ -176,9 +177,10 @@ def _fast_reset_ms(cfg, episodes: int) -> float:
     return 1000 * statistics.median(times)
 
 
-def bench_sweep(scenario: str = "paper_1x2", seeds: int = 5, workers: int = 2) -> dict[str, float]:
-    """Wall time of the default sweep (idle, shockwave, oracle x default grid x seeds) into a
-    temporary folder, worker start-up included."""
+def _timed_sweep(scenario: str, seeds: int, workers: int, backend: str = "local",
+                 address: str | None = None) -> tuple[float, dict]:  # fmt: skip
+    """Wall time and manifest of the default sweep (idle, shockwave, oracle x default grid x
+    seeds) into a temporary folder, worker start-up included."""
     import json
     import tempfile
     from pathlib import Path
@@ -189,10 +191,49 @@ def bench_sweep(scenario: str = "paper_1x2", seeds: int = 5, workers: int = 2) -
         t = time.perf_counter()
         path = evaluate(
             scenario, ["idle", "shockwave", "oracle"], seeds=seeds, workers=workers, out=tmp,
-            progress=False,
+            progress=False, backend=backend, address=address,
         )  # fmt: skip
         wall = time.perf_counter() - t
-        m = json.loads((Path(path).parent / "manifest.json").read_text())
+        return wall, json.loads((Path(path).parent / "manifest.json").read_text())
+
+
+def _steady_episode_s(scenario: str, seeds: int, workers: int, backend: str,
+                      address: str | None) -> float:  # fmt: skip
+    """Seconds per episode once every worker has returned its first row: the sweep's
+    simulated tasks straight through the backend's runner (no results folder), so neither
+    the pool's spawn nor Ray's worker start-up is counted."""
+    import contextlib
+
+    from marl_ems.evaluate import Task, _run_pool, parse_grid, sumo_seed_for
+
+    cfg = load_scenario(scenario)
+    tasks = [Task(i, a, d, c, s, sumo_seed_for(cfg.evaluation.base_seed, i, s), False)
+             for c in ("idle", "shockwave") for i, (a, d) in enumerate(parse_grid(cfg, "default"))
+             for s in range(seeds)]  # fmt: skip
+    if backend == "ray":
+        from marl_ems.evaluate_ray import run_ray
+
+        rows = run_ray(cfg, tasks, workers, {}, address, {})
+    else:
+        rows = _run_pool(cfg, tasks, workers, {})
+    stamps = []
+    with contextlib.closing(rows):
+        for _ in rows:
+            stamps.append(time.perf_counter())
+    k = min(workers, len(stamps) - 1)  # the first row of each worker: start-up behind it
+    return (stamps[-1] - stamps[k - 1]) / (len(stamps) - k)
+
+
+def bench_sweep(scenario: str = "paper_1x2", seeds: int = 5, workers: int = 2,
+                backend: str = "local", address: str | None = None) -> dict[str, float]:  # fmt: skip
+    """Wall time of the default sweep on the local pool; with ``backend="ray"`` the same
+    sweep then on Ray (a local Ray with ``workers`` CPUs, or the cluster at ``address``),
+    timed end to end with and without ray.init, and both backends' steady-state time per
+    episode: Ray's overhead per episode against the pool."""
+    from marl_ems.evaluate import check_backend
+
+    check_backend(backend, address)
+    wall, m = _timed_sweep(scenario, seeds, workers)
     sims = m["rows_total"] * 2 // 3
     out = {"wall_s": wall, "rows": m["rows_total"], "episodes_per_s": sims / wall}
     print(
@@ -200,6 +241,35 @@ def bench_sweep(scenario: str = "paper_1x2", seeds: int = 5, workers: int = 2) -
         f"{m['config']['evaluation']['episode_steps']} steps + oracle) on {workers} workers: "
         f"{wall:.1f} s, {out['episodes_per_s']:.1f} episodes/s"
     )
+    if backend != "ray":
+        return out
+    import ray
+
+    from marl_ems.evaluate_ray import ray_session
+
+    t = time.perf_counter()
+    with ray_session(address, workers):  # timed apart: the sweeps below find Ray started
+        init = time.perf_counter() - t
+        cpus = int(ray.cluster_resources().get("CPU", 0))
+        ray_wall, rm = _timed_sweep(scenario, seeds, workers, "ray", address)
+        ray_ep = _steady_episode_s(scenario, seeds, workers, "ray", address)
+    local_ep = _steady_episode_s(scenario, seeds, workers, "local", None)
+    total = init + ray_wall
+    out.update(ray_init_s=init, ray_wall_s=ray_wall, ray_cpus=cpus,
+               ray_episodes_per_s=sims / total, ray_episodes_per_s_after_init=sims / ray_wall,
+               local_steady_ms=1000 * local_ep, ray_steady_ms=1000 * ray_ep,
+               overhead_pct=100 * (ray_ep - local_ep) / local_ep,
+               end_to_end_pct=100 * (total - wall) / wall,
+               after_init_pct=100 * (ray_wall - wall) / wall)  # fmt: skip
+    nodes = ", ".join(f"{n['ip']}: {n['tasks']}" for n in rm["ray"]["nodes"].values())
+    print(f"  on Ray ({address or 'local'}, {cpus} CPUs; tasks per node {nodes}): ray.init "
+          f"{init:.1f} s, then the sweep {ray_wall:.1f} s, {sims / ray_wall:.1f} episodes/s "
+          f"({sims / total:.1f} with ray.init)")  # fmt: skip
+    print(f"  end to end vs the pool: {out['after_init_pct']:+.1f} % after ray.init, "
+          f"{out['end_to_end_pct']:+.1f} % with it (each backend's start-up included)")  # fmt: skip
+    print(f"  steady state per episode (after each worker's first row): pool "
+          f"{1000 * local_ep:.1f} ms, Ray {1000 * ray_ep:.1f} ms: Ray's overhead per episode "
+          f"{out['overhead_pct']:+.1f} % (target < 10 %)")  # fmt: skip
     return out
 
 
