@@ -378,8 +378,9 @@ def _connector_classes():
 # --- the algorithm -----------------------------------------------------------------------
 
 
-def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int):
-    """The RLlib PPOConfig of a run (new API stack)."""
+def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int, lean: bool = True):
+    """The RLlib PPOConfig of a run (new API stack). ``lean=False``: RLlib's default env-runner
+    connectors and torch forward pass (what marl-ems bench compares the lean ones with)."""
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
     from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
@@ -399,7 +400,12 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int):
         head_fcnet_hiddens=[],
         free_log_std=True,
     )
-    module_cls = _module_class()
+    if lean:
+        module_cls = _module_class()
+    else:
+        from ray.rllib.algorithms.ppo.torch.default_ppo_torch_rl_module import (
+            DefaultPPOTorchRLModule as module_cls,
+        )
     import gymnasium
 
     from marl_ems.observations import observation_bounds
@@ -422,6 +428,14 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int):
         return policy_for(agent_id, prefixes)
 
     to_module, to_env = _connector_classes()
+    connectors: dict[str, Any] = {}
+    if lean:
+        connectors = {
+            "env_to_module_connector": lambda env=None, spaces=None, device=None: to_module(),
+            "module_to_env_connector": lambda env=None, spaces=None: to_env(),
+            "add_default_connectors_to_env_to_module_pipeline": False,
+            "add_default_connectors_to_module_to_env_pipeline": False,
+        }
     env_config = {
         "scenario": scfg,
         "backend": r.env_backend,
@@ -441,10 +455,7 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int):
         )  # fmt: skip
         .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs=specs))
         .env_runners(
-            env_to_module_connector=lambda env=None, spaces=None, device=None: to_module(),
-            module_to_env_connector=lambda env=None, spaces=None: to_env(),
-            add_default_connectors_to_env_to_module_pipeline=False,
-            add_default_connectors_to_module_to_env_pipeline=False,
+            **connectors,
             num_env_runners=r.num_env_runners,
             num_envs_per_env_runner=r.envs_per_env_runner,
             num_cpus_per_env_runner=1,
@@ -490,6 +501,7 @@ class _RllibRun:
     eval_log: CsvLog
     bar: Any
     started_ray: bool
+    tb: Any = None  # TensorBoard writer of the progress columns (tb/), as the SB3 path's
     steps: int = 0
     iteration: int = 0
     wall_before: float = 0.0
@@ -692,6 +704,12 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
     r = _RllibRun(run, tcfg, scfg, meta, algo, sorted(set(mapping.values())),
                   CsvLog(run / "progress.csv", progress_rows), CsvLog(run / "evals.csv", eval_rows),
                   bar, started, steps=steps)  # fmt: skip
+    from marl_ems.training import _has_tensorboard
+
+    if _has_tensorboard():
+        from torch.utils.tensorboard import SummaryWriter
+
+        r.tb = SummaryWriter(str(run / "tb"))
     if state is not None:
         r.iteration = int(state.get("iteration", 0))
         r.wall_before = float(state.get("wall_s", 0.0))
@@ -758,6 +776,11 @@ def train_iteration(r: _RllibRun) -> None:
         "iteration": r.iteration,
     }
     r.progress_log.add(row)
+    if r.tb is not None:
+        for k in ("ep_reward", "T_ev", "T_cav", "q", "collisions", "steps_per_s"):
+            if not math.isnan(float(row[k])):
+                r.tb.add_scalar(f"marl_ems/{k}", float(row[k]), r.steps)
+        r.tb.flush()
     r.bar.update(n_new)
     r.bar.set_postfix(steps_s=f"{row['steps_per_s']:.0f}", T_cav=f"{row['T_cav']:.1f}",
                       T_ev=f"{row['T_ev']:.1f}")  # fmt: skip
@@ -837,6 +860,8 @@ def finish(r: _RllibRun, status: str, reason: str = "") -> Path | None:
         if reason:
             r.meta["failure"] = {"reason": reason, "phase": r.phase, "at_steps": r.steps}
         _write_meta(r)
+        if r.tb is not None:
+            r.tb.close()
         with contextlib.suppress(Exception):
             r.algo.stop()
         if r.started_ray:

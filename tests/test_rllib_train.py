@@ -187,6 +187,7 @@ def test_run_folder_like_the_sb3_path(trained):
     assert len(evals) == 1 + 2  # held-out evaluations at 512 and 1024 steps
     for folder in ("policy", "best"):
         assert (trained / folder / "SHA256SUMS").exists()
+    assert list((trained / "tb").glob("events.out.tfevents.*"))  # TensorBoard, as the SB3 path
     ckpts = sorted((trained / "checkpoints").glob("iter_*"))
     assert ckpts and check_checkpoint(ckpts[-1])["steps"] == meta["steps"]
 
