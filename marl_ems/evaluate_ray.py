@@ -116,11 +116,12 @@ def _cluster(ray, address: str | None) -> dict[str, Any]:
         "nodes": {
             n["NodeID"]: {
                 "ip": n["NodeManagerAddress"],
+                "head": "node:__internal_head__" in n.get("Resources", {}),
                 "cpus": n.get("Resources", {}).get("CPU", 0),
                 "tasks": 0,
             }
             for n in nodes
-        },  # fmt: skip
+        },
     }
 
 
@@ -167,7 +168,8 @@ def run_ray(
                         cause = getattr(e, "cause", None)
                         raise (cause if isinstance(cause, Exception) else e) from None
                     nodes = info["nodes"]
-                    nodes.setdefault(node, {"ip": "?", "cpus": 0, "tasks": 0})["tasks"] += 1
+                    new = {"ip": "?", "head": False, "cpus": 0, "tasks": 0}  # joined since
+                    nodes.setdefault(node, new)["tasks"] += 1
                     submit(2 * cpus)
                     yield row, traj
         finally:
