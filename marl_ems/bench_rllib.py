@@ -97,6 +97,8 @@ def step_breakdown(tcfg, lean: bool, seconds: float = 8.0) -> dict[str, float]:
         cur: Any = m
         for k in keys:
             cur = cur.get(k, {}) if isinstance(cur, dict) else {}
+        if hasattr(cur, "peek"):  # RLlib's Stats objects (EMA of the timings)
+            cur = cur.peek()
         return float(cur) if isinstance(cur, int | float) else 0.0
 
     parts = {
