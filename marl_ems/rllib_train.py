@@ -664,6 +664,13 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
         "env_runner_first_reset": "rllib_seed + env runner index (RLlib), later episodes from "
         "the env's own seeded RNG",
         "learner_torch_numpy_python": "rllib_seed (RLlib seeds the driver's learner)",
+        # the first reset's seed of each env runner (index 0: sampling in the driver)
+        "env_runners": {
+            str(i): seed + i
+            for i in (
+                range(1, tcfg.rllib.num_env_runners + 1) if tcfg.rllib.num_env_runners else [0]
+            )
+        },
     }
     meta["resume_exact"] = False
     meta["resume_note"] = RESUME_NOTE.replace("the trainer's torch/numpy/python RNGs, ", "") + (

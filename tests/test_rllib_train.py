@@ -178,6 +178,7 @@ def test_run_folder_like_the_sb3_path(trained):
     assert meta["steps"] >= 1024
     assert meta["policy_mapping"] == {"cav_0": "cav"}
     assert meta["seeds"]["rllib_seed"] == 0 and meta["resume_exact"] is False
+    assert meta["seeds"]["env_runners"] == {"1": 1}  # seed + env runner index
     rows = (trained / "progress.csv").read_text().splitlines()
     assert len(rows) == 1 + 4  # a header and 4 iterations of 256 steps
     header = rows[0].split(",")
