@@ -47,6 +47,13 @@ class NetworkConfig:
     speed_limit: float = field(default=15.0, metadata=_rng(0.0, 40.0, lo_open=True))  # m/s
 
 
+def _new(**meta: Any) -> dict:
+    """Metadata of a field added after scenarios were shipped: ``to_dict`` leaves it out while
+    it holds its default, so the config hash of every older scenario stays what it was (an
+    evaluation's manifest records it, and resuming checks it)."""
+    return {**meta, "omit_default": True}
+
+
 @dataclass(frozen=True)
 class SignalConfig:
     green: float = field(default=31.0, metadata=_rng(0.0, 300.0, lo_open=True))  # s
@@ -54,6 +61,30 @@ class SignalConfig:
     offset_2: float = field(
         default=0.0, metadata=_rng(0.0, 600.0)
     )  # s, corridor green of int. 2 after t0
+    # Signal agents tls_0 .. tls_{n-1} (Discrete(2): keep, advance). Off: the fixed-time plan
+    # above runs in SUMO and no agent sees or sets a signal (the paper).
+    agents: bool = field(default=False, metadata=_new())
+    # s between the signal agents' decisions (a multiple of sim.step_length); between them a
+    # signal's action is not read.
+    decision_interval: float = field(default=1.0, metadata=_new(**_rng(0.0, 600.0, lo_open=True)))
+    # s: an advance before a green has lasted this long is refused (and counted); a green is
+    # ended (advanced) by the env once it has lasted max_green.
+    min_green: float = field(default=7.0, metadata=_new(**_rng(0.0, 300.0)))
+    max_green: float = field(default=60.0, metadata=_new(**_rng(0.0, 600.0, lo_open=True)))
+    # s of all-red after each yellow (0: none, as netgenerate's plan); whole seconds
+    # (netgenerate's --tls.allred.time takes an integer). In the plan too, agents or not.
+    all_red: float = field(default=0.0, metadata=_new(**_rng(0.0, 30.0)))
+    # m: a signal sees the EMS vehicle (distance to its stop line, lane) within this distance
+    # upstream of its stop line (V2I).
+    v2i_range: float = field(default=300.0, metadata=_new(**_rng(0.0, 2000.0, lo_open=True)))
+    # Signal reward per step: reward_ems_speed * v_ev (m/s, EMS within v2i_range of the
+    # signal) - reward_queue * (halting vehicles on its approaches, or with reward_queue_term
+    # "pressure" the absolute pressure of Varaiya's max-pressure) - reward_cross_delay * the
+    # cross street's delay rate (veh: vehicles x (1 - mean speed / speed limit)).
+    reward_ems_speed: float = field(default=1.0, metadata=_new(**_rng(0.0, 1000.0)))
+    reward_queue: float = field(default=0.1, metadata=_new(**_rng(0.0, 1000.0)))
+    reward_queue_term: Literal["queue", "pressure"] = field(default="queue", metadata=_new())
+    reward_cross_delay: float = field(default=0.1, metadata=_new(**_rng(0.0, 1000.0)))
 
 
 @dataclass(frozen=True)
@@ -119,6 +150,9 @@ class AgentConfig:
     # policy can tell placed CAVs apart (off: the paper's observation; measured in
     # train/policies/paper_1x2_2cav.notes.md).
     slot_indicator: bool = False
+    # SPaT to CAVs (V2I; the paper's future work): the observation gains the state of the
+    # CAV's next signal for the corridor and the time to its next switch (off: the paper's).
+    spat: bool = field(default=False, metadata=_new())
 
 
 NO_EMS_RANGE = 1e6  # m: reward.ems_range that cuts nothing
@@ -187,7 +221,8 @@ class ScenarioConfig:
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
 
     def to_dict(self) -> dict[str, Any]:
-        return _plain(dataclasses.asdict(self))
+        """Every field, less the newer ones (see ``_new``) while they hold their defaults."""
+        return _plain(_asdict_omitting_defaults(self))
 
     # --- derived geometry of the start state (pure) ------------------------------------------
     @property
@@ -226,6 +261,18 @@ _SECTIONS: dict[str, type] = {
     for k, v in typing.get_type_hints(ScenarioConfig).items()
     if k not in ("name", "description")
 }
+
+
+def _asdict_omitting_defaults(obj: Any) -> Any:
+    if not dataclasses.is_dataclass(obj):
+        return copy.deepcopy(obj)
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if f.metadata.get("omit_default") and value == f.default:
+            continue
+        out[f.name] = _asdict_omitting_defaults(value)
+    return out
 
 
 def _plain(obj: Any) -> Any:
@@ -629,3 +676,33 @@ def validate(cfg: ScenarioConfig, source: str = "<config>") -> None:
         )
     if n.intersections == 1 and cfg.signals.offset_2 != 0:
         raise ConfigError(f"{source}: 'signals.offset_2' needs network.intersections: 2")
+    _validate_signals(cfg, source)
+
+
+def _whole_steps(value: float, dt: float) -> bool:
+    return abs(value / dt - round(value / dt)) < 1e-9
+
+
+def _validate_signals(cfg: ScenarioConfig, source: str) -> None:
+    sig, dt = cfg.signals, cfg.sim.step_length
+    if not float(sig.all_red).is_integer():
+        raise ConfigError(
+            f"{source}: 'signals.all_red' = {sig.all_red:g} must be whole seconds "
+            "(netgenerate's --tls.allred.time takes an integer)"
+        )
+    if not sig.agents:
+        return
+    # the env counts phases in steps: each duration must be a whole number of them
+    for key in ("decision_interval", "min_green", "max_green", "green", "yellow", "offset_2"):
+        value = getattr(sig, key)
+        if not _whole_steps(value, dt):
+            raise ConfigError(
+                f"{source}: 'signals.{key}' = {value:g} s is not a whole number of "
+                f"sim.step_length ({dt:g} s) steps"
+            )
+    if not sig.min_green <= sig.green <= sig.max_green:
+        raise ConfigError(
+            f"{source}: signal agents need signals.min_green <= signals.green <= "
+            f"signals.max_green (the plan must be a legal policy), got {sig.min_green:g}, "
+            f"{sig.green:g}, {sig.max_green:g}"
+        )
