@@ -39,6 +39,54 @@ class Intersection:
     stop_line_x: float  # corridor coordinate of the stop line (0 for intersection 1)
 
 
+# The order of a signal's approaches in its observation and in SignalGeometry.approaches:
+# the corridor's (the EMS vehicle's), the corridor's opposite direction, then the cross street
+# from the north (top) and from the south (bottom).
+APPROACH_NAMES = ("corridor", "opposite", "north", "south")
+CROSS_APPROACHES = (2, 3)  # indices of the cross street's approaches
+
+
+@dataclass(frozen=True)
+class SignalGeometry:
+    """One signal as its agent, controllers and metrics see it (built from the net)."""
+
+    tls_id: str
+    approaches: tuple[str, ...]  # incoming edge per APPROACH_NAMES entry
+    lanes: int  # lanes per approach; E2 detector ids e2_<k>_<approach>_<lane>
+    lane_length: float  # m, length of every approach lane (and of its E2 detector)
+    phase_states: tuple[str, ...]  # SUMO's program, one state string per phase
+    phase_durations: tuple[float, ...]  # s, the fixed-time plan
+    # per phase, the approaches whose through links are green ('G'); () for yellow, all-red
+    serves: tuple[tuple[int, ...], ...]
+    # per approach, (signal, approach) that the through movement feeds, or None (leaves the net)
+    downstream: tuple[tuple[int, int] | None, ...]
+
+    @property
+    def green_phases(self) -> tuple[int, ...]:
+        return tuple(p for p, served in enumerate(self.serves) if served)
+
+    def e2_ids(self, k: int) -> tuple[str, ...]:
+        """Detector ids of signal ``k`` (this one) in observation order: approach, then lane."""
+        return tuple(
+            f"e2_{k}_{a}_{lane}" for a in range(len(self.approaches)) for lane in range(self.lanes)
+        )
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> SignalGeometry:
+        return cls(
+            tls_id=d["tls_id"],
+            approaches=tuple(d["approaches"]),
+            lanes=int(d["lanes"]),
+            lane_length=float(d["lane_length"]),
+            phase_states=tuple(d["phase_states"]),
+            phase_durations=tuple(float(x) for x in d["phase_durations"]),
+            serves=tuple(tuple(x) for x in d["serves"]),
+            downstream=tuple(
+                None if x is None else (int(x[0]), int(x[1])) for x in d["downstream"]
+            ),
+        )
+
+
 @dataclass(frozen=True)
 class CorridorGeometry:
     """How SUMO's lanes map onto the corridor coordinate x (m upstream of stop line 1).
@@ -53,6 +101,9 @@ class CorridorGeometry:
     detectors: dict[str, tuple[int, int]]  # detector id -> (intersection index, lane index)
     approach_length: float
     stop_line_gap: float  # z (1x2), 0 for 1x1
+    # Every signal's approaches, plan and E2 detectors (built with signals.agents; older
+    # cached builds have none).
+    signals: tuple[SignalGeometry, ...] = ()
 
     @property
     def last_exit_edge(self) -> str:
@@ -61,6 +112,7 @@ class CorridorGeometry:
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
         d["intersections"] = [asdict(i) for i in self.intersections]
+        d["signals"] = [asdict(sg) for sg in self.signals]
         return d
 
     @classmethod
@@ -76,6 +128,7 @@ class CorridorGeometry:
             detectors={k: tuple(v) for k, v in d["detectors"].items()},
             approach_length=d["approach_length"],
             stop_line_gap=d["stop_line_gap"],
+            signals=tuple(SignalGeometry.from_json(sg) for sg in d.get("signals", ())),
         )
 
 
@@ -92,11 +145,17 @@ class ScenarioFiles:
 def network_fields(cfg: ScenarioConfig) -> dict[str, Any]:
     """The fields that change a generated file (and nothing else: changing nu or the horizon
     reuses the cached files)."""
+    signals: dict[str, Any] = {"green": cfg.signals.green, "yellow": cfg.signals.yellow}
+    # Newer fields only where they change a file, so older scenarios keep their build hash.
+    if cfg.signals.all_red > 0:
+        signals["all_red"] = cfg.signals.all_red
+    if cfg.signals.agents:
+        signals["e2"] = True  # lane-area detectors on every approach
     return {
         "format": BUILD_FORMAT,
         "sumo": SUMO_VERSION,
         "network": asdict(cfg.network),
-        "signals": {"green": cfg.signals.green, "yellow": cfg.signals.yellow},
+        "signals": signals,
         "vehicles": asdict(cfg.vehicles),
         "demand": {
             "corridor_inflow": cfg.demand.corridor_inflow,
@@ -177,6 +236,7 @@ def netgenerate_args(cfg: ScenarioConfig, out: Path) -> list[str]:
         "--tls.default-type", "static",
         "--tls.green.time", f"{cfg.signals.green:g}",
         "--tls.yellow.time", f"{cfg.signals.yellow:g}",
+        *(("--tls.allred.time", f"{cfg.signals.all_red:g}") if cfg.signals.all_red > 0 else ()),
         "--no-turnarounds", "true",
         "--seed", "0",
         "-o", str(out),
@@ -199,7 +259,7 @@ def _build_into(cfg: ScenarioConfig, folder: Path) -> None:
         )
     geometry = _read_geometry(cfg, net)
     (folder / "routes.rou.xml").write_text(routes_xml(cfg, geometry))
-    (folder / "detectors.add.xml").write_text(detectors_xml(geometry))
+    (folder / "detectors.add.xml").write_text(detectors_xml(geometry, e2=cfg.signals.agents))
     (folder / "geometry.json").write_text(json.dumps(geometry.to_json(), indent=1))
     (folder / "build.json").write_text(json.dumps(network_fields(cfg), indent=1, sort_keys=True))
 
@@ -275,6 +335,7 @@ def _read_geometry(cfg: ScenarioConfig, net_path: Path) -> CorridorGeometry:
         for k in range(len(intersections))
         for lane in range(cfg.network.lanes)
     }
+    signals = _read_signals(cfg, net, intersections) if cfg.signals.agents else ()
     return CorridorGeometry(
         edges=tuple(edges),
         intersections=tuple(intersections),
@@ -283,7 +344,61 @@ def _read_geometry(cfg: ScenarioConfig, net_path: Path) -> CorridorGeometry:
         detectors=detectors,
         approach_length=cfg.network.approach_length,
         stop_line_gap=stop_line_gap,
+        signals=signals,
     )
+
+
+def _read_signals(cfg: ScenarioConfig, net: Any, intersections: list[Intersection]):
+    """Each signal's approaches (in APPROACH_NAMES order), plan, served approaches per phase and
+    where each through movement leads."""
+    approaches: list[tuple[str, ...]] = []
+    for it in intersections:
+        node = net.getEdge(it.approach_edge).getToNode()
+        exit_to = net.getEdge(it.exit_edge).getToNode().getID()
+        by_from = {
+            e.getFromNode().getID(): e.getID()
+            for e in node.getIncoming()
+            if not e.getID().startswith(":")  # internal junction lanes
+        }
+        opposite = by_from.get(exit_to)
+        north = [e for f, e in by_from.items() if f.startswith("top")]
+        south = [e for f, e in by_from.items() if f.startswith("bottom")]
+        if opposite is None or len(north) != 1 or len(south) != 1 or len(by_from) != 4:
+            raise NetworkBuildError(f"signal {it.tls_id}: not a 4-way junction {sorted(by_from)}")
+        approaches.append((it.approach_edge, opposite, north[0], south[0]))
+    where = {e: (k, a) for k, apps in enumerate(approaches) for a, e in enumerate(apps)}
+    out = []
+    for k, it in enumerate(intersections):
+        link_from: dict[int, int] = {}  # through link index -> approach
+        downstream: list[tuple[int, int] | None] = []
+        for a, edge_id in enumerate(approaches[k]):
+            to = None
+            for lane in net.getEdge(edge_id).getLanes():
+                for con in lane.getOutgoing():
+                    if con.getDirection() == "s":
+                        link_from[con.getTLLinkIndex()] = a
+                        to = con.getTo().getID()
+            downstream.append(where.get(to) if to is not None else None)
+        program = next(iter(net.getTLS(it.tls_id).getPrograms().values()))
+        phases = program.getPhases()
+        serves = tuple(
+            tuple(sorted({a for i, a in link_from.items() if ph.state[i] == "G"})) for ph in phases
+        )
+        if [p for p, sv in enumerate(serves) if 0 in sv] != [it.green_phase]:
+            raise NetworkBuildError(f"signal {it.tls_id}: the corridor is green in more phases")
+        out.append(
+            SignalGeometry(
+                tls_id=it.tls_id,
+                approaches=approaches[k],
+                lanes=cfg.network.lanes,
+                lane_length=net.getEdge(approaches[k][0]).getLanes()[0].getLength(),
+                phase_states=tuple(ph.state for ph in phases),
+                phase_durations=tuple(float(ph.duration) for ph in phases),
+                serves=serves,
+                downstream=tuple(downstream),
+            )
+        )
+    return tuple(out)
 
 
 def ems_speed_factor(cfg: ScenarioConfig) -> float:
@@ -335,7 +450,9 @@ def routes_xml(cfg: ScenarioConfig, geo: CorridorGeometry) -> str:
     return "\n".join(lines) + "\n"
 
 
-def detectors_xml(geo: CorridorGeometry) -> str:
+def detectors_xml(geo: CorridorGeometry, e2: bool = False) -> str:
+    """The stop-line loops of the corridor; with ``e2`` (signal agents) a lane-area detector
+    over every lane of every approach of every signal (the signal agents' queues)."""
     lines = ["<additional>"]
     for det, (k, lane) in geo.detectors.items():
         lane_id = f"{geo.intersections[k].approach_edge}_{lane}"
@@ -344,5 +461,14 @@ def detectors_xml(geo: CorridorGeometry) -> str:
             f'    <inductionLoop id="{det}" lane="{lane_id}" pos="-0.1" period="86400" '
             f'file="{os.devnull}"/>'
         )
+    for k, sg in enumerate(geo.signals if e2 else ()):
+        ids = iter(sg.e2_ids(k))
+        for edge in sg.approaches:
+            for lane in range(sg.lanes):
+                # the whole lane, from its start to the stop line
+                lines.append(
+                    f'    <laneAreaDetector id="{next(ids)}" lane="{edge}_{lane}" pos="0" '
+                    f'endPos="{sg.lane_length:.2f}" period="86400" file="{os.devnull}"/>'
+                )
     lines.append("</additional>")
     return "\n".join(lines) + "\n"
