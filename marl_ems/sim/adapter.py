@@ -1,8 +1,9 @@
 """The simulation adapter: the only module that imports libsumo or traci.
 
 It starts SUMO (explicit ``--seed``, collision checks on, no teleports), inserts the start state,
-applies CAV commands and, once per step, reads the subscribed values into a plain
-:class:`Snapshot` that the rest of the code reads. SUMO ids and sentinels stay in here.
+applies CAV commands and signal phases, and, once per step, reads the subscribed values (and,
+with signal agents, the lane-area detectors) into a plain :class:`Snapshot` that the rest of
+the code reads. SUMO ids and sentinels stay in here.
 """
 
 from __future__ import annotations
@@ -68,6 +69,17 @@ class Collision(NamedTuple):
     time: float
 
 
+class LaneAreas(NamedTuple):
+    """One signal's lane-area (E2) detectors in one step, in ``SignalGeometry.e2_ids`` order
+    (approach, then lane): every lane's halting vehicles and occupancy; vehicles and mean speed
+    (m/s; 0 with no vehicle) of the cross street's lanes only (approaches 2 and 3)."""
+
+    halting: tuple[int, ...]  # vehicles slower than 1.39 m/s on the detector (SUMO's default)
+    occupancy: tuple[float, ...]  # % of the detector's length occupied
+    cross_vehicles: tuple[int, ...]
+    cross_speed: tuple[float, ...]
+
+
 class Snapshot(NamedTuple):
     """Everything the env, observations, rewards and metrics read about one step."""
 
@@ -83,6 +95,11 @@ class Snapshot(NamedTuple):
     departed: tuple[str, ...]
     # With record_corridor: (veh_id, x, lane index, speed) of every vehicle on a corridor lane.
     corridor: tuple[tuple[str, float, int, float], ...] = ()
+    # With signal agents: each signal's E2 detectors (else ()).
+    lane_areas: tuple[LaneAreas, ...] = ()
+    # With agents.spat and the fixed-time plan: per intersection, the time (s since t0) at
+    # which the corridor movement's state (signals) next changes (else ()).
+    signal_switch: tuple[float, ...] = ()
 
 
 # As few variables as the snapshot needs: each one costs in every step's result conversion.
@@ -92,6 +109,16 @@ _CAV_VARS = [*_OTHER_VARS, VAR_LEADER, VAR_FOLLOWER]
 _LIBSUMO_OWNER: weakref.ref | None = None
 _new = tuple.__new__  # builds a NamedTuple from a tuple without its Python-level __new__
 _SIGNAL = {"G": "G", "g": "G", "y": "y", "Y": "y"}  # anything else stops the corridor: 'r'
+# A phase set by the signal agents lasts this long (s) unless the env switches it: SUMO's own
+# timing never ends it.
+HOLD_S = 1e6
+# traci.constants of the lane-area values (traci subscribes to them; libsumo reads getters)
+LAST_STEP_VEHICLE_NUMBER = 0x10
+LAST_STEP_MEAN_SPEED = 0x11
+LAST_STEP_OCCUPANCY = 0x13
+LAST_STEP_VEHICLE_HALTING_NUMBER = 0x14
+_E2_VARS = [LAST_STEP_VEHICLE_HALTING_NUMBER, LAST_STEP_OCCUPANCY]
+_E2_CROSS_VARS = [*_E2_VARS, LAST_STEP_VEHICLE_NUMBER, LAST_STEP_MEAN_SPEED]
 # sumo-gui as a TraCI server accepts the client's connection at once but answers nothing until
 # its simulation runs: without --start it waits for a click on Play, so traci.start's first
 # command (getVersion) blocks for ever (measured under Xvfb: the env hung, a bare
@@ -193,6 +220,19 @@ class SumoSimulation:
             (it.tls_id, it.link_indices[0]) for it in files.geometry.intersections
         )
         self._tls_phases: dict[str, list[float]] = {}  # phase durations, read at the first start
+        self._tls_states: dict[str, list[str]] = {}  # phase states, read with them
+        # Signal agents: the env sets the phases (set_phase) and SUMO's plan never switches one.
+        self.signal_agents = cfg.signals.agents
+        self.tls_start: tuple[tuple[int, float], ...] = ()  # (phase, s into it) at t0, per signal
+        # Detector ids per signal: every lane's, and the cross street's lanes (E2 read order).
+        self._e2 = tuple(
+            (sg.e2_ids(k), sg.e2_ids(k)[2 * sg.lanes :])
+            for k, sg in enumerate(files.geometry.signals)
+        )
+        if self.signal_agents and not self._e2:
+            raise ValueError("signal agents need a build with lane-area detectors (signals.agents)")
+        # SPaT: the plan's next change of the corridor movement per intersection (fixed plan only)
+        self._spat = cfg.agents.spat and not self.signal_agents
         # Stop-line loops of an intersection red in the previous and this step cannot see a
         # crossing (vehicles obey red; a bluelight EMS vehicle may not), so they are not read.
         self._skip_red = cfg.vehicles.ems_mode != "bluelight"
@@ -311,6 +351,8 @@ class SumoSimulation:
                 c.simulation.saveState(str(self._state))
             self.last_reset_seeded = not fast
             self._set_signals_at_t0()
+            if self._e2 and subscribe and self.backend == "traci":
+                self._subscribe_e2()
             for s in plan.spawns:
                 c.vehicle.add(
                     s.veh_id, s.route, typeID=s.vtype, depart="now", departLane=str(s.lane),
@@ -330,6 +372,7 @@ class SumoSimulation:
             n_tls = len(self._tls_pairs)
             self._signal_cache: list[str] = [""] * n_tls
             self._signal_valid_until = [-1.0] * n_tls
+            self._switch_at = [math.inf] * n_tls  # SPaT: next corridor state change (s since t0)
             self._signals_until = -1.0
             self._signals_now: tuple[str, ...] = ()
             self._prev_signals: tuple[str, ...] = ()
@@ -347,14 +390,18 @@ class SumoSimulation:
             ) from None
 
     def _set_signals_at_t0(self) -> None:
-        """Corridor green at intersection 1 starts now (t0); intersection 2 after offset_2."""
+        """Corridor green at intersection 1 starts now (t0); intersection 2 after offset_2.
+        With signal agents every phase is held (the env switches them) and ``tls_start``
+        says where each signal stands in its plan at t0."""
         c = self._conn
+        start = []
         for k, it in enumerate(self.geometry.intersections):
             offset = self.cfg.signals.offset_2 if k == 1 else 0.0
             durations = self._tls_phases.get(it.tls_id)
             if durations is None:  # fixed-time plans: the same in every episode
                 phases = c.trafficlight.getAllProgramLogics(it.tls_id)[0].phases
                 durations = self._tls_phases[it.tls_id] = [p.duration for p in phases]
+                self._tls_states[it.tls_id] = [p.state for p in phases]
             cycle = sum(durations)
             # Time into the cycle (counted from the corridor green onset) at t0.
             into = (-offset) % cycle
@@ -363,7 +410,31 @@ class SumoSimulation:
                 into -= durations[p]
                 p = (p + 1) % len(durations)
             c.trafficlight.setPhase(it.tls_id, p)
-            c.trafficlight.setPhaseDuration(it.tls_id, durations[p] - into)
+            c.trafficlight.setPhaseDuration(
+                it.tls_id, HOLD_S if self.signal_agents else durations[p] - into
+            )
+            start.append((p, into))
+        self.tls_start = tuple(start)
+
+    def set_phase(self, k: int, phase: int) -> None:
+        """Signal agents: switch signal ``k`` (corridor order) to program phase ``phase`` now,
+        before the next step, and hold it there until the next call."""
+        tls = self._tls_pairs[k][0]
+        try:
+            self._set_tls_phase(tls, phase)
+            self._set_tls_duration(tls, HOLD_S)
+        except self._exc_types as e:
+            self._needs_restart = True
+            raise SimulationError(self._explain(f"SUMO failed to set signal {tls}", e)) from None
+        self._signal_valid_until[k] = -1.0  # re-read its corridor state at the next read
+        self._signals_until = -1.0
+
+    def _subscribe_e2(self) -> None:
+        """traci: the detectors by subscription (one round trip a step instead of one a value)."""
+        sub = self._conn.lanearea.subscribe
+        for ids, cross in self._e2:
+            for det in ids:
+                sub(det, _E2_CROSS_VARS if det in cross else _E2_VARS)
 
     def _subscribe(self) -> None:
         for vid in self._tracked:
@@ -462,6 +533,19 @@ class SumoSimulation:
         self._get_lane_vehicles = c.lane.getLastStepVehicleIDs
         self._get_lane_pos = c.vehicle.getLanePosition
         self._get_colliding = c.simulation.getCollidingVehiclesNumber
+        self._set_tls_phase = c.trafficlight.setPhase
+        self._set_tls_duration = c.trafficlight.setPhaseDuration
+        self._get_tls_phase = c.trafficlight.getPhase
+        la = c.lanearea
+        self._get_e2_subs = la.getAllSubscriptionResults
+        # libsumo: the compiled functions under its Python wrappers (48 calls a step in 1x2;
+        # the wrapper's extra Python frame doubled their cost), the wrappers if they move.
+        raw = getattr(c, "_libsumo", None) if self.backend == "libsumo" else None
+        self._get_halting, self._get_occupancy, self._get_e2_vehicles, self._get_e2_speed = (
+            getattr(raw, f"lanearea_{name}", None) or getattr(la, name)
+            for name in ("getLastStepHaltingNumber", "getLastStepOccupancy",
+                         "getLastStepVehicleNumber", "getLastStepMeanSpeed")
+        )  # fmt: skip
 
     def _signals(self, sim_time: float) -> tuple[str, ...]:
         # A fixed-time plan changes state only at its switch times: re-read only then.
@@ -470,9 +554,53 @@ class SumoSimulation:
             if sim_time >= until[k] - 1e-9:
                 cache[k] = _SIGNAL.get(self._get_tls(tls)[link], "r")
                 until[k] = self._get_next_switch(tls)
+                if self._spat:
+                    self._switch_at[k] = self._next_change(k, tls, link, until[k]) - self._t0
         self._signals_until = min(until)
         self._signals_now = tuple(cache)
         return self._signals_now
+
+    def _next_change(self, k: int, tls: str, link: int, switch: float) -> float:
+        """When the corridor movement's state next changes in the fixed-time plan: the phase
+        switch at ``switch``, or later where the next phases keep its state (s, SUMO time)."""
+        durations, states = self._tls_phases[tls], self._tls_states[tls]
+        p = self._get_tls_phase(tls)
+        now = _SIGNAL.get(states[p][link], "r")
+        t = switch
+        for _ in range(len(durations)):
+            p = (p + 1) % len(durations)
+            if _SIGNAL.get(states[p][link], "r") != now:
+                break
+            t += durations[p]
+        return t
+
+    def _read_lane_areas(self) -> tuple[LaneAreas, ...]:
+        """Each signal's E2 detectors: bound getters in libsumo (a getter costs a fifth of a
+        subscription result there), the subscription results over traci."""
+        out = []
+        if self.backend == "libsumo":
+            halt, occ = self._get_halting, self._get_occupancy
+            veh, speed = self._get_e2_vehicles, self._get_e2_speed
+            for ids, cross in self._e2:
+                out.append(_new(LaneAreas, (
+                    tuple(map(halt, ids)),
+                    tuple(map(occ, ids)),
+                    tuple(map(veh, cross)),
+                    # SUMO's -1 for "no vehicle" stays in here
+                    tuple([v if v > 0.0 else 0.0 for v in map(speed, cross)]),
+                )))  # fmt: skip
+            return tuple(out)
+        subs = self._get_e2_subs()
+        for ids, cross in self._e2:
+            rows = [subs[d] for d in ids]
+            crows = [subs[d] for d in cross]
+            out.append(_new(LaneAreas, (
+                tuple([r[LAST_STEP_VEHICLE_HALTING_NUMBER] for r in rows]),
+                tuple([r[LAST_STEP_OCCUPANCY] for r in rows]),
+                tuple([r[LAST_STEP_VEHICLE_NUMBER] for r in crows]),
+                tuple([max(r[LAST_STEP_MEAN_SPEED], 0.0) for r in crows]),
+            )))  # fmt: skip
+        return tuple(out)
 
     def _read_vehicles(self, subs: dict, vehicles: dict[str, VehicleState]) -> None:
         lane_info = self._lane_info
@@ -552,6 +680,8 @@ class SumoSimulation:
                 self._get_arrived() if self.read_events else (),
                 self._get_departed() if self.read_events else (),
                 self._read_corridor() if self.record_corridor else (),
+                self._read_lane_areas() if self._e2 else (),
+                tuple(self._switch_at) if self._spat else (),
             ),
         )
         self._prev_time = sim_time
