@@ -11,7 +11,8 @@ SUMO's IDM; the EMS vehicle (vClass emergency, desired speed 35 m/s) obeys the s
 changes lanes by SUMO's own lane-change model when a gap opens. The CAV learns to hold back the
 traffic behind it so that the EMS vehicle can move into its lane and pass.
 
-Agents are ``cav_0 .. cav_{n-1}`` (``agents.num_cavs`` slots); the EMS vehicle's SUMO id is
+Agents are ``cav_0 .. cav_{n-1}`` (``agents.num_cavs`` slots; with ``signals.agents`` the
+signal agents ``tls_*`` follow, see below); the EMS vehicle's SUMO id is
 ``ems``, a CAV standing at t0 has its agent's name as SUMO id, and ``infos[a]["sumo_id"]`` says
 which vehicle a slot holds. ``agents.placement`` chooses the CAVs: ``spaced`` (default, the
 paper's: cav_0 at x_a, others ``cav_spacing_slots`` behind as far as the queue reaches), ``placed`` (a list of (lane, x)),
@@ -26,7 +27,7 @@ their facts changes: treat them as read-only (the env never alters one it has re
 
 ## Action space
 
-``Box(-1, 1, (1,), float32)`` per agent: the CAV's acceleration as a fraction of
+``Box(-1, 1, (1,), float32)`` per CAV agent: the CAV's acceleration as a fraction of
 ``agents.max_accel`` (3 m/s^2). It is applied as a target speed ``v + a dt`` that SUMO still
 caps by its safe speed, the vType's accel/decel limits and red lights, so actions cannot cause
 collisions. An agent left out of ``actions`` (or given ``None``) drives by SUMO's IDM that step.
@@ -39,7 +40,7 @@ raises ``RuntimeError`` (``reset()`` starts SUMO again).
 
 ## Observation space
 
-``Box(OBS_LOW, OBS_HIGH, (10,), float32)`` per agent; x is the corridor coordinate in m upstream
+``Box(OBS_LOW, OBS_HIGH, (10,), float32)`` per CAV agent; x is the corridor coordinate in m upstream
 of stop line 1 (negative: downstream of it), the same coordinate as x_a and d.
 
 | idx | name         | meaning                                         | scale            | range  |
@@ -68,6 +69,69 @@ the lanes differ; ``v_cav`` if p <= 0 in the same lane or the EMS vehicle has le
 nu comes from the scenario (1x1: 0.1, 0.9, 0, 1; 1x2: 1, 0.6, 1, 1). A CAV that has left the
 network gets 0 (``reward.after_exit: zero``, the default), or with ``free_flow`` the reward of
 driving on ahead at the speed limit (used for training: see train/configs).
+
+With ``agents.spat`` (SPaT to CAVs, off by default) two features follow the ten (before the
+slot one-hot): ``sig_next``, the corridor state of the CAV's next signal (the first stop line
+ahead of it: 1 green, 0.5 yellow, 0 red; 0 past the last), and ``t_switch``, the time until
+that state next changes / 60 s, clipped to [0, 1]: the plan's switch under fixed-time signals,
+the earliest the safety rules allow under signal agents (the rest of the minimum green, of a
+yellow or all-red, and of the phases that keep the state, greens at their minimum).
+
+## Signal agents (``signals.agents: true``)
+
+Agents ``tls_0 .. tls_{n-1}`` (one per corridor signal, in corridor order) follow the CAV slots
+in ``agents`` and stay there for the whole episode. Each controls its signal's phase; SUMO's
+fixed-time plan no longer switches it (``env.tls_agents``, ``env.cav_agents`` list each kind).
+
+**Action**: ``Discrete(2)``: 0 keep the current phase, 1 advance to the next phase of the
+program (the other street's green, through the yellow and any all-red). An int, a NumPy
+integer or an integer array of shape () or (1,); anything else raises ``ActionError``. Absent
+or ``None``: keep. The action is read only at decision steps: in a green that has lasted a
+whole number of ``signals.decision_interval`` (1 s; ``infos[a]["decides"]`` says whether the
+next step reads it); at other steps, and in yellow and all-red, it is not read.
+
+**Safety rules** (the env enforces them whatever the policy says; ``marl_ems.agents.signal``):
+an advance before the green has lasted ``signals.min_green`` is ignored and counted
+(``refused_advances``); a green that has lasted ``signals.max_green`` is advanced by the env
+(``forced_advances``); every green is followed by its yellow (``signals.yellow``, 6 s) and then
+by the all-red (``signals.all_red`` s, if configured) for their full durations; the two
+streets' greens alternate in program order, so no two conflicting movements are ever green.
+The fixed-time plan is one legal policy (``marl_ems.controllers.signals``' ``fixed``, which
+advances a green once it has lasted ``signals.green``: it reproduces SUMO's own plan step for
+step). At t0 each signal stands where its plan stands (intersection 1 at the corridor green's
+onset, intersection 2 after ``offset_2``).
+
+**Observation**: ``Box(0, 1, (P + 4 L + 4 L + 4,), float32)`` with P program phases (4, or 6
+with an all-red) and L lanes per approach (2); approaches in the order corridor (the EMS
+vehicle's), opposite corridor, cross street from the north, from the south; per-lane values
+from SUMO lane-area (E2) detectors over each whole approach lane (``env.signal_observation_features``
+names them):
+
+| idx               | name             | meaning                                        | scale                 |
+|-------------------|------------------|------------------------------------------------|-----------------------|
+| 0 .. P-1          | phase_p          | one-hot of the current program phase           |                       |
+| P                 | t_phase          | time in the current phase (s)                  | / max_green, clipped  |
+| P+1 .. P+4L       | queue_<appr>_<l> | halting vehicles (speed < 1.39 m/s) on the lane| / lane capacity (24)  |
+| P+4L+1 .. P+8L    | occ_<appr>_<l>   | occupancy of the lane (%)                      | / 100                 |
+| P+8L+1            | ems_dist         | EMS distance to this stop line (m), 0 if not in range | / v2i_range    |
+| P+8L+2            | ems_lane         | EMS lane index (0 right), 0 if not in range    | / (lanes - 1)         |
+| P+8L+3            | ems_in_range     | 1 while the EMS vehicle approaches within ``signals.v2i_range`` of the stop line (V2I), else 0 | |
+
+**Reward** (per step, each signal): ``reward_ems_speed * v_ev`` (m/s, while the EMS vehicle
+approaches the signal within V2I range, else 0) ``- reward_queue * Q`` (Q: halting vehicles on
+all its approaches, or with ``reward_queue_term: pressure`` the absolute Varaiya pressure,
+vehicles on its lanes minus those on the lanes they feed at the other signal)
+``- reward_cross_delay * D`` (D: the cross street's delay rate, the sum over its lanes of
+vehicles x (1 - mean speed / speed limit), in veh). The CAV reward is unchanged.
+
+**Infos** of a signal agent, every step: ``active`` (True), ``phase``, ``time_in_phase`` (s),
+``decides``, and the episode's counts so far: ``advances`` (applied), ``refused_advances``,
+``forced_advances``, ``early_greens`` (advances out of the other street's green before its
+plan end while the EMS vehicle is in range), ``green_extensions`` (corridor greens kept past
+the plan's with the EMS vehicle in range), ``preemptions`` (the two added), ``cross_delay``
+(veh s, the cross street's delay summed over steps), ``cross_queue`` and ``queue`` (halting
+vehicles on the cross street's / all approaches, summed over steps, veh steps). The episode
+summary adds every signal's counts and sums up under the same keys.
 
 ## Starting state
 
@@ -101,7 +165,8 @@ summary's throughput can use them, so ``snapshot.crossings`` is partial);
 
 ## Version history
 
-* v0: initial release.
+* v0: initial release; signal agents (``signals.agents``) and SPaT (``agents.spat``) added,
+  both off by default (every earlier scenario steps exactly as before).
 """
 
 from __future__ import annotations
@@ -113,13 +178,15 @@ import gymnasium
 import numpy as np
 from pettingzoo import ParallelEnv
 
+from marl_ems.agents import signal as sigk
 from marl_ems.config import ConfigError, ScenarioConfig, load_scenario
-from marl_ems.network import ScenarioFiles, build_scenario
+from marl_ems.network import CROSS_APPROACHES, ScenarioFiles, build_scenario
 from marl_ems.observations import (
     ZERO_OBS,
     make_observer,
     observation_bounds,
     observation_features,
+    spat_features,
 )
 from marl_ems.rewards import cav_reward
 from marl_ems.sim import Snapshot, SumoSimulation
@@ -147,6 +214,38 @@ def _action_value(agent: str, act: Any) -> float:
         )
     return float(arr.reshape(-1)[0])
 
+
+def _tls_action(agent: str, act: Any) -> int:
+    """A signal's action as 0 (keep) or 1 (advance), or ActionError naming the agent."""
+    if type(act) is int or isinstance(act, np.integer):
+        value = int(act)
+    else:
+        try:
+            arr = np.asarray(act)
+        except Exception as e:  # noqa: BLE001 - e.g. ragged lists
+            raise ActionError(f"action for {agent}: {act!r} is not 0 or 1 ({e})") from None
+        if arr.dtype.kind not in "iub" or arr.shape not in ((), (1,)):
+            raise ActionError(
+                f"action for {agent}: {act!r} is not 0 (keep) or 1 (advance); the action "
+                "space is Discrete(2)"
+            )
+        value = int(arr.reshape(-1)[0])
+    if value not in (0, 1):
+        raise ActionError(f"action for {agent}: {act!r} is not 0 (keep) or 1 (advance)")
+    return value
+
+
+# Per-signal counters and sums in infos and (added up) in the episode summary.
+_TLS_COUNTERS = (
+    "advances",  # the policy's advances applied
+    "refused_advances",  # advances during the minimum green (ignored)
+    "forced_advances",  # greens the env ended at max_green
+    "early_greens",  # advances out of a phase that is not the corridor's green, EMS in range
+    "green_extensions",  # corridor greens kept past the plan's green with the EMS in range
+    "cross_delay",  # veh s: sum over steps of the cross street's delay (see agents.signal)
+    "cross_queue",  # veh steps: sum over steps of the cross street's halting vehicles
+    "queue",  # veh steps: the same over every approach
+)
 
 # pettingzoo.test.parallel_api_test probes reset() with options={"options": 1}; any other
 # unknown option is a typo and raises.
@@ -214,7 +313,11 @@ class EmsCorridorEnv(ParallelEnv):
         self.record_corridor = record_corridor
         self._sumo_args = tuple(sumo_args)
         n = self.cfg.agents.num_cavs
-        self.possible_agents = [cav_id(i) for i in range(n)]
+        self.cav_agents = [cav_id(i) for i in range(n)]
+        sig = self.cfg.signals
+        self._n_tls = self.cfg.network.intersections if sig.agents else 0
+        self.tls_agents = [sigk.tls_id(k) for k in range(self._n_tls)]
+        self.possible_agents = self.cav_agents + self.tls_agents
         self.agents = self.possible_agents[:]
         self._observe_vid = make_observer(self.cfg)
         self.observation_features = observation_features(self.cfg)
@@ -225,7 +328,7 @@ class EmsCorridorEnv(ParallelEnv):
         if self.cfg.agents.slot_indicator:
             # one-hot slot features after the paper's ten (zero, like the rest, while inactive)
             eye = np.eye(n, dtype=np.float32)
-            self._onehot = {a: eye[i] for i, a in enumerate(self.possible_agents)}
+            self._onehot = {a: eye[i] for i, a in enumerate(self.cav_agents)}
             self._zero_obs = np.zeros(len(low), dtype=np.float32)
             self._zero_obs.flags.writeable = False
         # Constants the per-step path reads, bound once.
@@ -237,8 +340,10 @@ class EmsCorridorEnv(ParallelEnv):
         self._horizon = self.cfg.sim.horizon
         self._act_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self._agent_set = frozenset(self.possible_agents)
-        self.observation_spaces = dict.fromkeys(self.possible_agents, self._obs_space)
-        self.action_spaces = dict.fromkeys(self.possible_agents, self._act_space)
+        self.observation_spaces = dict.fromkeys(self.cav_agents, self._obs_space)
+        self.action_spaces = dict.fromkeys(self.cav_agents, self._act_space)
+        self._spat = self.cfg.agents.spat
+        self._init_signal_kind()
         # SUMO starts at the first reset, never here: SuperSuit builds an env in the parent
         # process just to read its spaces.
         self._files: ScenarioFiles | None = None
@@ -255,11 +360,208 @@ class EmsCorridorEnv(ParallelEnv):
         self._d_slots = _start_candidates(self.cfg, "d")
 
     # --- PettingZoo API ---------------------------------------------------------------------
-    def observation_space(self, agent: str) -> gymnasium.spaces.Box:
-        return self._obs_space
+    def observation_space(self, agent: str) -> gymnasium.spaces.Space:
+        return self._tls_obs_space if agent in self._tls_set else self._obs_space
 
-    def action_space(self, agent: str) -> gymnasium.spaces.Box:
-        return self._act_space
+    def action_space(self, agent: str) -> gymnasium.spaces.Space:
+        return self._tls_act_space if agent in self._tls_set else self._act_space
+
+    # --- the signal agents (tls_*) ----------------------------------------------------------
+    def _init_signal_kind(self) -> None:
+        """Spaces and constants of the signal agents (none unless signals.agents)."""
+        cfg, sig = self.cfg, self.cfg.signals
+        self._tls_set = frozenset(self.tls_agents)
+        self._n_phases = sigk.expected_phases(cfg)
+        lanes = cfg.network.lanes
+        self.signal_observation_features = sigk.signal_observation_features(self._n_phases, lanes)
+        low, high = sigk.signal_observation_bounds(self._n_phases, lanes)
+        self._tls_obs_space = gymnasium.spaces.Box(low, high, dtype=np.float32)
+        self._tls_act_space = gymnasium.spaces.Discrete(2)
+        for a in self.tls_agents:
+            self.observation_spaces[a] = self._tls_obs_space
+            self.action_spaces[a] = self._tls_act_space
+        dt = cfg.sim.step_length
+        self._decision_steps = sigk.steps_of(sig.decision_interval, dt)
+        self._min_steps = sigk.steps_of(sig.min_green, dt)
+        self._max_steps = sigk.steps_of(sig.max_green, dt)
+        self._plan_green_steps = sigk.steps_of(sig.green, dt)
+        self._layouts: tuple[sigk.SignalLayout, ...] = ()
+        self._timers: list[sigk.SignalTimer] = []
+        self._onehots = tuple(tuple(float(i == p) for i in range(self._n_phases))
+                              for p in range(self._n_phases))  # fmt: skip
+        self._t_scale = dt / sig.max_green  # t_phase per step in the phase
+        self._dt = dt
+        self._v_lim = cfg.network.speed_limit
+        self._inv_speed_limit = 1.0 / cfg.network.speed_limit
+        self._cross_first = CROSS_APPROACHES[0] * lanes  # first cross-street lane, e2_ids order
+        self._pressure_term = sig.reward_queue_term == "pressure"
+        self._inv_v2i = 1.0 / sig.v2i_range
+        self._inv_lanes = 1.0 / max(lanes - 1, 1)
+        self._tls_stats: list[dict[str, float]] = []
+
+    def _reset_signals(self, snap: Snapshot) -> None:
+        """Timers from where the plan stands at t0 (the reset's insertion step counted)."""
+        if not self._layouts:
+            g = self.files.geometry
+            if len(g.signals) != self._n_tls:
+                raise ConfigError(f"{self.cfg.name}: the build has no signal detectors")
+            self._layouts = sigk.signal_layouts(
+                g.signals,
+                [it.stop_line_x for it in g.intersections],
+                [it.link_indices[0] for it in g.intersections],
+                self.cfg.slot_spacing,
+                self.cfg.vehicles.length,
+            )
+            for lay in self._layouts:
+                if lay.n_phases != self._n_phases:
+                    raise ConfigError(
+                        f"{self.cfg.name}: signal {lay.index} has {lay.n_phases} phases, the "
+                        f"observation space was built for {self._n_phases}"
+                    )
+            cap = self._cap = self._layouts[0].capacity
+            n_lanes = 4 * self.cfg.network.lanes
+            # per observation feature: what the raw value is multiplied by
+            self._obs_scale = np.array(
+                [1.0] * (self._n_phases + 1) + [1.0 / cap] * n_lanes + [0.01] * n_lanes
+                + [1.0] * 3, dtype=np.float32
+            )  # fmt: skip
+        dt = self.cfg.sim.step_length
+        self._timers = [
+            sigk.SignalTimer(
+                lay.kinds,
+                [sigk.steps_of(d, dt) for d in lay.durations],
+                self._min_steps,
+                self._max_steps,
+                self._decision_steps,
+                phase,
+                sigk.steps_of(into, dt) + 1,
+            )
+            for lay, (phase, into) in zip(self._layouts, self._sim.tls_start, strict=True)
+        ]
+        self._tls_stats = [dict.fromkeys(_TLS_COUNTERS, 0) for _ in self._layouts]
+        # (agent, timer, layout, stats) per signal: what the per-step loops walk
+        self._tls_loop = tuple(
+            zip(self.tls_agents, self._timers, self._layouts, self._tls_stats, strict=True)
+        )
+        self._tls_obs_cache = self._signal_outputs(snap, None)
+
+    def _apply_signal_actions(self, actions: dict[str, Any]) -> None:
+        """Before the SUMO step: each signal's action (read at its decision steps only) through
+        the safety rules; a phase change is set in SUMO now. The EMS vehicle's position is the
+        last snapshot's (what the signal knew when it decided)."""
+        ems = self._snapshot.vehicles.get(EMS_ID)
+        ems_x = ems.x if ems is not None else None
+        v2i, plan_green = self.cfg.signals.v2i_range, self._plan_green_steps
+        for k, (a, timer, lay, stats) in enumerate(self._tls_loop):
+            phase, elapsed = timer.phase, timer.elapsed
+            advance = False
+            if timer.decides:
+                act = actions.get(a)
+                if act is not None:
+                    advance = _tls_action(a, act) == sigk.ADVANCE
+            event = timer.before_step(advance)
+            if event == sigk.NONE:
+                if (phase == lay.corridor_green and timer.elapsed == plan_green
+                        and ems_x is not None and 0.0 <= ems_x - lay.stop_line_x <= v2i):  # fmt: skip
+                    stats["green_extensions"] += 1  # kept past the plan for the EMS
+                continue
+            if event == sigk.REFUSED:
+                stats["refused_advances"] += 1
+                continue
+            if event == sigk.ADVANCED:
+                stats["advances"] += 1
+                if (phase != lay.corridor_green and elapsed < timer.durations[phase]
+                        and ems_x is not None and 0.0 <= ems_x - lay.stop_line_x <= v2i):  # fmt: skip
+                    stats["early_greens"] += 1  # the other street's green cut short for the EMS
+            elif event == sigk.FORCED:
+                stats["forced_advances"] += 1
+            self._sim.set_phase(k, timer.phase)
+
+    def _signal_outputs(
+        self, snap: Snapshot, rewards: dict[str, float] | None
+    ) -> dict[str, np.ndarray]:
+        """Each signal's observation (the MDP table above) and, after a step (``rewards``
+        given), its reward and the episode's sums of queues and cross-street delay. One pass
+        per signal over plain values: this is the signal agents' per-step cost."""
+        obs: dict[str, np.ndarray] = {}
+        ems = snap.vehicles.get(EMS_ID)
+        sig = self.cfg.signals
+        v2i, inv_v2i, inv_lanes = sig.v2i_range, self._inv_v2i, self._inv_lanes
+        t_scale, onehots, scale, cap = self._t_scale, self._onehots, self._obs_scale, self._cap
+        w_ems, w_queue, w_cross = sig.reward_ems_speed, sig.reward_queue, sig.reward_cross_delay
+        v_lim, inv_v, dt, cross_at = self._v_lim, self._inv_speed_limit, self._dt, self._cross_first
+        pressure_term = self._pressure_term
+        # pressure: vehicles on each lane (occupancy x vehicles_at_full), as max_pressure
+        full = self._layouts[0].vehicles_at_full * 0.01
+        vehicles_all = (
+            [[o * full for o in la.occupancy] for la in snap.lane_areas] if pressure_term else ()
+        )
+        f32, array = np.float32, np.array
+        for k, ((a, timer, lay, stats), la) in enumerate(
+            zip(self._tls_loop, snap.lane_areas, strict=True)
+        ):
+            t = timer.elapsed * t_scale
+            halting = la.halting
+            dist = -1.0 if ems is None else ems.x - lay.stop_line_x
+            if 0.0 <= dist <= v2i:
+                lane = ems.lane * inv_lanes
+                ems_feat = (dist * inv_v2i, lane if lane < 1.0 else 1.0, 1.0)
+                v_ev = ems.speed
+            else:
+                ems_feat, v_ev = (0.0, 0.0, 0.0), None
+            # raw counts and % in one array, scaled by one multiply (queue / capacity, % / 100)
+            o = array((*onehots[timer.phase], t if t < 1.0 else 1.0, *halting, *la.occupancy,
+                       *ems_feat), dtype=f32)  # fmt: skip
+            o *= scale
+            if max(halting) > cap:  # never at jam spacing; a guard for the space's bounds
+                np.minimum(o, 1.0, out=o)
+            obs[a] = o
+            if rewards is None:
+                continue
+            # cross-street delay rate (veh): per lane, vehicles x (1 - mean speed / limit)
+            rate = 0.0
+            for n, v in zip(la.cross_vehicles, la.cross_speed, strict=True):
+                if n and v < v_lim:
+                    rate += n * (1.0 - v * inv_v)
+            queue = sum(halting)
+            stats["cross_delay"] += rate * dt
+            stats["cross_queue"] += sum(halting[cross_at:])
+            stats["queue"] += queue
+            term = abs(sigk.pressure(vehicles_all, k, lay)) if pressure_term else queue
+            r = -w_queue * term - w_cross * rate
+            rewards[a] = r + w_ems * v_ev if v_ev is not None else r
+        return obs
+
+    def _signal_infos(self) -> dict[str, dict[str, Any]]:
+        dt, shared = self._dt, self._episode_info
+        return {
+            a: {
+                "active": True,
+                "phase": timer.phase,
+                "time_in_phase": timer.elapsed * dt,
+                "decides": timer.decides,
+                **stats,
+                "preemptions": stats["early_greens"] + stats["green_extensions"],
+                **shared,
+            }
+            for a, timer, _, stats in self._tls_loop
+        }
+
+    def signal_layouts(self) -> tuple[sigk.SignalLayout, ...]:
+        """The signals' layouts (for signal controllers; empty before the first reset or
+        without signal agents)."""
+        return self._layouts
+
+    def _signal_switch_times(self, snap: Snapshot) -> tuple[float, ...]:
+        """SPaT: per intersection, when its corridor state next changes (s since t0): the
+        plan's (adapter) or, with signal agents, the earliest the safety rules allow."""
+        if not self._n_tls:
+            return snap.signal_switch
+        dt = self.cfg.sim.step_length
+        return tuple(
+            snap.time + timer.earliest_change_steps(lay.corridor_chars) * dt
+            for timer, lay in zip(self._timers, self._layouts, strict=True)
+        )
 
     @property
     def files(self) -> ScenarioFiles:
@@ -316,7 +618,7 @@ class EmsCorridorEnv(ParallelEnv):
         self.agents = self.possible_agents[:]
         self._steps = 0
         self._collisions = 0
-        self._x_a_of = dict(zip(self.possible_agents, self._plan.x_a, strict=True))
+        self._x_a_of = dict(zip(self.cav_agents, self._plan.x_a, strict=True))
         # (slot, SUMO id) of every slot that holds a vehicle, in slot order; slots fill from
         # cav_0 up and are never reused. CAVs standing at t0 have SUMO ids equal to their agent
         # ids; inflow CAVs keep theirs ("inflow.N"). The per-step loops visit these, not all
@@ -349,17 +651,29 @@ class EmsCorridorEnv(ParallelEnv):
         self._pending = [EMS_ID, *(v for _, v in self._assigned)]
         self._log_signals: list[tuple[str, ...]] = [self._snapshot.signals]
         self._log_crossings: list[tuple[int, int, str, float]] = []
+        if self._n_tls:
+            self._reset_signals(self._snapshot)
         return self._observations(self._snapshot), self._infos(self._snapshot)
 
     def _observations(self, snap: Snapshot) -> dict[str, np.ndarray]:
         # Slots without a vehicle in the network (none yet, left, or entering next step) share
         # the read-only zero observation; the others get theirs (and their one-hot, if set).
-        obs = dict.fromkeys(self.possible_agents, self._zero_obs)
+        obs = dict.fromkeys(self.cav_agents, self._zero_obs)
         observe, onehot, vehicles = self._observe_vid, self._onehot, snap.vehicles
+        spat = self._spat
+        if spat:
+            stop_lines = tuple(it.stop_line_x for it in self.files.geometry.intersections)
+            switch_at = self._signal_switch_times(snap)
         for a, vid in self._assigned:
             if vid in vehicles:
                 o = observe(snap, vid)
+                if spat:
+                    extra = spat_features(vehicles[vid].x, stop_lines, snap.signals, switch_at,
+                                          snap.time)  # fmt: skip
+                    o = np.concatenate((o, np.array(extra, dtype=np.float32)))
                 obs[a] = o if onehot is None else np.concatenate((o, onehot[a]))
+        if self._n_tls:
+            obs.update(self._tls_obs_cache)
         return obs
 
     def _assign_inflow_cavs(self, snap: Snapshot) -> None:
@@ -370,10 +684,10 @@ class EmsCorridorEnv(ParallelEnv):
         for vid in snap.departed:
             if not vid.startswith("inflow") or self._rng.random() >= p:
                 continue
-            if self._next_slot >= len(self.possible_agents):
+            if self._next_slot >= len(self.cav_agents):
                 self._overflow += 1
                 continue
-            agent = self.possible_agents[self._next_slot]
+            agent = self.cav_agents[self._next_slot]
             self._next_slot += 1
             self._assigned.append((agent, vid))
             self._pending.append(vid)
@@ -419,7 +733,12 @@ class EmsCorridorEnv(ParallelEnv):
             if not isfinite(u):
                 raise ActionError(f"action for {a}: {act!r} is not finite")
             accel[vid] = (1.0 if u > 1.0 else (u if u >= -1.0 else -1.0)) * limit
+        if self._n_tls:
+            self._apply_signal_actions(actions)
         snap = self._sim.step(accel)
+        if self._n_tls:
+            for timer in self._timers:
+                timer.after_step()
         self._snapshot = snap
         self._steps += 1
         if snap.collisions:
@@ -451,9 +770,11 @@ class EmsCorridorEnv(ParallelEnv):
                 self._t_pass[vid] = snap.time
                 self._pending.remove(vid)
         agents = self.agents
-        obs = self._observations(snap)
         # Empty slots: reward 0; a CAV that has left earns by reward.after_exit.
         rewards = dict.fromkeys(agents, 0.0)
+        if self._n_tls:
+            self._tls_obs_cache = self._signal_outputs(snap, rewards)
+        obs = self._observations(snap)
         nu, v_free, vehicles, skip_absent = (
             self._nu,
             self._v_free,
@@ -493,7 +814,7 @@ class EmsCorridorEnv(ParallelEnv):
         )
         q, _ = throughput(rec, len(g.intersections) - 1)
         nan = float("nan")
-        return {
+        out = {
             "T_ev": self._t_pass.get(EMS_ID, nan),
             # cav_0's vehicle: the first assigned slot, if any (slots fill from cav_0 up)
             "T_cav": self._t_pass.get(self._assigned[0][1] if self._assigned else "", nan),
@@ -501,12 +822,24 @@ class EmsCorridorEnv(ParallelEnv):
             "collisions": self._collisions,
             "steps": self._steps,
         }
+        if self._n_tls:  # every signal's counters and sums added up
+            for key in (*_TLS_COUNTERS, "preemptions"):
+                out[key] = sum(
+                    st[key] if key != "preemptions" else st["early_greens"] + st["green_extensions"]
+                    for st in self._tls_stats
+                )
+        return out
 
     def _infos(self, snap: Snapshot) -> dict[str, dict[str, Any]]:
         # Infos change only when a tracked vehicle appears or leaves, the EMS vehicle passes,
         # a collision happens or a slot fills. Between such events the dicts of the last change
         # are handed out again; they are never mutated once returned (a change builds new
         # ones), so a caller keeping them still sees that step's facts.
+        if self._n_tls:  # signal infos change every step (their sums do)
+            return {**self._cav_infos(snap), **self._signal_infos()}
+        return self._cav_infos(snap)
+
+    def _cav_infos(self, snap: Snapshot) -> dict[str, dict[str, Any]]:
         present = snap.vehicles
         # Which tracked vehicles are present: their count says it while the set can only
         # shrink (every CAV there from t0), else the ids themselves.
@@ -536,7 +869,7 @@ class EmsCorridorEnv(ParallelEnv):
         self._info_shared = shared
         unused = {"active": False, "x_a": math.nan, "sumo_id": None, **shared}
         # slots no CAV has taken yet share one dict (most of 64 slots)
-        infos: dict[str, dict[str, Any]] = dict.fromkeys(self.possible_agents, unused)
+        infos: dict[str, dict[str, Any]] = dict.fromkeys(self.cav_agents, unused)
         for a, vid in self._assigned:
             infos[a] = self._slot_info(a, vid, present)
         return infos

@@ -39,22 +39,45 @@ NO_LEADER = (1.0, 1.0)  # (v_lead, h_lead), scaled
 NO_FOLLOWER = (0.0, 1.0)  # (v_follower, h_follower), scaled
 
 
+# agents.spat (SPaT to CAVs): the CAV's next signal's corridor state and the time to its next
+# change, after the ten above (and before the slot one-hot).
+SPAT_FEATURES = ("sig_next", "t_switch")
+SPAT_SCALE_S = 60.0  # s: t_switch is the time to the next change / this, clipped to [0, 1]
+_SIG_VALUE = {"G": 1.0, "y": 0.5, "r": 0.0}
+
+
+def spat_features(x: float, stop_lines: tuple[float, ...], signals: tuple[str, ...],
+                  switch_at: tuple[float, ...], now: float) -> tuple[float, float]:  # fmt: skip
+    """(sig_next, t_switch) of a CAV at corridor x: its next signal is the first stop line
+    ahead of it (x > stop line x); sig_next is 1 green, 0.5 yellow, 0 red; t_switch is (when
+    that signal's corridor state next changes - now) / SPAT_SCALE_S in [0, 1]. (0, 0) past the
+    last signal."""
+    for k, stop_x in enumerate(stop_lines):
+        if x > stop_x:
+            t = (switch_at[k] - now) / SPAT_SCALE_S
+            return _SIG_VALUE[signals[k]], (1.0 if t > 1.0 else (t if t >= 0.0 else 0.0))
+    return 0.0, 0.0
+
+
 # What an absent CAV sees: shared and read-only, so many empty slots cost nothing per step.
 ZERO_OBS = np.zeros(len(OBS_FEATURES), dtype=np.float32)
 ZERO_OBS.flags.writeable = False
 
 
 def observation_features(cfg: ScenarioConfig) -> tuple[str, ...]:
-    """The env's observation features in order: the ten above, then with
-    ``agents.slot_indicator`` a one-hot of the agent slot (``slot_0 .. slot_{n-1}``)."""
+    """The env's CAV observation features in order: the ten above, with ``agents.spat`` the
+    two SPaT features, then with ``agents.slot_indicator`` a one-hot of the agent slot
+    (``slot_0 .. slot_{n-1}``)."""
     n = cfg.agents.num_cavs
-    return OBS_FEATURES + (
-        tuple(f"slot_{i}" for i in range(n)) if cfg.agents.slot_indicator else ()
+    return (
+        OBS_FEATURES
+        + (SPAT_FEATURES if cfg.agents.spat else ())
+        + (tuple(f"slot_{i}" for i in range(n)) if cfg.agents.slot_indicator else ())
     )
 
 
 def observation_bounds(cfg: ScenarioConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Low and high of each feature of ``observation_features(cfg)`` (one-hot slots: 0, 1)."""
+    """Low and high of each feature of ``observation_features(cfg)`` (SPaT, one-hot: 0, 1)."""
     extra = len(observation_features(cfg)) - len(OBS_FEATURES)
     return (
         np.concatenate((OBS_LOW, np.zeros(extra, np.float32))),
