@@ -38,11 +38,13 @@ def run_episode(
     controller.reset(
         EpisodeContext(
             cfg=env.cfg,
-            agents=tuple(env.possible_agents),
+            agents=tuple(env.cav_agents),
             x_a=plan.x_a,
             d=plan.d,
             stop_line_gap=env.files.geometry.stop_line_gap,
             cav_lanes=plan.cav_lanes,
+            tls_agents=tuple(env.tls_agents),
+            signals=env.signal_layouts(),
         )
     )
     total = dict.fromkeys(env.possible_agents, 0.0)
@@ -59,7 +61,7 @@ def run_episode(
     rec = record_from_snapshots(
         env.episode_snapshots,
         env.files.geometry,
-        (EMS_ID, *env.possible_agents),
+        (EMS_ID, *env.cav_agents),  # vehicles only (not the signal agents)
         env.cfg.sim.step_length,
         start_x={s.veh_id: s.x for s in plan.spawns},
         hard_brake_decel=env.cfg.vehicles.decel,

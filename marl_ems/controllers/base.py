@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from marl_ems.agents.signal import SignalLayout
 from marl_ems.config import ScenarioConfig
 
 Actions = dict[str, np.ndarray | None]  # None: the CAV drives by SUMO's IDM this step
@@ -26,6 +27,10 @@ class EpisodeContext:
     d: float  # m
     stop_line_gap: float  # z, m between stop lines 1 and 2 (0 in 1x1)
     cav_lanes: tuple[int, ...] = ()  # lane per agent at t0 (1: the EMS vehicle's adjacent lane)
+    # Signal agents (signals.agents): their names and layouts (phases, served approaches,
+    # where each approach leads); empty without them. ``agents`` above are the CAV slots only.
+    tls_agents: tuple[str, ...] = ()
+    signals: tuple[SignalLayout, ...] = ()
 
 
 class Controller(ABC):
