@@ -60,7 +60,8 @@ class NumpyActorCritic:
         self.vf = _layers(p, VF)
         self.action_w, self.action_b = p["action_net.weight"], p["action_net.bias"]
         self.value_w, self.value_b = p["value_net.weight"], p["value_net.bias"]
-        self.log_std = p["log_std"]
+        # a Gaussian policy's (CAVs); a categorical one (signals' Discrete actions) has none
+        self.log_std = p.get("log_std")
 
     @staticmethod
     def _mlp(x: np.ndarray, layers) -> np.ndarray:
@@ -97,9 +98,13 @@ def export_bundle(
     folder: str | os.PathLike,
     meta: dict[str, Any],
     cfg: ScenarioConfig | None = None,
+    observation: tuple[list[str], np.ndarray, np.ndarray] | None = None,
+    action: str | None = None,
 ) -> Path:
     """Write a bundle atomically (a temp folder renamed into place). ``cfg``: the scenario
-    whose observation the policy takes (its features and bounds); None: the paper's ten."""
+    whose observation the policy takes (its features and bounds); None: the paper's ten.
+    ``observation`` (features, low, high) and ``action`` (its text in policy.json) override
+    them for another agent kind (a signal's)."""
     import torch
 
     features, (low, high) = (
@@ -107,6 +112,8 @@ def export_bundle(
         if cfg is None
         else (observation_features(cfg), observation_bounds(cfg))
     )
+    if observation is not None:
+        features, low, high = observation[0], np.asarray(observation[1]), np.asarray(observation[2])
     folder = Path(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
@@ -124,7 +131,8 @@ def export_bundle(
             "vf": [
                 int(w.shape[0]) for w, _ in _layers({k: v.numpy() for k, v in tensors.items()}, VF)
             ],
-            "action": "mean of a diagonal Gaussian, clipped to [-1, 1] x agents.max_accel",
+            "action": action
+            or "mean of a diagonal Gaussian, clipped to [-1, 1] x agents.max_accel",
         },
         "observation": {
             "features": list(features),
@@ -260,5 +268,8 @@ class LearnedController(Controller):
                 "with (agents.slot_indicator, agents.num_cavs)"
             )
         mean = self.net.mean(x)
+        if self.net.log_std is None:  # a categorical policy (a signal's): its likeliest action
+            best = mean.argmax(axis=1)
+            return {a: int(best[i]) for i, a in enumerate(agents)}
         mean = np.clip(mean, -1.0, 1.0).astype(np.float32)
         return {a: mean[i] for i, a in enumerate(agents)}

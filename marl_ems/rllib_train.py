@@ -267,16 +267,18 @@ def _module_class():
         def setup(self) -> None:
             super().setup()
             init = float(self.model_config.get("log_std_init", 0.0))
-            with torch.no_grad():
-                self.pi.log_std.fill_(init)
+            if hasattr(self.pi, "log_std"):  # a Gaussian (Box actions); Discrete: logits only
+                with torch.no_grad():
+                    self.pi.log_std.fill_(init)
             self._np_net: NumpyActorCritic | None = None
 
         def _numpy_net(self) -> NumpyActorCritic:
             if self._np_net is None:
                 state = {k: v.detach().cpu().numpy() for k, v in self.state_dict().items()}
                 self._np_net = NumpyActorCritic(sb3_state_dict(state))
-                clip = float(self.pi.log_std_clip_param_const)
-                self._np_net.log_std = np.clip(self._np_net.log_std, -clip, clip)
+                if self._np_net.log_std is not None:
+                    clip = float(self.pi.log_std_clip_param_const)
+                    self._np_net.log_std = np.clip(self._np_net.log_std, -clip, clip)
             return self._np_net
 
         def set_state(self, state: Any) -> None:
@@ -291,11 +293,15 @@ def _module_class():
             obs = batch[Columns.OBS]
             if isinstance(obs, np.ndarray):  # from LeanEnvToModule
                 net = self._numpy_net()
-                mean = net.mean(obs)
+                mean = net.mean(obs)  # a Gaussian's mean, or a categorical's logits
+                if net.log_std is None:
+                    return {Columns.ACTION_DIST_INPUTS: mean}
                 log_std = np.broadcast_to(net.log_std, mean.shape)
                 return {Columns.ACTION_DIST_INPUTS: np.concatenate([mean, log_std], axis=-1)}
             with torch.no_grad():
                 mean = self.pi.net.mlp(self.encoder.actor_encoder.net.mlp(obs))
+                if not hasattr(self.pi, "log_std"):
+                    return {Columns.ACTION_DIST_INPUTS: mean}
                 clip = self.pi.log_std_clip_param_const
                 log_std = torch.clamp(self.pi.log_std, -clip, clip).expand_as(mean)
                 return {Columns.ACTION_DIST_INPUTS: torch.cat([mean, log_std], dim=-1)}
@@ -312,11 +318,41 @@ def _module_class():
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
+def _gaussian(inputs: np.ndarray, explore: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Samples (the mean when not exploring) of diagonal Gaussians given as [mean, log_std]
+    rows, as RLlib's TorchDiagGaussian, and their log-probabilities."""
+    k = inputs.shape[1] // 2
+    mean, log_std = inputs[:, :k], inputs[:, k:]
+    if explore:
+        noise = np.random.standard_normal(mean.shape).astype(np.float32)
+        act = mean + np.exp(log_std) * noise
+    else:
+        noise = np.zeros_like(mean)
+        act = mean
+    return act, (-0.5 * noise * noise - log_std - _HALF_LOG_2PI).sum(axis=-1)
+
+
+def _categorical(logits: np.ndarray, explore: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Samples (the argmax when not exploring) of categoricals given by logit rows, as RLlib's
+    TorchCategorical, and their log-probabilities."""
+    z = logits - logits.max(axis=1, keepdims=True)
+    logp_all = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
+    if explore:
+        u = np.random.random_sample((len(z), 1))
+        act = (np.cumsum(np.exp(logp_all), axis=1) < u).sum(axis=1)
+        act = np.minimum(act, logits.shape[1] - 1)
+    else:
+        act = logits.argmax(axis=1)
+    return act.astype(np.int64), logp_all[np.arange(len(z)), act].astype(np.float32)
+
+
 def _connector_classes():
     """The env runners' connectors: observations to the module's batch and its Gaussian's
     samples back to the agents, in numpy, in place of RLlib's default pipelines (nine
     connectors, each timed in the metrics, converting to torch and back every step). Valid for
-    what this env gives: flat Box observations and Box(-1, 1) actions, every agent every step."""
+    what this env gives: flat Box observations, every agent every step, and Box(-1, 1) actions
+    (a diagonal Gaussian: CAVs) or Discrete ones (a categorical: signals)."""
+    import gymnasium
     from ray.rllib.connectors.connector_v2 import ConnectorV2
     from ray.rllib.core.columns import Columns
 
@@ -356,15 +392,10 @@ def _connector_classes():
             dists: list[dict] = [{} for _ in range(n)]
             for mid, data in batch.items():
                 logits = np.asarray(data[Columns.ACTION_DIST_INPUTS], dtype=np.float32)
-                k = logits.shape[1] // 2
-                mean, log_std = logits[:, :k], logits[:, k:]
-                if explore:
-                    noise = np.random.standard_normal(mean.shape).astype(np.float32)
-                    act = mean + np.exp(log_std) * noise
+                if isinstance(rl_module[mid].action_space, gymnasium.spaces.Discrete):
+                    act, logp = _categorical(logits, explore)
                 else:
-                    noise = np.zeros_like(mean)
-                    act = mean
-                logp = (-0.5 * noise * noise - log_std - _HALF_LOG_2PI).sum(axis=-1)
+                    act, logp = _gaussian(logits, explore)
                 for j, (i, aid) in enumerate(rows[mid]):
                     acts[i][aid] = act[j]
                     logps[i][aid] = logp[j]
@@ -387,19 +418,20 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int, lean: b
     from ray.rllib.core.rl_module.rl_module import RLModuleSpec
     from ray.rllib.policy.policy import PolicySpec
 
-    from marl_ems.start_state import cav_id
-
     r = tcfg.rllib
-    agents = [cav_id(i) for i in range(scfg.agents.num_cavs)]
-    mapping = check_rllib_config(tcfg, agents)
-    policies = sorted(set(mapping.values()))
-    model = DefaultModelConfig(
-        fcnet_hiddens=list(tcfg.ppo.net_arch),
-        fcnet_activation="tanh",
-        vf_share_layers=False,
-        head_fcnet_hiddens=[],
-        free_log_std=True,
-    )
+    spaces = agent_spaces(scfg)
+    mapping = check_rllib_config(tcfg, list(spaces))
+    policy_spaces = _policy_spaces(spaces, mapping)
+
+    def model(box: bool) -> DefaultModelConfig:
+        return DefaultModelConfig(
+            fcnet_hiddens=list(tcfg.ppo.net_arch),
+            fcnet_activation="tanh",
+            vf_share_layers=False,
+            head_fcnet_hiddens=[],
+            free_log_std=box,  # a Gaussian's state-independent log-std (SB3's layout)
+        )
+
     if lean:
         module_cls = _module_class()
     else:
@@ -408,19 +440,17 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int, lean: b
         )
     import gymnasium
 
-    from marl_ems.observations import observation_bounds
-
-    low, high = observation_bounds(scfg)
-    obs_space = gymnasium.spaces.Box(low, high, dtype=np.float32)
-    act_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
     specs = {
         pid: RLModuleSpec(
             module_class=module_cls,
-            observation_space=obs_space,
-            action_space=act_space,
-            model_config={**asdict(model), "log_std_init": tcfg.ppo.log_std_init},
+            observation_space=obs,
+            action_space=act,
+            model_config={
+                **asdict(model(isinstance(act, gymnasium.spaces.Box))),
+                "log_std_init": tcfg.ppo.log_std_init,
+            },
         )
-        for pid in policies
+        for pid, (obs, act) in policy_spaces.items()
     }
     prefixes = dict(r.policy_mapping)
 
@@ -447,10 +477,11 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int, lean: b
         .framework("torch", torch_compile_learner=False)
         .multi_agent(
             policies={
-                p: PolicySpec(observation_space=obs_space, action_space=act_space) for p in policies
+                p: PolicySpec(observation_space=o, action_space=a)
+                for p, (o, a) in policy_spaces.items()
             },
             policy_mapping_fn=mapping_fn,
-            policies_to_train=policies,
+            policies_to_train=list(policy_spaces),
             count_steps_by="agent_steps",
         )  # fmt: skip
         .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs=specs))
@@ -463,12 +494,35 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int, lean: b
             batch_mode="truncate_episodes",
         )
         .learners(num_learners=0)  # the update in the driver, as the SB3 path's
-        .training(**ppo_settings(tcfg, len(agents)))
+        .training(**ppo_settings(tcfg, len(spaces)))
         .callbacks(_callbacks_class())
         .fault_tolerance(restart_failed_env_runners=False)
         .reporting(metrics_num_episodes_for_smoothing=1)
         .debugging(seed=seed, log_level="ERROR")
     )
+
+
+def agent_spaces(scfg: ScenarioConfig) -> dict[str, tuple[Any, Any]]:
+    """{agent: (observation space, action space)} of the scenario's env (built, not started)."""
+    from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+
+    env = EmsCorridorEnv(scfg)
+    return {a: (env.observation_space(a), env.action_space(a)) for a in env.possible_agents}
+
+
+def _policy_spaces(
+    spaces: dict[str, tuple[Any, Any]], mapping: dict[str, str]
+) -> dict[str, tuple[Any, Any]]:
+    """Each policy's spaces: those of its agents, which must all be the same."""
+    out: dict[str, tuple[Any, Any]] = {}
+    for agent, pid in sorted(mapping.items()):
+        if pid in out and out[pid] != spaces[agent]:
+            raise ConfigError(
+                f"rllib.policy_mapping: policy '{pid}' would serve agents of different "
+                f"spaces ({agent}: {spaces[agent]} vs {out[pid]}): map each kind to its own"
+            )
+        out.setdefault(pid, spaces[agent])
+    return dict(sorted(out.items()))
 
 
 def sb3_state_dict(module_state: dict[str, Any]) -> dict[str, Any]:
@@ -650,9 +704,7 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
             )
         meta = {"train_config": asdict(tcfg), "resumed": False, "command": command_line()}
     scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
-    from marl_ems.start_state import cav_id
-
-    agents = [cav_id(i) for i in range(scfg.agents.num_cavs)]
+    agents = list(agent_spaces(scfg))
     mapping = check_rllib_config(tcfg, agents)
     ppo_settings(tcfg, len(agents))  # refuse untranslatable settings before Ray starts
     seed = tcfg.seed + 7919 * len(meta.get("resumes", []))
@@ -803,10 +855,33 @@ def export_policies(r: _RllibRun, folder: Path, facts: dict[str, Any] | None = N
     for pid in r.policies:
         target = folder if pid == "cav" else folder.with_name(f"{folder.name}_{pid}")
         state = sb3_state_dict(r.module_state(pid))
-        export_bundle(state, target, {**meta, "policy_id": pid}, r.scfg)
+        kind, observation, action = _policy_kind(r.scfg, pid, r.meta["policy_mapping"])
+        export_bundle(state, target, {**meta, "policy_id": pid, "kind": kind}, r.scfg,
+                      observation=observation, action=action)  # fmt: skip
         if pid == "cav":
             out = target
     return out
+
+
+def _policy_kind(scfg: ScenarioConfig, pid: str, mapping: dict[str, str]):
+    """(kind, observation override, action text) of a policy's bundle: ``cav`` (the scenario's
+    CAV observation) or ``tls`` (the signal observation, a categorical over keep/advance)."""
+    from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+
+    agents = sorted(a for a, p in mapping.items() if p == pid)
+    if all(a.startswith("cav_") for a in agents):
+        return "cav", None, None
+    env = EmsCorridorEnv(scfg)
+    space = env.observation_space(agents[0])
+    features = list(getattr(env, "signal_observation_features", [])) if agents[0].startswith(
+        "tls_") else [f"x{i}" for i in range(space.shape[0])]  # fmt: skip
+    n = env.action_space(agents[0]).n
+    action = f"argmax of a categorical over Discrete({n}) (signals: 0 keep, 1 advance)"
+    return (
+        ("tls" if agents[0].startswith("tls_") else pid),
+        (features, space.low, space.high),
+        action,
+    )
 
 
 def evaluate_held_out(r: _RllibRun, on_eval: Callable[[dict[str, Any]], None] | None) -> None:

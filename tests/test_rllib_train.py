@@ -291,3 +291,31 @@ def test_ctrl_c_then_resume(tmp_path):
     assert meta["status"] == "complete" and meta["steps"] >= at + 256
     assert meta["resumes"][0]["from_checkpoint"] == f"iter_{at:012d}"
     assert (run / "policy" / "SHA256SUMS").exists()
+
+
+def test_lean_sampling_log_probs_are_the_distributions():
+    """The env runners' numpy sampling: log-probabilities as torch's Normal and Categorical
+    give them for the sampled actions (PPO's ratio is taken against these)."""
+    import torch
+
+    from marl_ems.rllib_train import _categorical, _gaussian
+
+    np.random.seed(3)
+    inputs = np.array([[0.2, -1.0], [-0.5, 0.3], [1.5, -2.0]], dtype=np.float32)
+    act, logp = _gaussian(inputs, explore=True)
+    want = torch.distributions.Normal(
+        torch.tensor(inputs[:, :1]), torch.tensor(inputs[:, 1:]).exp()
+    )
+    np.testing.assert_allclose(logp, want.log_prob(torch.tensor(act)).sum(-1).numpy(), rtol=1e-5)
+    mean, _ = _gaussian(inputs, explore=False)
+    np.testing.assert_array_equal(mean, inputs[:, :1])
+    logits = np.array([[0.0, 2.0], [1.0, -1.0], [0.3, 0.3]], dtype=np.float32)
+    best, logp = _categorical(logits, explore=False)
+    assert best.tolist() == [1, 0, 0]
+    # log softmax by hand: row 0, action 1: 2 - log(e^0 + e^2)
+    assert logp[0] == pytest.approx(2.0 - math.log(1.0 + math.exp(2.0)), rel=1e-6)
+    draws, logp = _categorical(np.repeat(logits[:1], 4000, axis=0), explore=True)
+    assert set(draws.tolist()) == {0, 1}
+    assert draws.mean() == pytest.approx(math.exp(2) / (1 + math.exp(2)), abs=0.03)
+    cat = torch.distributions.Categorical(logits=torch.tensor(logits[:1]))
+    np.testing.assert_allclose(logp, cat.log_prob(torch.tensor(draws)).numpy(), rtol=1e-5)
