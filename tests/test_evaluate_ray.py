@@ -20,10 +20,11 @@ if os.environ.get("CI"):
 else:
     ray = pytest.importorskip("ray", reason="the [ray] extra is not installed")
 
-from marl_ems.evaluate import Task, evaluate, read_rows, sumo_seed_for  # noqa: E402
+from marl_ems.evaluate import Task, evaluate, read_rows, sumo_seed_for, trajectory_path  # noqa: E402
 
 GRID = "1,16;16,46"  # 2 settings of paper_1x1
-SWEEP = dict(controllers=["idle", "shockwave", "oracle"], grid=GRID, seeds=2, workers=2,
+POLICY = f"rl:{ROOT / 'train' / 'policies' / 'paper_1x1'}"  # the shipped bundle: via ray.put
+SWEEP = dict(controllers=[POLICY, "idle", "shockwave", "oracle"], grid=GRID, seeds=2, workers=2,
              progress=False)  # fmt: skip
 
 
@@ -60,21 +61,22 @@ def both(tmp_path_factory, local_ray):
 def test_rows_are_those_of_the_local_pool(both):
     local, on_ray = both
     rows = read_rows(on_ray)
-    assert len(rows) == 3 * 2 * 2 and {r["controller"] for r in rows} == {"idle", "shockwave",
-                                                                          "oracle"}  # fmt: skip
+    assert len(rows) == 4 * 2 * 2
+    assert {r["controller"] for r in rows} == {POLICY, "idle", "shockwave", "oracle"}
     # no column differs (rows hold no wall times): the same text, every digit
     assert on_ray.read_text() == local.read_text()
     m = json.loads((on_ray.parent / "manifest.json").read_text())
-    assert m["backend"] == "ray" and m["status"] == "complete" and m["rows_run"] == 12
+    assert m["backend"] == "ray" and m["status"] == "complete" and m["rows_run"] == 16
     assert m["ray"]["address"] == "local" and m["ray"]["cluster_resources"]["CPU"] == 2
-    assert sum(n["tasks"] for n in m["ray"]["nodes"].values()) == 8  # oracle rows: no task
+    assert sum(n["tasks"] for n in m["ray"]["nodes"].values()) == 12  # oracle rows: no task
     assert json.loads((local.parent / "manifest.json").read_text())["backend"] == "local"
 
 
 def test_trajectories_are_those_of_the_local_pool(both):
     local, on_ray = both
     names = sorted(p.name for p in (on_ray.parent / "trajectories").iterdir())
-    assert names == ["idle_set0_seed0.npz", "shockwave_set0_seed0.npz"]
+    assert names == sorted(trajectory_path(on_ray.parent, c, 0, 0).name
+                           for c in (POLICY, "idle", "shockwave"))  # fmt: skip
     for name in names:
         a = np.load(local.parent / "trajectories" / name)
         b = np.load(on_ray.parent / "trajectories" / name)
