@@ -89,21 +89,26 @@ def _probe(address: str) -> None:
                          "'ray start --head' or check the address") from None  # fmt: skip
 
 
-def _episode(
-    cfg: ScenarioConfig, chash: str, policies: dict[str, tuple[dict, dict]], task: Task
-) -> tuple[dict[str, Any], dict | None, str]:
-    """The Ray task: one episode in this worker's env; (row, trajectories, node id)."""
+def _episode(chash: str, shared: list, task: Task) -> tuple[dict[str, Any], dict | None, str]:
+    """The Ray task: one episode in this worker's env; (row, trajectories, node id).
+
+    ``shared`` holds the refs of the config and the bundles, nested so that Ray does not
+    fetch them for every task: a worker gets them once per sweep, when its cache misses."""
     import ray
 
+    cfg_ref, pol_ref = shared
     if _CACHE.get("key") != chash:
         if "env" in _CACHE:
             _CACHE.pop("env").close()
         _CACHE.clear()
         # (a terminal's Ctrl-C does not reach this process: Ray starts each worker in a
         # process group of its own; the driver cancels the tasks)
-        _CACHE.update(key=chash, env=eval_env(cfg), controllers={})
-    ctrl = cached_controller(_CACHE["controllers"], task.controller, policies)
-    row, traj = episode_row(cfg, _CACHE["env"], ctrl, task)
+        cfg = ray.get(cfg_ref)
+        _CACHE.update(key=chash, cfg=cfg, env=eval_env(cfg))
+    if _CACHE.get("policies_ref") != pol_ref.hex():  # a new sweep: its own bundles
+        _CACHE.update(policies_ref=pol_ref.hex(), policies=ray.get(pol_ref), controllers={})
+    ctrl = cached_controller(_CACHE["controllers"], task.controller, _CACHE["policies"])
+    row, traj = episode_row(_CACHE["cfg"], _CACHE["env"], ctrl, task)
     return row, traj, ray.get_runtime_context().get_node_id()
 
 
@@ -143,7 +148,7 @@ def run_ray(
         info.update(_cluster(ray, address))
         cpus = max(int(info["cluster_resources"].get("CPU", 1)), 1)
         remote = ray.remote(num_cpus=1)(_episode)
-        cfg_ref, pol_ref = ray.put(cfg), ray.put(policies)  # shipped once, not per task
+        shared = [ray.put(cfg), ray.put(policies)]  # shipped once, not per task
         chash = config_hash(cfg)
         todo = iter(tasks)
         # A window of tasks in flight (every CPU busy and one more queued each) rather than
@@ -152,7 +157,7 @@ def run_ray(
 
         def submit(n: int) -> None:
             for t in todo:
-                pending[remote.remote(cfg_ref, chash, pol_ref, t)] = t
+                pending[remote.remote(chash, shared, t)] = t
                 if len(pending) >= n:
                     return
 
