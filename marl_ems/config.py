@@ -80,7 +80,7 @@ class SignalConfig:
     # Signal reward per step: reward_ems_speed * v_ev (m/s, EMS within v2i_range of the
     # signal) - reward_queue * (halting vehicles on its approaches, or with reward_queue_term
     # "pressure" the absolute pressure of Varaiya's max-pressure) - reward_cross_delay * the
-    # cross street's delay rate (veh: vehicles x (1 - mean speed / speed limit)).
+    # cross street's halting vehicles (its stopped delay rate, veh s per s).
     reward_ems_speed: float = field(default=1.0, metadata=_new(**_rng(0.0, 1000.0)))
     reward_queue: float = field(default=0.1, metadata=_new(**_rng(0.0, 1000.0)))
     reward_queue_term: Literal["queue", "pressure"] = field(default="queue", metadata=_new())

@@ -104,8 +104,9 @@ onset, intersection 2 after ``offset_2``).
 **Observation**: ``Box(0, 1, (P + 4 L + 4 L + 4,), float32)`` with P program phases (4, or 6
 with an all-red) and L lanes per approach (2); approaches in the order corridor (the EMS
 vehicle's), opposite corridor, cross street from the north, from the south; per-lane values
-from SUMO lane-area (E2) detectors over each whole approach lane (``env.signal_observation_features``
-names them):
+from SUMO lane-area (E2) detectors over each whole approach lane; an approach no vehicle can
+enter (the corridor's opposite direction) has none and reads 0
+(``env.signal_observation_features`` names the features):
 
 | idx               | name             | meaning                                        | scale                 |
 |-------------------|------------------|------------------------------------------------|-----------------------|
@@ -121,17 +122,19 @@ names them):
 approaches the signal within V2I range, else 0) ``- reward_queue * Q`` (Q: halting vehicles on
 all its approaches, or with ``reward_queue_term: pressure`` the absolute Varaiya pressure,
 vehicles on its lanes minus those on the lanes they feed at the other signal)
-``- reward_cross_delay * D`` (D: the cross street's delay rate, the sum over its lanes of
-vehicles x (1 - mean speed / speed limit), in veh). The CAV reward is unchanged.
+``- reward_cross_delay * D`` (D: halting vehicles on the cross street's approaches, the rate
+at which its stopped delay accrues, veh s per s). The CAV reward is unchanged.
 
-**Infos** of a signal agent, every step: ``active`` (True), ``phase``, ``time_in_phase`` (s),
-``decides``, and the episode's counts so far: ``advances`` (applied), ``refused_advances``,
-``forced_advances``, ``early_greens`` (advances out of the other street's green before its
-plan end while the EMS vehicle is in range), ``green_extensions`` (corridor greens kept past
-the plan's with the EMS vehicle in range), ``preemptions`` (the two added), ``cross_delay``
-(veh s, the cross street's delay summed over steps), ``cross_queue`` and ``queue`` (halting
-vehicles on the cross street's / all approaches, summed over steps, veh steps). The episode
-summary adds every signal's counts and sums up under the same keys.
+**Infos** of a signal agent, every step: ``active`` (True), ``phase``, ``decides``, and the
+episode's counts so far: ``advances`` (applied), ``refused_advances``, ``forced_advances``,
+``early_greens`` (advances out of the other street's green before its plan end while the EMS
+vehicle is in range), ``green_extensions`` (corridor greens kept past the plan's with the EMS
+vehicle in range), ``preemptions`` (the two added). At the episode's end they add its sums over
+steps: ``cross_queue`` and ``queue`` (halting vehicles on the cross street's / all approaches,
+veh steps) and ``cross_delay`` (the cross street's stopped delay, step length x
+``cross_queue``, veh s: the time its vehicles spend below 5 km/h, SUMO's E2 halting speed and
+the HCM's stopped-delay threshold). The episode summary adds every signal's counts and sums up
+under the same keys. Infos are reused between changes like the CAVs' (treat them read-only).
 
 ## Starting state
 
@@ -242,9 +245,6 @@ _TLS_COUNTERS = (
     "forced_advances",  # greens the env ended at max_green
     "early_greens",  # advances out of a phase that is not the corridor's green, EMS in range
     "green_extensions",  # corridor greens kept past the plan's green with the EMS in range
-    "cross_delay",  # veh s: sum over steps of the cross street's delay (see agents.signal)
-    "cross_queue",  # veh steps: sum over steps of the cross street's halting vehicles
-    "queue",  # veh steps: the same over every approach
 )
 
 # pettingzoo.test.parallel_api_test probes reset() with options={"options": 1}; any other
@@ -391,8 +391,6 @@ class EmsCorridorEnv(ParallelEnv):
                               for p in range(self._n_phases))  # fmt: skip
         self._t_scale = dt / sig.max_green  # t_phase per step in the phase
         self._dt = dt
-        self._v_lim = cfg.network.speed_limit
-        self._inv_speed_limit = 1.0 / cfg.network.speed_limit
         self._cross_first = CROSS_APPROACHES[0] * lanes  # first cross-street lane, e2_ids order
         self._pressure_term = sig.reward_queue_term == "pressure"
         self._inv_v2i = 1.0 / sig.v2i_range
@@ -439,6 +437,9 @@ class EmsCorridorEnv(ParallelEnv):
             for lay, (phase, into) in zip(self._layouts, self._sim.tls_start, strict=True)
         ]
         self._tls_stats = [dict.fromkeys(_TLS_COUNTERS, 0) for _ in self._layouts]
+        self._tls_sums = [[0, 0] for _ in self._layouts]  # cross-street and all halting, summed
+        self._tls_version = [0] * len(self._layouts)  # bumped when a signal's counts change
+        self._tls_info_cache: list[dict[tuple, dict[str, Any]]] = [{} for _ in self._layouts]
         # (agent, timer, layout, stats) per signal: what the per-step loops walk
         self._tls_loop = tuple(
             zip(self.tls_agents, self._timers, self._layouts, self._tls_stats, strict=True)
@@ -454,17 +455,24 @@ class EmsCorridorEnv(ParallelEnv):
         v2i, plan_green = self.cfg.signals.v2i_range, self._plan_green_steps
         for k, (a, timer, lay, stats) in enumerate(self._tls_loop):
             phase, elapsed = timer.phase, timer.elapsed
-            advance = False
-            if timer.decides:
-                act = actions.get(a)
-                if act is not None:
-                    advance = _tls_action(a, act) == sigk.ADVANCE
+            if timer.green[phase]:
+                decides = elapsed % timer.decision_steps == 0
+                if not decides and elapsed < timer.max_steps and elapsed != plan_green:
+                    continue  # the common step: nothing is read, nothing can happen
+                act = actions.get(a) if decides else None
+                advance = act is not None and _tls_action(a, act) == sigk.ADVANCE
+            elif elapsed < timer.durations[phase]:
+                continue  # inside a yellow or all-red
+            else:
+                advance = False
             event = timer.before_step(advance)
             if event == sigk.NONE:
                 if (phase == lay.corridor_green and timer.elapsed == plan_green
                         and ems_x is not None and 0.0 <= ems_x - lay.stop_line_x <= v2i):  # fmt: skip
                     stats["green_extensions"] += 1  # kept past the plan for the EMS
+                    self._tls_version[k] += 1
                 continue
+            self._tls_version[k] += 1
             if event == sigk.REFUSED:
                 stats["refused_advances"] += 1
                 continue
@@ -487,17 +495,17 @@ class EmsCorridorEnv(ParallelEnv):
         ems = snap.vehicles.get(EMS_ID)
         sig = self.cfg.signals
         v2i, inv_v2i, inv_lanes = sig.v2i_range, self._inv_v2i, self._inv_lanes
-        t_scale, onehots, scale, cap = self._t_scale, self._onehots, self._obs_scale, self._cap
+        t_scale, onehots, scale = self._t_scale, self._onehots, self._obs_scale
         w_ems, w_queue, w_cross = sig.reward_ems_speed, sig.reward_queue, sig.reward_cross_delay
-        v_lim, inv_v, dt, cross_at = self._v_lim, self._inv_speed_limit, self._dt, self._cross_first
+        cross_at, all_sums = self._cross_first, self._tls_sums
         pressure_term = self._pressure_term
         # pressure: vehicles on each lane (occupancy x vehicles_at_full), as max_pressure
         full = self._layouts[0].vehicles_at_full * 0.01
         vehicles_all = (
             [[o * full for o in la.occupancy] for la in snap.lane_areas] if pressure_term else ()
         )
-        f32, array = np.float32, np.array
-        for k, ((a, timer, lay, stats), la) in enumerate(
+        rows = []
+        for k, ((a, timer, lay, _), la) in enumerate(
             zip(self._tls_loop, snap.lane_areas, strict=True)
         ):
             t = timer.elapsed * t_scale
@@ -509,43 +517,52 @@ class EmsCorridorEnv(ParallelEnv):
                 v_ev = ems.speed
             else:
                 ems_feat, v_ev = (0.0, 0.0, 0.0), None
-            # raw counts and % in one array, scaled by one multiply (queue / capacity, % / 100)
-            o = array((*onehots[timer.phase], t if t < 1.0 else 1.0, *halting, *la.occupancy,
-                       *ems_feat), dtype=f32)  # fmt: skip
-            o *= scale
-            if max(halting) > cap:  # never at jam spacing; a guard for the space's bounds
-                np.minimum(o, 1.0, out=o)
-            obs[a] = o
+            rows.append((*onehots[timer.phase], t if t < 1.0 else 1.0, *halting, *la.occupancy,
+                         *ems_feat))  # fmt: skip
             if rewards is None:
                 continue
-            # cross-street delay rate (veh): per lane, vehicles x (1 - mean speed / limit)
-            rate = 0.0
-            for n, v in zip(la.cross_vehicles, la.cross_speed, strict=True):
-                if n and v < v_lim:
-                    rate += n * (1.0 - v * inv_v)
+            # the cross street's halting vehicles: its stopped delay this step is dt x this
+            cross = sum(halting[cross_at:])
             queue = sum(halting)
-            stats["cross_delay"] += rate * dt
-            stats["cross_queue"] += sum(halting[cross_at:])
-            stats["queue"] += queue
+            sums = all_sums[k]
+            sums[0] += cross
+            sums[1] += queue
             term = abs(sigk.pressure(vehicles_all, k, lay)) if pressure_term else queue
-            r = -w_queue * term - w_cross * rate
+            r = -w_queue * term - w_cross * cross
             rewards[a] = r + w_ems * v_ev if v_ev is not None else r
+        # Raw counts and % of every signal in one array, scaled by one multiply (queue /
+        # capacity, % / 100); each signal's observation is a row of this step's array.
+        arr = np.array(rows, dtype=np.float32)
+        arr *= scale
+        if arr.max() > 1.0:  # a queue above capacity: never at jam spacing; the space's bound
+            np.minimum(arr, 1.0, out=arr)
+        for a, row in zip(self.tls_agents, arr, strict=True):
+            obs[a] = row
         return obs
 
     def _signal_infos(self) -> dict[str, dict[str, Any]]:
-        dt, shared = self._dt, self._episode_info
-        return {
-            a: {
-                "active": True,
-                "phase": timer.phase,
-                "time_in_phase": timer.elapsed * dt,
-                "decides": timer.decides,
-                **stats,
-                "preemptions": stats["early_greens"] + stats["green_extensions"],
-                **shared,
-            }
-            for a, timer, _, stats in self._tls_loop
-        }
+        """Each signal's infos: rebuilt only when its phase, ``decides`` or a count changes
+        (one handed out is never changed afterwards, as the CAVs')."""
+        out = {}
+        for k, (a, timer, _, stats) in enumerate(self._tls_loop):
+            key = (timer.phase, timer.decides, self._tls_version[k])
+            cache = self._tls_info_cache[k]
+            info = cache.get(key)
+            if info is None:
+                if len(cache) > 8:  # old phases and counts: never asked for again
+                    cache.clear()
+                info = cache[key] = {
+                    "active": True, "phase": timer.phase, "decides": timer.decides, **stats,
+                    "preemptions": stats["early_greens"] + stats["green_extensions"],
+                    **self._episode_info,
+                }  # fmt: skip
+            out[a] = info
+        return out
+
+    def _signal_sums(self, k: int) -> dict[str, float]:
+        """Signal k's sums over the episode's steps (in its last infos and the summary)."""
+        cross, queue = self._tls_sums[k]
+        return {"cross_delay": cross * self._dt, "cross_queue": cross, "queue": queue}
 
     def signal_layouts(self) -> tuple[sigk.SignalLayout, ...]:
         """The signals' layouts (for signal controllers; empty before the first reset or
@@ -736,9 +753,8 @@ class EmsCorridorEnv(ParallelEnv):
         if self._n_tls:
             self._apply_signal_actions(actions)
         snap = self._sim.step(accel)
-        if self._n_tls:
-            for timer in self._timers:
-                timer.after_step()
+        for timer in self._timers:  # (none without signal agents)
+            timer.elapsed += 1  # SignalTimer.after_step, inlined
         self._snapshot = snap
         self._steps += 1
         if snap.collisions:
@@ -794,6 +810,8 @@ class EmsCorridorEnv(ParallelEnv):
             summary = self.episode_summary()
             # copies: the cached per-agent dicts were handed out in earlier steps
             infos = {a: {**info, "episode_summary": summary} for a, info in infos.items()}
+            for k, a in enumerate(self.tls_agents):
+                infos[a].update(self._signal_sums(k))
         return obs, rewards, terminations, truncations, infos
 
     def episode_summary(self) -> dict[str, float]:
@@ -822,12 +840,13 @@ class EmsCorridorEnv(ParallelEnv):
             "collisions": self._collisions,
             "steps": self._steps,
         }
-        if self._n_tls:  # every signal's counters and sums added up
-            for key in (*_TLS_COUNTERS, "preemptions"):
-                out[key] = sum(
-                    st[key] if key != "preemptions" else st["early_greens"] + st["green_extensions"]
-                    for st in self._tls_stats
-                )
+        if self._n_tls:  # every signal's counts and sums added up
+            for key in _TLS_COUNTERS:
+                out[key] = sum(st[key] for st in self._tls_stats)
+            out["preemptions"] = out["early_greens"] + out["green_extensions"]
+            sums = [self._signal_sums(k) for k in range(self._n_tls)]
+            for key in ("cross_delay", "cross_queue", "queue"):
+                out[key] = sum(sm[key] for sm in sums)
         return out
 
     def _infos(self, snap: Snapshot) -> dict[str, dict[str, Any]]:

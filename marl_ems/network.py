@@ -9,9 +9,11 @@ in one step, so two processes building the same scenario never see half a file.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
+import re
 import shutil
 import subprocess
 import tempfile
@@ -60,16 +62,25 @@ class SignalGeometry:
     serves: tuple[tuple[int, ...], ...]
     # per approach, (signal, approach) that the through movement feeds, or None (leaves the net)
     downstream: tuple[tuple[int, int] | None, ...]
+    # per approach, whether any vehicle can enter it (a route lists it or a flow starts on it;
+    # the corridor's opposite direction carries none): only these get detectors, the others'
+    # lanes read 0 (a detector there costs SUMO time each step and can only read 0)
+    entered: tuple[bool, ...] = (True, True, True, True)
 
     @property
     def green_phases(self) -> tuple[int, ...]:
         return tuple(p for p, served in enumerate(self.serves) if served)
 
     def e2_ids(self, k: int) -> tuple[str, ...]:
-        """Detector ids of signal ``k`` (this one) in observation order: approach, then lane."""
+        """Lane ids of signal ``k`` (this one) in observation order, approach then lane, as
+        detector ids (``e2_<k>_<approach>_<lane>``); only ``entered`` approaches have one."""
         return tuple(
             f"e2_{k}_{a}_{lane}" for a in range(len(self.approaches)) for lane in range(self.lanes)
         )
+
+    def detected(self) -> tuple[bool, ...]:
+        """Per lane in ``e2_ids`` order: whether it has a detector."""
+        return tuple(e for e in self.entered for _ in range(self.lanes))
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> SignalGeometry:
@@ -84,6 +95,7 @@ class SignalGeometry:
             downstream=tuple(
                 None if x is None else (int(x[0]), int(x[1])) for x in d["downstream"]
             ),
+            entered=tuple(bool(x) for x in d.get("entered", (True,) * len(d["approaches"]))),
         )
 
 
@@ -150,7 +162,7 @@ def network_fields(cfg: ScenarioConfig) -> dict[str, Any]:
     if cfg.signals.all_red > 0:
         signals["all_red"] = cfg.signals.all_red
     if cfg.signals.agents:
-        signals["e2"] = True  # lane-area detectors on every approach
+        signals["e2"] = 2  # lane-area detectors on every approach vehicles can enter
     return {
         "format": BUILD_FORMAT,
         "sumo": SUMO_VERSION,
@@ -258,7 +270,13 @@ def _build_into(cfg: ScenarioConfig, folder: Path) -> None:
             f"netgenerate failed (exit {proc.returncode}): {proc.stderr.strip() or proc.stdout.strip()}"
         )
     geometry = _read_geometry(cfg, net)
-    (folder / "routes.rou.xml").write_text(routes_xml(cfg, geometry))
+    routes = routes_xml(cfg, geometry)
+    (folder / "routes.rou.xml").write_text(routes)
+    entered = entered_edges(routes)
+    geometry = dataclasses.replace(geometry, signals=tuple(
+        dataclasses.replace(sg, entered=tuple(e in entered for e in sg.approaches))
+        for sg in geometry.signals
+    ))  # fmt: skip
     (folder / "detectors.add.xml").write_text(detectors_xml(geometry, e2=cfg.signals.agents))
     (folder / "geometry.json").write_text(json.dumps(geometry.to_json(), indent=1))
     (folder / "build.json").write_text(json.dumps(network_fields(cfg), indent=1, sort_keys=True))
@@ -450,6 +468,17 @@ def routes_xml(cfg: ScenarioConfig, geo: CorridorGeometry) -> str:
     return "\n".join(lines) + "\n"
 
 
+def entered_edges(routes: str) -> set[str]:
+    """Edges a vehicle of these routes can be on as it approaches a signal: every edge of a
+    ``<route>`` and the first edge of every ``<flow from=..>`` (the generated flows each cross
+    one junction, so that edge is their only approach)."""
+    out: set[str] = set()
+    for edges in re.findall(r'<route [^>]*edges="([^"]*)"', routes):
+        out.update(edges.split())
+    out.update(re.findall(r'<flow [^>]*from="([^"]*)"', routes))
+    return out
+
+
 def detectors_xml(geo: CorridorGeometry, e2: bool = False) -> str:
     """The stop-line loops of the corridor; with ``e2`` (signal agents) a lane-area detector
     over every lane of every approach of every signal (the signal agents' queues)."""
@@ -463,12 +492,13 @@ def detectors_xml(geo: CorridorGeometry, e2: bool = False) -> str:
         )
     for k, sg in enumerate(geo.signals if e2 else ()):
         ids = iter(sg.e2_ids(k))
-        for edge in sg.approaches:
+        for edge, entered in zip(sg.approaches, sg.entered, strict=True):
             for lane in range(sg.lanes):
-                # the whole lane, from its start to the stop line
-                lines.append(
-                    f'    <laneAreaDetector id="{next(ids)}" lane="{edge}_{lane}" pos="0" '
-                    f'endPos="{sg.lane_length:.2f}" period="86400" file="{os.devnull}"/>'
-                )
+                det = next(ids)
+                if entered:  # the whole lane, from its start to the stop line
+                    lines.append(
+                        f'    <laneAreaDetector id="{det}" lane="{edge}_{lane}" pos="0" '
+                        f'endPos="{sg.lane_length:.2f}" period="86400" file="{os.devnull}"/>'
+                    )
     lines.append("</additional>")
     return "\n".join(lines) + "\n"

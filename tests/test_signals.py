@@ -130,9 +130,7 @@ def test_ems_approach_only_upstream_within_range():
     assert sigk.ems_approach(None, 0.0, 300.0) is None
 
 
-def test_cross_delay_rate_reward_and_pressure_by_hand():
-    # 2 vehicles at half the limit, 0 on an empty lane, 3 standing, 1 faster than the limit
-    assert sigk.cross_delay_rate((2, 0, 3, 1), (7.5, 0.0, 0.0, 16.0), 15.0) == 4.0
+def test_reward_and_pressure_by_hand():
     assert sigk.signal_reward(10.0, 8.0, 4.0, 1.0, 0.1, 0.5) == pytest.approx(10 - 0.8 - 2)
     assert sigk.signal_reward(None, 8.0, 4.0, 1.0, 0.1, 0.5) == pytest.approx(-2.8)
     # signal 0's corridor approach (0) feeds signal 1's corridor approach (0)
@@ -507,16 +505,15 @@ def test_infos_and_summary_sums_match_the_snapshots(make_env):
         las = [s.lane_areas[k] for s in snaps]
         assert infos[a]["queue"] == sum(sum(la.halting) for la in las)
         assert infos[a]["cross_queue"] == sum(sum(la.halting[2 * lanes :]) for la in las)
-        delay = 0.5 * sum(sigk.cross_delay_rate(la.cross_vehicles, la.cross_speed, 15.0)
-                          for la in las)  # fmt: skip
-        assert infos[a]["cross_delay"] == pytest.approx(delay)
+        stopped = 0.5 * sum(sigk.cross_halting(la.halting, lanes) for la in las)  # veh s
+        assert infos[a]["cross_delay"] == pytest.approx(stopped) and stopped > 0
         # the last step's reward, recomputed from its snapshot by the pure function
         la, ems = snaps[-1].lane_areas[k], snaps[-1].vehicles.get("ems")
         stop_x = env.files.geometry.intersections[k].stop_line_x
         in_range = sigk.ems_approach(None if ems is None else ems.x, stop_x, 300.0) is not None
         want = sigk.signal_reward(
             ems.speed if in_range else None, sum(la.halting),
-            sigk.cross_delay_rate(la.cross_vehicles, la.cross_speed, 15.0), 1.0, 0.1, 0.1,
+            sigk.cross_halting(la.halting, lanes), 1.0, 0.1, 0.1,
         )  # fmt: skip
         assert rewards[a] == pytest.approx(want)
     for key in ("advances", "refused_advances", "cross_delay", "queue", "preemptions"):
@@ -575,5 +572,8 @@ def test_signal_layouts_from_the_net(make_env):
     assert lay1.stop_line_x == pytest.approx(-195.8) and lay0.capacity == 24
     assert env.observation_space("tls_0").shape == (26,)
     add = env.files.additional.read_text()
-    assert add.count("<laneAreaDetector") == 16 and 'lane="top1B0_1"' in add
+    # every lane of every approach vehicles can enter: not the corridor's opposite direction
+    assert add.count("<laneAreaDetector") == 12 and 'lane="top1B0_1"' in add
+    assert 'lane="B0A0_0"' not in add and lay0.capacity == 24
+    assert [sg.entered for sg in env.files.geometry.signals] == [(True, False, True, True)] * 2
     assert math.isclose(lay0.vehicles_at_full, 35.0)

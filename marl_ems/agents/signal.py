@@ -236,19 +236,6 @@ def signal_observation(phase: int, elapsed_s: float, halting: Sequence[int],
 # --- rewards and the quantities metrics sum --------------------------------------------------
 
 
-def cross_delay_rate(vehicles: Sequence[int], mean_speed: Sequence[float], v_limit: float) -> float:
-    """Delay rate (veh) of the cross street's lanes in one step: sum over lanes of
-    vehicles x (1 - mean speed / speed limit), each lane at least 0; times the step length it
-    is the delay (veh s) that step."""
-    total = 0.0
-    for n, v in zip(vehicles, mean_speed, strict=True):
-        if n:
-            loss = 1.0 - v / v_limit
-            if loss > 0.0:
-                total += n * loss
-    return total
-
-
 def pressure(vehicles_by_signal: Sequence[Sequence[float]], k: int, layout: SignalLayout,
              approaches: Sequence[int] | None = None) -> float:  # fmt: skip
     """Varaiya's pressure at signal ``k`` over ``approaches`` (all by default): sum over their
@@ -268,17 +255,20 @@ def pressure(vehicles_by_signal: Sequence[Sequence[float]], k: int, layout: Sign
     return total
 
 
-def signal_reward(ems_speed: float | None, queue_term: float, cross_rate: float,
+def signal_reward(ems_speed: float | None, queue_term: float, cross_halting: float,
                   w_ems: float, w_queue: float, w_cross: float) -> float:  # fmt: skip
     """r = w_ems v_ev (m/s, 0 unless the EMS vehicle approaches the signal within V2I range)
-    - w_queue queue_term (halting vehicles, or |pressure|) - w_cross cross_rate (veh)."""
-    r = -w_queue * queue_term - w_cross * cross_rate
+    - w_queue queue_term (halting vehicles, or |pressure|) - w_cross cross_halting (the cross
+    street's halting vehicles: its stopped delay accrues at this many veh s per s)."""
+    r = -w_queue * queue_term - w_cross * cross_halting
     if ems_speed is not None:
         r += w_ems * ems_speed
     return r
 
 
 def cross_halting(halting: Sequence[int], lanes: int) -> int:
-    """Halting vehicles on the cross street's approaches of one signal."""
+    """Halting vehicles on the cross street's approaches of one signal. Summed over steps and
+    times the step length it is the cross street's stopped delay (veh s): the time its vehicles
+    spend below 5 km/h (SUMO's E2 halting speed, 1.39 m/s; the HCM's stopped-delay threshold)."""
     first = CROSS_APPROACHES[0] * lanes
     return sum(halting[first : first + len(CROSS_APPROACHES) * lanes])

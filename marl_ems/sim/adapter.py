@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import operator
 import os
 import sys
 import tempfile
@@ -70,14 +71,11 @@ class Collision(NamedTuple):
 
 
 class LaneAreas(NamedTuple):
-    """One signal's lane-area (E2) detectors in one step, in ``SignalGeometry.e2_ids`` order
-    (approach, then lane): every lane's halting vehicles and occupancy; vehicles and mean speed
-    (m/s; 0 with no vehicle) of the cross street's lanes only (approaches 2 and 3)."""
+    """One signal's lane-area (E2) detectors in one step, per lane in ``SignalGeometry.e2_ids``
+    order (approach, then lane); a lane no vehicle can enter has no detector and reads 0."""
 
-    halting: tuple[int, ...]  # vehicles slower than 1.39 m/s on the detector (SUMO's default)
+    halting: tuple[int, ...]  # vehicles slower than 1.39 m/s (5 km/h, SUMO's E2 default)
     occupancy: tuple[float, ...]  # % of the detector's length occupied
-    cross_vehicles: tuple[int, ...]
-    cross_speed: tuple[float, ...]
 
 
 class Snapshot(NamedTuple):
@@ -113,12 +111,9 @@ _SIGNAL = {"G": "G", "g": "G", "y": "y", "Y": "y"}  # anything else stops the co
 # timing never ends it.
 HOLD_S = 1e6
 # traci.constants of the lane-area values (traci subscribes to them; libsumo reads getters)
-LAST_STEP_VEHICLE_NUMBER = 0x10
-LAST_STEP_MEAN_SPEED = 0x11
 LAST_STEP_OCCUPANCY = 0x13
 LAST_STEP_VEHICLE_HALTING_NUMBER = 0x14
 _E2_VARS = [LAST_STEP_VEHICLE_HALTING_NUMBER, LAST_STEP_OCCUPANCY]
-_E2_CROSS_VARS = [*_E2_VARS, LAST_STEP_VEHICLE_NUMBER, LAST_STEP_MEAN_SPEED]
 # sumo-gui as a TraCI server accepts the client's connection at once but answers nothing until
 # its simulation runs: without --start it waits for a click on Play, so traci.start's first
 # command (getVersion) blocks for ever (measured under Xvfb: the env hung, a bare
@@ -141,6 +136,14 @@ def _stderr_to(path: Path):
         sys.stderr.flush()
         os.dup2(saved, 2)
         os.close(saved)
+
+
+def _detector_layout(lane_ids: tuple[str, ...], detected: tuple[bool, ...]):
+    """(ids of the lanes with a detector, getter that maps their values plus a trailing 0 onto
+    every lane in order, the 0 where there is no detector)."""
+    ids = tuple(d for d, has in zip(lane_ids, detected, strict=True) if has)
+    pos, zero = iter(range(len(ids))), len(ids)
+    return ids, operator.itemgetter(*[next(pos) if has else zero for has in detected])
 
 
 def _lane_index(lane_id: str) -> int:
@@ -224,9 +227,10 @@ class SumoSimulation:
         # Signal agents: the env sets the phases (set_phase) and SUMO's plan never switches one.
         self.signal_agents = cfg.signals.agents
         self.tls_start: tuple[tuple[int, float], ...] = ()  # (phase, s into it) at t0, per signal
-        # Detector ids per signal: every lane's, and the cross street's lanes (E2 read order).
+        # Per signal: its detectors' ids, and a getter that spreads their values (plus a 0 for
+        # lanes without a detector, appended last) over all its lanes in e2_ids order.
         self._e2 = tuple(
-            (sg.e2_ids(k), sg.e2_ids(k)[2 * sg.lanes :])
+            _detector_layout(sg.e2_ids(k), sg.detected())
             for k, sg in enumerate(files.geometry.signals)
         )
         if self.signal_agents and not self._e2:
@@ -432,9 +436,9 @@ class SumoSimulation:
     def _subscribe_e2(self) -> None:
         """traci: the detectors by subscription (one round trip a step instead of one a value)."""
         sub = self._conn.lanearea.subscribe
-        for ids, cross in self._e2:
+        for ids, _ in self._e2:
             for det in ids:
-                sub(det, _E2_CROSS_VARS if det in cross else _E2_VARS)
+                sub(det, _E2_VARS)
 
     def _subscribe(self) -> None:
         for vid in self._tracked:
@@ -538,14 +542,13 @@ class SumoSimulation:
         self._get_tls_phase = c.trafficlight.getPhase
         la = c.lanearea
         self._get_e2_subs = la.getAllSubscriptionResults
-        # libsumo: the compiled functions under its Python wrappers (48 calls a step in 1x2;
+        # libsumo: the compiled functions under its Python wrappers (24 calls a step in 1x2;
         # the wrapper's extra Python frame doubled their cost), the wrappers if they move.
         raw = getattr(c, "_libsumo", None) if self.backend == "libsumo" else None
-        self._get_halting, self._get_occupancy, self._get_e2_vehicles, self._get_e2_speed = (
+        self._get_halting, self._get_occupancy = (
             getattr(raw, f"lanearea_{name}", None) or getattr(la, name)
-            for name in ("getLastStepHaltingNumber", "getLastStepOccupancy",
-                         "getLastStepVehicleNumber", "getLastStepMeanSpeed")
-        )  # fmt: skip
+            for name in ("getLastStepHaltingNumber", "getLastStepOccupancy")
+        )
 
     def _signals(self, sim_time: float) -> tuple[str, ...]:
         # A fixed-time plan changes state only at its switch times: re-read only then.
@@ -577,28 +580,19 @@ class SumoSimulation:
     def _read_lane_areas(self) -> tuple[LaneAreas, ...]:
         """Each signal's E2 detectors: bound getters in libsumo (a getter costs a fifth of a
         subscription result there), the subscription results over traci."""
-        out = []
         if self.backend == "libsumo":
             halt, occ = self._get_halting, self._get_occupancy
-            veh, speed = self._get_e2_vehicles, self._get_e2_speed
-            for ids, cross in self._e2:
-                out.append(_new(LaneAreas, (
-                    tuple(map(halt, ids)),
-                    tuple(map(occ, ids)),
-                    tuple(map(veh, cross)),
-                    # SUMO's -1 for "no vehicle" stays in here
-                    tuple([v if v > 0.0 else 0.0 for v in map(speed, cross)]),
-                )))  # fmt: skip
-            return tuple(out)
+            return tuple([
+                _new(LaneAreas, (spread((*map(halt, ids), 0)), spread((*map(occ, ids), 0.0))))
+                for ids, spread in self._e2
+            ])  # fmt: skip
         subs = self._get_e2_subs()
-        for ids, cross in self._e2:
+        out = []
+        for ids, spread in self._e2:
             rows = [subs[d] for d in ids]
-            crows = [subs[d] for d in cross]
             out.append(_new(LaneAreas, (
-                tuple([r[LAST_STEP_VEHICLE_HALTING_NUMBER] for r in rows]),
-                tuple([r[LAST_STEP_OCCUPANCY] for r in rows]),
-                tuple([r[LAST_STEP_VEHICLE_NUMBER] for r in crows]),
-                tuple([max(r[LAST_STEP_MEAN_SPEED], 0.0) for r in crows]),
+                spread((*[r[LAST_STEP_VEHICLE_HALTING_NUMBER] for r in rows], 0)),
+                spread((*[r[LAST_STEP_OCCUPANCY] for r in rows], 0.0)),
             )))  # fmt: skip
         return tuple(out)
 
