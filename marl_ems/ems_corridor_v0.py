@@ -183,7 +183,7 @@ from pettingzoo import ParallelEnv
 
 from marl_ems.agents import signal as sigk
 from marl_ems.config import ConfigError, ScenarioConfig, load_scenario
-from marl_ems.network import CROSS_APPROACHES, ScenarioFiles, build_scenario
+from marl_ems.network import ScenarioFiles, build_scenario
 from marl_ems.observations import (
     ZERO_OBS,
     make_observer,
@@ -217,35 +217,6 @@ def _action_value(agent: str, act: Any) -> float:
         )
     return float(arr.reshape(-1)[0])
 
-
-def _tls_action(agent: str, act: Any) -> int:
-    """A signal's action as 0 (keep) or 1 (advance), or ActionError naming the agent."""
-    if type(act) is int or isinstance(act, np.integer):
-        value = int(act)
-    else:
-        try:
-            arr = np.asarray(act)
-        except Exception as e:  # noqa: BLE001 - e.g. ragged lists
-            raise ActionError(f"action for {agent}: {act!r} is not 0 or 1 ({e})") from None
-        if arr.dtype.kind not in "iub" or arr.shape not in ((), (1,)):
-            raise ActionError(
-                f"action for {agent}: {act!r} is not 0 (keep) or 1 (advance); the action "
-                "space is Discrete(2)"
-            )
-        value = int(arr.reshape(-1)[0])
-    if value not in (0, 1):
-        raise ActionError(f"action for {agent}: {act!r} is not 0 (keep) or 1 (advance)")
-    return value
-
-
-# Per-signal counters and sums in infos and (added up) in the episode summary.
-_TLS_COUNTERS = (
-    "advances",  # the policy's advances applied
-    "refused_advances",  # advances during the minimum green (ignored)
-    "forced_advances",  # greens the env ended at max_green
-    "early_greens",  # advances out of a phase that is not the corridor's green, EMS in range
-    "green_extensions",  # corridor greens kept past the plan's green with the EMS in range
-)
 
 # pettingzoo.test.parallel_api_test probes reset() with options={"options": 1}; any other
 # unknown option is a typo and raises.
@@ -314,9 +285,10 @@ class EmsCorridorEnv(ParallelEnv):
         self._sumo_args = tuple(sumo_args)
         n = self.cfg.agents.num_cavs
         self.cav_agents = [cav_id(i) for i in range(n)]
-        sig = self.cfg.signals
-        self._n_tls = self.cfg.network.intersections if sig.agents else 0
-        self.tls_agents = [sigk.tls_id(k) for k in range(self._n_tls)]
+        # the signal agents' kind (marl_ems.agents.signal): none unless signals.agents
+        self._signals = sigk.SignalAgents(self.cfg, ActionError)
+        self.tls_agents = self._signals.agents
+        self._n_tls = len(self.tls_agents)
         self.possible_agents = self.cav_agents + self.tls_agents
         self.agents = self.possible_agents[:]
         self._observe_vid = make_observer(self.cfg)
@@ -343,7 +315,13 @@ class EmsCorridorEnv(ParallelEnv):
         self.observation_spaces = dict.fromkeys(self.cav_agents, self._obs_space)
         self.action_spaces = dict.fromkeys(self.cav_agents, self._act_space)
         self._spat = self.cfg.agents.spat
-        self._init_signal_kind()
+        self._tls_set = frozenset(self.tls_agents)
+        self._tls_obs_space = self._signals.observation_space
+        self._tls_act_space = self._signals.action_space
+        self.signal_observation_features = self._signals.observation_features
+        for a in self.tls_agents:
+            self.observation_spaces[a] = self._tls_obs_space
+            self.action_spaces[a] = self._tls_act_space
         # SUMO starts at the first reset, never here: SuperSuit builds an env in the parent
         # process just to read its spaces.
         self._files: ScenarioFiles | None = None
@@ -367,219 +345,6 @@ class EmsCorridorEnv(ParallelEnv):
         return self._tls_act_space if agent in self._tls_set else self._act_space
 
     # --- the signal agents (tls_*) ----------------------------------------------------------
-    def _init_signal_kind(self) -> None:
-        """Spaces and constants of the signal agents (none unless signals.agents)."""
-        cfg, sig = self.cfg, self.cfg.signals
-        self._tls_set = frozenset(self.tls_agents)
-        self._n_phases = sigk.expected_phases(cfg)
-        lanes = cfg.network.lanes
-        self.signal_observation_features = sigk.signal_observation_features(self._n_phases, lanes)
-        low, high = sigk.signal_observation_bounds(self._n_phases, lanes)
-        self._tls_obs_space = gymnasium.spaces.Box(low, high, dtype=np.float32)
-        self._tls_act_space = gymnasium.spaces.Discrete(2)
-        for a in self.tls_agents:
-            self.observation_spaces[a] = self._tls_obs_space
-            self.action_spaces[a] = self._tls_act_space
-        dt = cfg.sim.step_length
-        self._decision_steps = sigk.steps_of(sig.decision_interval, dt)
-        self._min_steps = sigk.steps_of(sig.min_green, dt)
-        self._max_steps = sigk.steps_of(sig.max_green, dt)
-        self._plan_green_steps = sigk.steps_of(sig.green, dt)
-        self._layouts: tuple[sigk.SignalLayout, ...] = ()
-        self._timers: list[sigk.SignalTimer] = []
-        self._onehots = tuple(tuple(float(i == p) for i in range(self._n_phases))
-                              for p in range(self._n_phases))  # fmt: skip
-        self._t_scale = dt / sig.max_green  # t_phase per step in the phase
-        self._dt = dt
-        self._cross_first = CROSS_APPROACHES[0] * lanes  # first cross-street lane, e2_ids order
-        self._pressure_term = sig.reward_queue_term == "pressure"
-        self._inv_v2i = 1.0 / sig.v2i_range
-        self._inv_lanes = 1.0 / max(lanes - 1, 1)
-        self._tls_stats: list[dict[str, float]] = []
-
-    def _reset_signals(self, snap: Snapshot) -> None:
-        """Timers from where the plan stands at t0 (the reset's insertion step counted)."""
-        if not self._layouts:
-            g = self.files.geometry
-            if len(g.signals) != self._n_tls:
-                raise ConfigError(f"{self.cfg.name}: the build has no signal detectors")
-            self._layouts = sigk.signal_layouts(
-                g.signals,
-                [it.stop_line_x for it in g.intersections],
-                [it.link_indices[0] for it in g.intersections],
-                self.cfg.slot_spacing,
-                self.cfg.vehicles.length,
-            )
-            for lay in self._layouts:
-                if lay.n_phases != self._n_phases:
-                    raise ConfigError(
-                        f"{self.cfg.name}: signal {lay.index} has {lay.n_phases} phases, the "
-                        f"observation space was built for {self._n_phases}"
-                    )
-            cap = self._cap = self._layouts[0].capacity
-            n_lanes = 4 * self.cfg.network.lanes
-            # per observation feature: what the raw value is multiplied by
-            self._obs_scale = np.array(
-                [1.0] * (self._n_phases + 1) + [1.0 / cap] * n_lanes + [0.01] * n_lanes
-                + [1.0] * 3, dtype=np.float32
-            )  # fmt: skip
-        dt = self.cfg.sim.step_length
-        self._timers = [
-            sigk.SignalTimer(
-                lay.kinds,
-                [sigk.steps_of(d, dt) for d in lay.durations],
-                self._min_steps,
-                self._max_steps,
-                self._decision_steps,
-                phase,
-                sigk.steps_of(into, dt) + 1,
-            )
-            for lay, (phase, into) in zip(self._layouts, self._sim.tls_start, strict=True)
-        ]
-        self._tls_stats = [dict.fromkeys(_TLS_COUNTERS, 0) for _ in self._layouts]
-        self._tls_sums = [[0, 0] for _ in self._layouts]  # cross-street and all halting, summed
-        self._tls_version = [0] * len(self._layouts)  # bumped when a signal's counts change
-        self._tls_info_cache: list[dict[tuple, dict[str, Any]]] = [{} for _ in self._layouts]
-        # (agent, timer, layout, stats) per signal: what the per-step loops walk
-        self._tls_loop = tuple(
-            zip(self.tls_agents, self._timers, self._layouts, self._tls_stats, strict=True)
-        )
-        self._tls_obs_cache = self._signal_outputs(snap, None)
-
-    def _apply_signal_actions(self, actions: dict[str, Any]) -> None:
-        """Before the SUMO step: each signal's action (read at its decision steps only) through
-        the safety rules; a phase change is set in SUMO now. The EMS vehicle's position is the
-        last snapshot's (what the signal knew when it decided)."""
-        ems = self._snapshot.vehicles.get(EMS_ID)
-        ems_x = ems.x if ems is not None else None
-        v2i, plan_green = self.cfg.signals.v2i_range, self._plan_green_steps
-        for k, (a, timer, lay, stats) in enumerate(self._tls_loop):
-            phase, elapsed = timer.phase, timer.elapsed
-            if timer.green[phase]:
-                decides = elapsed % timer.decision_steps == 0
-                if not decides and elapsed < timer.max_steps and elapsed != plan_green:
-                    continue  # the common step: nothing is read, nothing can happen
-                act = actions.get(a) if decides else None
-                advance = act is not None and _tls_action(a, act) == sigk.ADVANCE
-            elif elapsed < timer.durations[phase]:
-                continue  # inside a yellow or all-red
-            else:
-                advance = False
-            event = timer.before_step(advance)
-            if event == sigk.NONE:
-                if (phase == lay.corridor_green and timer.elapsed == plan_green
-                        and ems_x is not None and 0.0 <= ems_x - lay.stop_line_x <= v2i):  # fmt: skip
-                    stats["green_extensions"] += 1  # kept past the plan for the EMS
-                    self._tls_version[k] += 1
-                continue
-            self._tls_version[k] += 1
-            if event == sigk.REFUSED:
-                stats["refused_advances"] += 1
-                continue
-            if event == sigk.ADVANCED:
-                stats["advances"] += 1
-                if (phase != lay.corridor_green and elapsed < timer.durations[phase]
-                        and ems_x is not None and 0.0 <= ems_x - lay.stop_line_x <= v2i):  # fmt: skip
-                    stats["early_greens"] += 1  # the other street's green cut short for the EMS
-            elif event == sigk.FORCED:
-                stats["forced_advances"] += 1
-            self._sim.set_phase(k, timer.phase)
-
-    def _signal_outputs(
-        self, snap: Snapshot, rewards: dict[str, float] | None
-    ) -> dict[str, np.ndarray]:
-        """Each signal's observation (the MDP table above) and, after a step (``rewards``
-        given), its reward and the episode's sums of queues and cross-street delay. One pass
-        per signal over plain values: this is the signal agents' per-step cost."""
-        obs: dict[str, np.ndarray] = {}
-        ems = snap.vehicles.get(EMS_ID)
-        sig = self.cfg.signals
-        v2i, inv_v2i, inv_lanes = sig.v2i_range, self._inv_v2i, self._inv_lanes
-        t_scale, onehots, scale = self._t_scale, self._onehots, self._obs_scale
-        w_ems, w_queue, w_cross = sig.reward_ems_speed, sig.reward_queue, sig.reward_cross_delay
-        cross_at, all_sums = self._cross_first, self._tls_sums
-        pressure_term = self._pressure_term
-        # pressure: vehicles on each lane (occupancy x vehicles_at_full), as max_pressure
-        full = self._layouts[0].vehicles_at_full * 0.01
-        vehicles_all = (
-            [[o * full for o in la.occupancy] for la in snap.lane_areas] if pressure_term else ()
-        )
-        rows = []
-        for k, ((a, timer, lay, _), la) in enumerate(
-            zip(self._tls_loop, snap.lane_areas, strict=True)
-        ):
-            t = timer.elapsed * t_scale
-            halting = la.halting
-            dist = -1.0 if ems is None else ems.x - lay.stop_line_x
-            if 0.0 <= dist <= v2i:
-                lane = ems.lane * inv_lanes
-                ems_feat = (dist * inv_v2i, lane if lane < 1.0 else 1.0, 1.0)
-                v_ev = ems.speed
-            else:
-                ems_feat, v_ev = (0.0, 0.0, 0.0), None
-            rows.append((*onehots[timer.phase], t if t < 1.0 else 1.0, *halting, *la.occupancy,
-                         *ems_feat))  # fmt: skip
-            if rewards is None:
-                continue
-            # the cross street's halting vehicles: its stopped delay this step is dt x this
-            cross = sum(halting[cross_at:])
-            queue = sum(halting)
-            sums = all_sums[k]
-            sums[0] += cross
-            sums[1] += queue
-            term = abs(sigk.pressure(vehicles_all, k, lay)) if pressure_term else queue
-            r = -w_queue * term - w_cross * cross
-            rewards[a] = r + w_ems * v_ev if v_ev is not None else r
-        # Raw counts and % of every signal in one array, scaled by one multiply (queue /
-        # capacity, % / 100); each signal's observation is a row of this step's array.
-        arr = np.array(rows, dtype=np.float32)
-        arr *= scale
-        if arr.max() > 1.0:  # a queue above capacity: never at jam spacing; the space's bound
-            np.minimum(arr, 1.0, out=arr)
-        for a, row in zip(self.tls_agents, arr, strict=True):
-            obs[a] = row
-        return obs
-
-    def _signal_infos(self) -> dict[str, dict[str, Any]]:
-        """Each signal's infos: rebuilt only when its phase, ``decides`` or a count changes
-        (one handed out is never changed afterwards, as the CAVs')."""
-        out = {}
-        for k, (a, timer, _, stats) in enumerate(self._tls_loop):
-            key = (timer.phase, timer.decides, self._tls_version[k])
-            cache = self._tls_info_cache[k]
-            info = cache.get(key)
-            if info is None:
-                if len(cache) > 8:  # old phases and counts: never asked for again
-                    cache.clear()
-                info = cache[key] = {
-                    "active": True, "phase": timer.phase, "decides": timer.decides, **stats,
-                    "preemptions": stats["early_greens"] + stats["green_extensions"],
-                    **self._episode_info,
-                }  # fmt: skip
-            out[a] = info
-        return out
-
-    def _signal_sums(self, k: int) -> dict[str, float]:
-        """Signal k's sums over the episode's steps (in its last infos and the summary)."""
-        cross, queue = self._tls_sums[k]
-        return {"cross_delay": cross * self._dt, "cross_queue": cross, "queue": queue}
-
-    def signal_layouts(self) -> tuple[sigk.SignalLayout, ...]:
-        """The signals' layouts (for signal controllers; empty before the first reset or
-        without signal agents)."""
-        return self._layouts
-
-    def _signal_switch_times(self, snap: Snapshot) -> tuple[float, ...]:
-        """SPaT: per intersection, when its corridor state next changes (s since t0): the
-        plan's (adapter) or, with signal agents, the earliest the safety rules allow."""
-        if not self._n_tls:
-            return snap.signal_switch
-        dt = self.cfg.sim.step_length
-        return tuple(
-            snap.time + timer.earliest_change_steps(lay.corridor_chars) * dt
-            for timer, lay in zip(self._timers, self._layouts, strict=True)
-        )
-
     @property
     def files(self) -> ScenarioFiles:
         if self._files is None:
@@ -591,6 +356,11 @@ class EmsCorridorEnv(ParallelEnv):
         """The simulation adapter (None before the first reset), for benchmarks and tools that
         drive SUMO around the env; stepping it directly puts the env's episode out of step."""
         return self._sim
+
+    def signal_layouts(self) -> tuple[sigk.SignalLayout, ...]:
+        """The signals' layouts (for signal controllers' EpisodeContext); empty before the
+        first reset or without signal agents."""
+        return self._signals.layouts
 
     @property
     def snapshot(self) -> Snapshot | None:
@@ -669,7 +439,8 @@ class EmsCorridorEnv(ParallelEnv):
         self._log_signals: list[tuple[str, ...]] = [self._snapshot.signals]
         self._log_crossings: list[tuple[int, int, str, float]] = []
         if self._n_tls:
-            self._reset_signals(self._snapshot)
+            self._signals.reset(self.files.geometry, self._sim.tls_start, self._snapshot,
+                                self._episode_info)  # fmt: skip
         return self._observations(self._snapshot), self._infos(self._snapshot)
 
     def _observations(self, snap: Snapshot) -> dict[str, np.ndarray]:
@@ -680,7 +451,7 @@ class EmsCorridorEnv(ParallelEnv):
         spat = self._spat
         if spat:
             stop_lines = tuple(it.stop_line_x for it in self.files.geometry.intersections)
-            switch_at = self._signal_switch_times(snap)
+            switch_at = self._signals.switch_times(snap.time) if self._n_tls else snap.signal_switch
         for a, vid in self._assigned:
             if vid in vehicles:
                 o = observe(snap, vid)
@@ -690,7 +461,7 @@ class EmsCorridorEnv(ParallelEnv):
                     o = np.concatenate((o, np.array(extra, dtype=np.float32)))
                 obs[a] = o if onehot is None else np.concatenate((o, onehot[a]))
         if self._n_tls:
-            obs.update(self._tls_obs_cache)
+            obs.update(self._signals.obs)
         return obs
 
     def _assign_inflow_cavs(self, snap: Snapshot) -> None:
@@ -751,10 +522,10 @@ class EmsCorridorEnv(ParallelEnv):
                 raise ActionError(f"action for {a}: {act!r} is not finite")
             accel[vid] = (1.0 if u > 1.0 else (u if u >= -1.0 else -1.0)) * limit
         if self._n_tls:
-            self._apply_signal_actions(actions)
+            self._signals.apply(actions, self._snapshot, self._sim.set_phase)
         snap = self._sim.step(accel)
-        for timer in self._timers:  # (none without signal agents)
-            timer.elapsed += 1  # SignalTimer.after_step, inlined
+        if self._n_tls:
+            self._signals.after_step()
         self._snapshot = snap
         self._steps += 1
         if snap.collisions:
@@ -789,7 +560,7 @@ class EmsCorridorEnv(ParallelEnv):
         # Empty slots: reward 0; a CAV that has left earns by reward.after_exit.
         rewards = dict.fromkeys(agents, 0.0)
         if self._n_tls:
-            self._tls_obs_cache = self._signal_outputs(snap, rewards)
+            self._signals.outputs(snap, rewards)
         obs = self._observations(snap)
         nu, v_free, vehicles, skip_absent = (
             self._nu,
@@ -811,7 +582,7 @@ class EmsCorridorEnv(ParallelEnv):
             # copies: the cached per-agent dicts were handed out in earlier steps
             infos = {a: {**info, "episode_summary": summary} for a, info in infos.items()}
             for k, a in enumerate(self.tls_agents):
-                infos[a].update(self._signal_sums(k))
+                infos[a].update(self._signals.sums(k))
         return obs, rewards, terminations, truncations, infos
 
     def episode_summary(self) -> dict[str, float]:
@@ -841,12 +612,7 @@ class EmsCorridorEnv(ParallelEnv):
             "steps": self._steps,
         }
         if self._n_tls:  # every signal's counts and sums added up
-            for key in _TLS_COUNTERS:
-                out[key] = sum(st[key] for st in self._tls_stats)
-            out["preemptions"] = out["early_greens"] + out["green_extensions"]
-            sums = [self._signal_sums(k) for k in range(self._n_tls)]
-            for key in ("cross_delay", "cross_queue", "queue"):
-                out[key] = sum(sm[key] for sm in sums)
+            out.update(self._signals.summary())
         return out
 
     def _infos(self, snap: Snapshot) -> dict[str, dict[str, Any]]:
@@ -855,7 +621,7 @@ class EmsCorridorEnv(ParallelEnv):
         # are handed out again; they are never mutated once returned (a change builds new
         # ones), so a caller keeping them still sees that step's facts.
         if self._n_tls:  # signal infos change every step (their sums do)
-            return {**self._cav_infos(snap), **self._signal_infos()}
+            return {**self._cav_infos(snap), **self._signals.infos()}
         return self._cav_infos(snap)
 
     def _cav_infos(self, snap: Snapshot) -> dict[str, dict[str, Any]]:

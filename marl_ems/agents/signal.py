@@ -1,20 +1,25 @@
 """The signal agent kind (``tls_0 .. tls_{n-1}``): layout, safety rules, observation, reward.
 
-Pure code: the env reads SUMO through the adapter's snapshot (``Snapshot.lane_areas``) and
-sets phases through it; everything here is a function of plain values, so it is unit-tested by
-hand. The MDP (action, observation table, reward, safety rules) is specified in the env's
-module docstring (``marl_ems.ems_corridor_v0``).
+No SUMO here: ``SignalAgents`` (what the env composes next to its CAV slots) reads the
+adapter's snapshots (``Snapshot.lane_areas``) and sets phases through the adapter's
+``set_phase``; the pieces it is built from (``SignalTimer``, the safety state machine;
+``signal_observation``, ``pressure``, ``signal_reward``) are functions of plain values, tested
+by hand. The MDP (action, observation table, reward, safety rules, infos) is specified in the
+env's module docstring (``marl_ems.ems_corridor_v0``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
+import gymnasium
 import numpy as np
 
-from marl_ems.config import ScenarioConfig
+from marl_ems.config import ConfigError, ScenarioConfig
 from marl_ems.network import APPROACH_NAMES, CROSS_APPROACHES, SignalGeometry
+from marl_ems.start_state import EMS_ID
 
 KEEP, ADVANCE = 0, 1
 GREEN, YELLOW, ALL_RED = "green", "yellow", "all_red"
@@ -272,3 +277,247 @@ def cross_halting(halting: Sequence[int], lanes: int) -> int:
     spend below 5 km/h (SUMO's E2 halting speed, 1.39 m/s; the HCM's stopped-delay threshold)."""
     first = CROSS_APPROACHES[0] * lanes
     return sum(halting[first : first + len(CROSS_APPROACHES) * lanes])
+
+
+# --- the kind as the env composes it ---------------------------------------------------------
+
+# Per-signal counts in infos and (added up) in the episode summary.
+COUNTERS = (
+    "advances",  # the policy's advances applied
+    "refused_advances",  # advances during the minimum green (ignored)
+    "forced_advances",  # greens the env ended at max_green
+    "early_greens",  # advances out of another street's green before its plan end, EMS in range
+    "green_extensions",  # corridor greens kept past the plan's green with the EMS in range
+)
+SUMS = ("cross_delay", "cross_queue", "queue")  # per signal at the episode's end, and added up
+
+
+def parse_action(agent: str, act: Any, error: type[Exception]) -> int:
+    """A signal's action as 0 (keep) or 1 (advance); ``error`` naming the agent otherwise."""
+    if type(act) is int or isinstance(act, np.integer):
+        value = int(act)
+    else:
+        try:
+            arr = np.asarray(act)
+        except Exception as e:  # noqa: BLE001 - e.g. ragged lists
+            raise error(f"action for {agent}: {act!r} is not 0 or 1 ({e})") from None
+        if arr.dtype.kind not in "iub" or arr.shape not in ((), (1,)):
+            raise error(
+                f"action for {agent}: {act!r} is not 0 (keep) or 1 (advance); the action "
+                "space is Discrete(2)"
+            )
+        value = int(arr.reshape(-1)[0])
+    if value not in (0, 1):
+        raise error(f"action for {agent}: {act!r} is not 0 (keep) or 1 (advance)")
+    return value
+
+
+class SignalAgents:
+    """The signal agents ``tls_0 .. tls_{n-1}`` of one env: their spaces (known before SUMO
+    starts), and per episode their timers, observations, rewards, counts and sums. It reads
+    only snapshots and sets phases through the adapter's ``set_phase``; the env calls
+    ``reset``, then each step ``apply`` (before SUMO's step), ``after_step`` and ``outputs``."""
+
+    def __init__(self, cfg: ScenarioConfig, error: type[Exception]) -> None:
+        sig, dt, lanes = cfg.signals, cfg.sim.step_length, cfg.network.lanes
+        self.cfg, self._error = cfg, error
+        n = cfg.network.intersections if sig.agents else 0
+        self.agents = [tls_id(k) for k in range(n)]
+        self.n_phases = expected_phases(cfg)
+        self.observation_features = signal_observation_features(self.n_phases, lanes)
+        low, high = signal_observation_bounds(self.n_phases, lanes)
+        self.observation_space = gymnasium.spaces.Box(low, high, dtype=np.float32)
+        self.action_space = gymnasium.spaces.Discrete(2)
+        self._dt = dt
+        self._decision_steps = steps_of(sig.decision_interval, dt)
+        self._min_steps, self._max_steps = steps_of(sig.min_green, dt), steps_of(sig.max_green, dt)
+        self._plan_green = steps_of(sig.green, dt)
+        self._onehots = tuple(tuple(float(i == p) for i in range(self.n_phases))
+                              for p in range(self.n_phases))  # fmt: skip
+        self._t_scale = dt / sig.max_green  # t_phase per step in the phase
+        self._cross_first = CROSS_APPROACHES[0] * lanes  # first cross-street lane, e2_ids order
+        self._pressure_term = sig.reward_queue_term == "pressure"
+        self._inv_v2i, self._inv_lanes = 1.0 / sig.v2i_range, 1.0 / max(lanes - 1, 1)
+        self.layouts: tuple[SignalLayout, ...] = ()
+        self.timers: list[SignalTimer] = []
+        self._stats: list[dict[str, int]] = []
+
+    def reset(self, geometry: Any, tls_start: Sequence[tuple[int, float]], snap: Any,
+              episode_info: dict[str, Any]) -> dict[str, np.ndarray]:  # fmt: skip
+        """Timers from where each plan stands at t0 (the reset's insertion step counted);
+        returns the first observations."""
+        cfg = self.cfg
+        if not self.layouts:
+            if len(geometry.signals) != len(self.agents):
+                raise ConfigError(f"{cfg.name}: the build has no signal detectors")
+            self.layouts = signal_layouts(
+                geometry.signals,
+                [it.stop_line_x for it in geometry.intersections],
+                [it.link_indices[0] for it in geometry.intersections],
+                cfg.slot_spacing,
+                cfg.vehicles.length,
+            )
+            for lay in self.layouts:
+                if lay.n_phases != self.n_phases:
+                    raise ConfigError(
+                        f"{cfg.name}: signal {lay.index} has {lay.n_phases} phases, the "
+                        f"observation space was built for {self.n_phases}"
+                    )
+            n_lanes = len(APPROACH_NAMES) * cfg.network.lanes
+            # per observation feature: what the raw value is multiplied by
+            self._scale = np.array(
+                [1.0] * (self.n_phases + 1) + [1.0 / self.layouts[0].capacity] * n_lanes
+                + [0.01] * n_lanes + [1.0] * 3, dtype=np.float32
+            )  # fmt: skip
+            self._vehicles_per_pct = self.layouts[0].vehicles_at_full * 0.01
+        dt = self._dt
+        self.timers = [
+            SignalTimer(lay.kinds, [steps_of(d, dt) for d in lay.durations], self._min_steps,
+                        self._max_steps, self._decision_steps, phase, steps_of(into, dt) + 1)
+            for lay, (phase, into) in zip(self.layouts, tls_start, strict=True)
+        ]  # fmt: skip
+        self._stats = [dict.fromkeys(COUNTERS, 0) for _ in self.layouts]
+        self._sums = [[0, 0] for _ in self.layouts]  # cross-street and all halting, summed
+        self._version = [0] * len(self.layouts)  # bumped when a signal's counts change
+        self._info_cache: list[dict[tuple, dict[str, Any]]] = [{} for _ in self.layouts]
+        self._episode_info = episode_info
+        # (agent, timer, layout, counts) per signal: what the per-step loops walk
+        self._loop = tuple(zip(self.agents, self.timers, self.layouts, self._stats, strict=True))
+        self.obs = self.outputs(snap, None)
+        return self.obs
+
+    def apply(self, actions: dict[str, Any], prev: Any, set_phase: Any) -> None:
+        """Before the SUMO step: each signal's action (read at its decision steps only) through
+        the safety rules; a phase change is set in SUMO now (``set_phase(k, phase)``). The EMS
+        vehicle's position is the last snapshot's ``prev`` (what the signal knew)."""
+        ems = prev.vehicles.get(EMS_ID)
+        ems_x = ems.x if ems is not None else None
+        v2i, plan_green, error = self.cfg.signals.v2i_range, self._plan_green, self._error
+        for k, (a, timer, lay, stats) in enumerate(self._loop):
+            phase, elapsed = timer.phase, timer.elapsed
+            if timer.green[phase]:
+                decides = elapsed % timer.decision_steps == 0
+                if not decides and elapsed < timer.max_steps and elapsed != plan_green:
+                    continue  # the common step: nothing is read, nothing can happen
+                act = actions.get(a) if decides else None
+                advance = act is not None and parse_action(a, act, error) == ADVANCE
+            elif elapsed < timer.durations[phase]:
+                continue  # inside a yellow or all-red
+            else:
+                advance = False
+            event = timer.before_step(advance)
+            if event == NONE:
+                if (phase == lay.corridor_green and timer.elapsed == plan_green
+                        and ems_x is not None and 0.0 <= ems_x - lay.stop_line_x <= v2i):  # fmt: skip
+                    stats["green_extensions"] += 1  # kept past the plan for the EMS
+                    self._version[k] += 1
+                continue
+            self._version[k] += 1
+            if event == REFUSED:
+                stats["refused_advances"] += 1
+                continue
+            if event == ADVANCED:
+                stats["advances"] += 1
+                if (phase != lay.corridor_green and elapsed < timer.durations[phase]
+                        and ems_x is not None and 0.0 <= ems_x - lay.stop_line_x <= v2i):  # fmt: skip
+                    stats["early_greens"] += 1  # the other street's green cut short for the EMS
+            elif event == FORCED:
+                stats["forced_advances"] += 1
+            set_phase(k, timer.phase)
+
+    def after_step(self) -> None:
+        for timer in self.timers:
+            timer.elapsed += 1  # SignalTimer.after_step, inlined
+
+    def outputs(self, snap: Any, rewards: dict[str, float] | None) -> dict[str, np.ndarray]:
+        """Each signal's observation (the env's MDP table) and, after a step (``rewards``
+        given), its reward and the episode's sums of halting vehicles. One pass per signal
+        over plain values, one array for all: this is the signal agents' per-step cost."""
+        ems = snap.vehicles.get(EMS_ID)
+        sig = self.cfg.signals
+        v2i, inv_v2i, inv_lanes = sig.v2i_range, self._inv_v2i, self._inv_lanes
+        t_scale, onehots = self._t_scale, self._onehots
+        w_ems, w_queue, w_cross = sig.reward_ems_speed, sig.reward_queue, sig.reward_cross_delay
+        cross_at, all_sums, pressure_term = self._cross_first, self._sums, self._pressure_term
+        # pressure: vehicles on each lane (occupancy x vehicles_at_full), as max_pressure
+        per_pct = self._vehicles_per_pct
+        vehicles_all = (
+            [[o * per_pct for o in la.occupancy] for la in snap.lane_areas] if pressure_term else ()
+        )
+        rows = []
+        for k, ((a, timer, lay, _), la) in enumerate(zip(self._loop, snap.lane_areas,
+                                                         strict=True)):  # fmt: skip
+            t = timer.elapsed * t_scale
+            halting = la.halting
+            dist = -1.0 if ems is None else ems.x - lay.stop_line_x
+            if 0.0 <= dist <= v2i:
+                lane = ems.lane * inv_lanes
+                ems_feat = (dist * inv_v2i, lane if lane < 1.0 else 1.0, 1.0)
+                v_ev = ems.speed
+            else:
+                ems_feat, v_ev = (0.0, 0.0, 0.0), None
+            rows.append((*onehots[timer.phase], t if t < 1.0 else 1.0, *halting, *la.occupancy,
+                         *ems_feat))  # fmt: skip
+            if rewards is None:
+                continue
+            # the cross street's halting vehicles: its stopped delay this step is dt x this
+            cross = sum(halting[cross_at:])
+            queue = sum(halting)
+            sums = all_sums[k]
+            sums[0] += cross
+            sums[1] += queue
+            term = abs(pressure(vehicles_all, k, lay)) if pressure_term else queue
+            r = -w_queue * term - w_cross * cross
+            rewards[a] = r + w_ems * v_ev if v_ev is not None else r
+        # Raw counts and % in one array, scaled by one multiply (queue / capacity, % / 100);
+        # each signal's observation is a row of this step's array.
+        arr = np.array(rows, dtype=np.float32)
+        arr *= self._scale
+        if arr.max() > 1.0:  # a queue above capacity: never at jam spacing; the space's bound
+            np.minimum(arr, 1.0, out=arr)
+        self.obs = dict(zip(self.agents, arr, strict=True))
+        return self.obs
+
+    def infos(self) -> dict[str, dict[str, Any]]:
+        """Each signal's infos: rebuilt only when its phase, ``decides`` or a count changes
+        (one handed out is never changed afterwards, as the CAVs')."""
+        out = {}
+        for k, (a, timer, _, stats) in enumerate(self._loop):
+            key = (timer.phase, timer.decides, self._version[k])
+            cache = self._info_cache[k]
+            info = cache.get(key)
+            if info is None:
+                if len(cache) > 8:  # old phases and counts: never asked for again
+                    cache.clear()
+                info = cache[key] = {
+                    "active": True, "phase": timer.phase, "decides": timer.decides, **stats,
+                    "preemptions": stats["early_greens"] + stats["green_extensions"],
+                    **self._episode_info,
+                }  # fmt: skip
+            out[a] = info
+        return out
+
+    def sums(self, k: int) -> dict[str, float]:
+        """Signal k's sums over the episode's steps (its last infos; added up in the summary):
+        halting vehicles on the cross street's / all approaches (veh steps) and the cross
+        street's stopped delay (veh s)."""
+        cross, queue = self._sums[k]
+        return {"cross_delay": cross * self._dt, "cross_queue": cross, "queue": queue}
+
+    def summary(self) -> dict[str, float]:
+        """Every signal's counts and sums added up (the episode summary's signal keys)."""
+        out: dict[str, float] = {key: sum(st[key] for st in self._stats) for key in COUNTERS}
+        out["preemptions"] = out["early_greens"] + out["green_extensions"]
+        sums = [self.sums(k) for k in range(len(self.layouts))]
+        for key in SUMS:
+            out[key] = sum(sm[key] for sm in sums)
+        return out
+
+    def switch_times(self, now: float) -> tuple[float, ...]:
+        """SPaT under signal agents: per signal, the earliest time (s since t0) its corridor
+        state can change under the safety rules."""
+        dt = self._dt
+        return tuple(
+            now + timer.earliest_change_steps(lay.corridor_chars) * dt
+            for timer, lay in zip(self.timers, self.layouts, strict=True)
+        )
