@@ -577,3 +577,38 @@ def test_signal_layouts_from_the_net(make_env):
     assert 'lane="B0A0_0"' not in add and lay0.capacity == 24
     assert [sg.entered for sg in env.files.geometry.signals] == [(True, False, True, True)] * 2
     assert math.isclose(lay0.vehicles_at_full, 35.0)
+
+
+def test_signal_agents_outputs_on_a_hand_built_snapshot():
+    from marl_ems.network import build_scenario
+    from marl_ems.sim import Snapshot, VehicleState
+    from marl_ems.sim.adapter import LaneAreas
+
+    cfg = load_scenario("paper_1x1_signals")
+    sa = sigk.SignalAgents(cfg, ActionError)
+    geometry = build_scenario(cfg).geometry  # the files only; no SUMO runs
+    halting = (4, 2, 0, 0, 3, 1, 0, 5)
+    occ = (40.0, 20.0, 0.0, 0.0, 10.0, 5.0, 0.0, 30.0)
+    ems = VehicleState(x=150.0, speed=10.0, lane=0, lane_id="left0A0_0")
+    snap = Snapshot(1.0, {"ems": ems}, ("G",), (), (), 0, (), (), (), (LaneAreas(halting, occ),))
+    obs = sa.reset(geometry, ((2, 0.0),), snap, {"d": 60.0})  # corridor green since t0
+    want = sigk.signal_observation(2, 0.5, halting, occ, 150.0, 0, 4, 60.0, 24, 300.0, 2)
+    np.testing.assert_allclose(obs["tls_0"], want, rtol=1e-6)
+    rewards: dict[str, float] = {}
+    sa.after_step()
+    sa.outputs(snap, rewards)
+    # 1.0 x 10 m/s - 0.1 x 15 halting - 0.1 x 9 halting on the cross street
+    assert rewards["tls_0"] == pytest.approx(10.0 - 1.5 - 0.9)
+    assert sa.sums(0) == {"cross_delay": 9 * 0.5, "cross_queue": 9, "queue": 15}
+    info = sa.infos()["tls_0"]
+    assert info["phase"] == 2 and info["decides"] and info["d"] == 60.0
+    assert sa.infos()["tls_0"] is info  # nothing changed: the same dict again
+    with pytest.raises(ActionError, match="tls_0"):
+        sa.apply({"tls_0": 3}, snap, lambda k, p: None)  # a decision step: read and checked
+
+
+def test_detector_layout_spreads_values_with_zeros_where_no_detector():
+    from marl_ems.sim.adapter import _detector_layout
+
+    ids, spread = _detector_layout(("a", "b", "c", "d"), (True, False, False, True))
+    assert ids == ("a", "d") and spread((7, 9, 0)) == (7, 0, 0, 9)
