@@ -3,15 +3,23 @@
 from marl_ems.controllers.base import Actions, Controller, EpisodeContext, IdleController
 from marl_ems.controllers.platoon_split import PlatoonSplitController
 from marl_ems.controllers.shockwave import ShockwaveController
+from marl_ems.controllers.signals import (
+    SIGNAL_CONTROLLERS,
+    JointController,
+    make_signal_controller,
+)
 
 __all__ = [
     "Actions",
     "Controller",
     "EpisodeContext",
     "IdleController",
+    "JointController",
     "PlatoonSplitController",
+    "SIGNAL_CONTROLLERS",
     "ShockwaveController",
     "make_controller",
+    "make_signal_controller",
 ]
 
 SIMULATED = (
