@@ -364,11 +364,12 @@ class SignalAgents:
                         f"observation space was built for {self.n_phases}"
                     )
             n_lanes = len(APPROACH_NAMES) * cfg.network.lanes
-            # per observation feature: what the raw value is multiplied by
-            self._scale = np.array(
-                [1.0] * (self.n_phases + 1) + [1.0 / self.layouts[0].capacity] * n_lanes
-                + [0.01] * n_lanes + [1.0] * 3, dtype=np.float32
-            )  # fmt: skip
+            # per signal and observation feature: what the raw value is multiplied by
+            self._capacity = self.layouts[0].capacity
+            row = ([1.0] * (self.n_phases + 1) + [1.0 / self._capacity] * n_lanes
+                   + [0.01] * n_lanes + [1.0] * 3)  # fmt: skip
+            self._shape = (len(self.layouts), len(row))
+            self._scale = np.array([row] * len(self.layouts), dtype=np.float32)
             self._vehicles_per_pct = self.layouts[0].vehicles_at_full * 0.01
         dt = self._dt
         self.timers = [
@@ -444,7 +445,9 @@ class SignalAgents:
         vehicles_all = (
             [[o * per_pct for o in la.occupancy] for la in snap.lane_areas] if pressure_term else ()
         )
-        rows = []
+        flat: list[float] = []
+        over = False
+        cap = self._capacity
         for k, ((a, timer, lay, _), la) in enumerate(zip(self._loop, snap.lane_areas,
                                                          strict=True)):  # fmt: skip
             t = timer.elapsed * t_scale
@@ -456,8 +459,10 @@ class SignalAgents:
                 v_ev = ems.speed
             else:
                 ems_feat, v_ev = (0.0, 0.0, 0.0), None
-            rows.append((*onehots[timer.phase], t if t < 1.0 else 1.0, *halting, *la.occupancy,
+            flat.extend((*onehots[timer.phase], t if t < 1.0 else 1.0, *halting, *la.occupancy,
                          *ems_feat))  # fmt: skip
+            if max(halting) > cap:
+                over = True
             if rewards is None:
                 continue
             # the cross street's halting vehicles: its stopped delay this step is dt x this
@@ -469,11 +474,11 @@ class SignalAgents:
             term = abs(pressure(vehicles_all, k, lay)) if pressure_term else queue
             r = -w_queue * term - w_cross * cross
             rewards[a] = r + w_ems * v_ev if v_ev is not None else r
-        # Raw counts and % in one array, scaled by one multiply (queue / capacity, % / 100);
-        # each signal's observation is a row of this step's array.
-        arr = np.array(rows, dtype=np.float32)
+        # Raw counts and % of every signal in one flat array, scaled by one multiply (queue /
+        # capacity, % / 100); each signal's observation is a row of this step's array.
+        arr = np.array(flat, dtype=np.float32).reshape(self._shape)
         arr *= self._scale
-        if arr.max() > 1.0:  # a queue above capacity: never at jam spacing; the space's bound
+        if over:  # a queue above capacity: never at jam spacing; the space's bound
             np.minimum(arr, 1.0, out=arr)
         self.obs = dict(zip(self.agents, arr, strict=True))
         return self.obs
