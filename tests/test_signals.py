@@ -612,3 +612,21 @@ def test_detector_layout_spreads_values_with_zeros_where_no_detector():
 
     ids, spread = _detector_layout(("a", "b", "c", "d"), (True, False, False, True))
     assert ids == ("a", "d") and spread((7, 9, 0)) == (7, 0, 0, 9)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "needle"),
+    [
+        ("  min_green: 7.0", "  min_gren: 7.0", "unknown key 'signals.min_gren'"),
+        ("  agents: true ", "  agents: yes please ", "'signals.agents' must be true or false"),
+        ("agents:\n  num_cavs", "agents:\n  spat: 1\n  num_cavs", "'agents.spat' must be true"),
+    ],
+)
+def test_a_bad_signal_key_in_a_file_names_the_file_and_the_key(tmp_path, old, new, needle):
+    text = (ROOT / "scenarios" / "paper_1x2_signals.yaml").read_text()
+    assert old in text
+    p = tmp_path / "s.yaml"
+    p.write_text(text.replace(old, new, 1))
+    with pytest.raises(ConfigError) as e:
+        load_scenario(p)
+    assert needle in str(e.value) and str(p) in str(e.value)
