@@ -180,10 +180,12 @@ def _env_class():
 
         def __init__(self, config: dict[str, Any] | None = None):
             super().__init__()
-            from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+            from marl_ems.frozen import make_training_env
 
             config = dict(config or {})
-            self.env = EmsCorridorEnv(config["scenario"], backend=config.get("backend", "libsumo"))
+            self.env = make_training_env({"scenario": config["scenario"],
+                                          "backend": config.get("backend", "libsumo"),
+                                          "frozen": config.get("frozen")})  # fmt: skip
             self.possible_agents = list(self.env.possible_agents)
             self.agents = list(self.possible_agents)
             self.observation_spaces = {a: self.env.observation_space(a) for a in self.agents}
@@ -419,7 +421,7 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int, lean: b
     from ray.rllib.policy.policy import PolicySpec
 
     r = tcfg.rllib
-    spaces = agent_spaces(scfg)
+    spaces = agent_spaces(scfg, tcfg.frozen)
     mapping = check_rllib_config(tcfg, list(spaces))
     policy_spaces = _policy_spaces(spaces, mapping)
 
@@ -469,6 +471,7 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int, lean: b
     env_config = {
         "scenario": scfg,
         "backend": r.env_backend,
+        "frozen": tcfg.frozen,
         "normalize_gamma": tcfg.ppo.gamma if tcfg.ppo.normalize_reward else None,
     }
     return (
@@ -502,11 +505,14 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int, lean: b
     )
 
 
-def agent_spaces(scfg: ScenarioConfig) -> dict[str, tuple[Any, Any]]:
-    """{agent: (observation space, action space)} of the scenario's env (built, not started)."""
-    from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+def agent_spaces(
+    scfg: ScenarioConfig, frozen: dict[str, str] | None = None
+) -> dict[str, tuple[Any, Any]]:
+    """{agent: (observation space, action space)} of the learning agents of the scenario's env
+    (built, not started; ``frozen`` kinds' agents left out)."""
+    from marl_ems.frozen import make_training_env
 
-    env = EmsCorridorEnv(scfg)
+    env = make_training_env({"scenario": scfg, "frozen": frozen})
     return {a: (env.observation_space(a), env.action_space(a)) for a in env.possible_agents}
 
 
@@ -704,7 +710,7 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
             )
         meta = {"train_config": asdict(tcfg), "resumed": False, "command": command_line()}
     scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
-    agents = list(agent_spaces(scfg))
+    agents = list(agent_spaces(scfg, tcfg.frozen))
     mapping = check_rllib_config(tcfg, agents)
     ppo_settings(tcfg, len(agents))  # refuse untranslatable settings before Ray starts
     seed = tcfg.seed + 7919 * len(meta.get("resumes", []))
@@ -851,15 +857,16 @@ def export_policies(r: _RllibRun, folder: Path, facts: dict[str, Any] | None = N
 
     meta = _bundle_meta(r.tcfg, r.scfg, r.steps, r.wall(), r.path)
     meta["training"].update(backend="rllib", **(facts or {}))
-    out = folder
+    out: Path | None = None
     for pid in r.policies:
         target = folder if pid == "cav" else folder.with_name(f"{folder.name}_{pid}")
         state = sb3_state_dict(r.module_state(pid))
         kind, observation, action = _policy_kind(r.scfg, pid, r.meta["policy_mapping"])
         export_bundle(state, target, {**meta, "policy_id": pid, "kind": kind}, r.scfg,
                       observation=observation, action=action)  # fmt: skip
-        if pid == "cav":
+        if pid == "cav" or out is None:
             out = target
+    assert out is not None
     return out
 
 
@@ -968,7 +975,7 @@ def train_rllib(
         if not (run / "run.json").exists():
             raise CheckpointError(f"{run} is not a training run (no run.json) to resume")
         meta = json.loads((run / "run.json").read_text())
-        if meta.get("status") == "complete" and (run / "policy" / "SHA256SUMS").exists():
+        if meta.get("status") == "complete" and any(run.glob("policy*/SHA256SUMS")):
             raise RunComplete(run)
     try:
         r = set_up(tcfg, run, resume, progress, address)

@@ -20,6 +20,21 @@ class EpisodeResult:
     total_reward: dict[str, float]
 
 
+def episode_context(env: EmsCorridorEnv) -> EpisodeContext:
+    """What a controller learns at an episode's start (after ``env.reset``)."""
+    plan = env.start_plan
+    return EpisodeContext(
+        cfg=env.cfg,
+        agents=tuple(env.cav_agents),
+        x_a=plan.x_a,
+        d=plan.d,
+        stop_line_gap=env.files.geometry.stop_line_gap,
+        cav_lanes=plan.cav_lanes,
+        tls_agents=tuple(env.tls_agents),
+        signals=env.signal_layouts(),
+    )
+
+
 def run_episode(
     env: EmsCorridorEnv,
     controller: Controller,
@@ -35,18 +50,7 @@ def run_episode(
     t_start = time.perf_counter()
     obs, infos = env.reset(seed=seed, options=options)
     plan = env.start_plan
-    controller.reset(
-        EpisodeContext(
-            cfg=env.cfg,
-            agents=tuple(env.cav_agents),
-            x_a=plan.x_a,
-            d=plan.d,
-            stop_line_gap=env.files.geometry.stop_line_gap,
-            cav_lanes=plan.cav_lanes,
-            tls_agents=tuple(env.tls_agents),
-            signals=env.signal_layouts(),
-        )
-    )
+    controller.reset(episode_context(env))
     total = dict.fromkeys(env.possible_agents, 0.0)
     last_info = next(iter(infos.values()), {})
     steps, terminated = 0, False

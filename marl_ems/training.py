@@ -131,6 +131,9 @@ class TrainConfig:
     # (several CAVs): EMS travel time, humans' travel time no worse than under shockwave
     selection: Literal["paper", "penetration"] = "paper"
     rllib: RllibConfig = field(default_factory=RllibConfig)
+    # Agent kinds held fixed, each driven by a controller (marl_ems.frozen), e.g.
+    # {tls: preempt} trains the CAVs under signal preemption; the other kinds learn.
+    frozen: dict[str, str] = field(default_factory=dict)
 
 
 def load_train_config(
@@ -156,7 +159,26 @@ def load_train_config(
         cfg = dataclass_from_yaml(TrainConfig, path, overrides)
     # The scenario and its overrides must load: fail now, not in a worker.
     load_scenario(cfg.scenario, cfg.scenario_overrides or None)
+    from marl_ems.frozen import check_frozen
+
+    check_frozen(cfg.frozen)
     return cfg
+
+
+def check_sb3_kinds(tcfg: TrainConfig, scfg) -> None:
+    """The SB3 path trains one Box-action kind (the CAVs): signal agents must be frozen."""
+    from marl_ems.config import ConfigError
+
+    if scfg.signals.agents and "tls" not in tcfg.frozen:
+        raise ConfigError(
+            f"scenario '{scfg.name}' has signal agents (tls_*, Discrete actions), which the SB3 "
+            "path does not train: train them with --backend rllib (a policy per kind), or hold "
+            "them fixed: --set frozen.tls=preempt (fixed, max_pressure, rl:PATH)"
+        )
+    if "cav" in tcfg.frozen:
+        raise ConfigError(
+            "frozen.cav: the SB3 path trains the CAVs; freeze them with --backend rllib"
+        )
 
 
 def _with_scenario_overrides(tcfg: TrainConfig, scenario_keys: dict[str, Any]) -> TrainConfig:
@@ -679,6 +701,7 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool) ->
 
     tcfg, meta, state = _run_meta(tcfg, run, resume)
     scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
+    check_sb3_kinds(tcfg, scfg)  # before the run folder is made
     meta.update(scenario_config=scfg.to_dict(), **provenance(), status="running")
     meta.pop("failure", None)
     meta["seeds"] = {
@@ -701,7 +724,7 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool) ->
     worker_seed = tcfg.seed + 7919 * len(meta.get("resumes", []))
     from marl_ems.rollout_workers import RolloutWorkers
 
-    workers = RolloutWorkers({"scenario": scfg}, tcfg.workers, worker_seed,
+    workers = RolloutWorkers({"scenario": scfg, "frozen": tcfg.frozen}, tcfg.workers, worker_seed,
                              rollout_timeout_s=tcfg.rollout_timeout_s or None)  # fmt: skip
     try:
         model = make_model(tcfg, workers)

@@ -67,10 +67,10 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     env = None
     try:
-        from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+        from marl_ems.frozen import make_training_env
         from marl_ems.policy import NumpyActorCritic
 
-        env = EmsCorridorEnv(**env_kwargs)
+        env = make_training_env(env_kwargs)  # frozen kinds' agents act inside it
         agents = env.possible_agents
         n = len(agents)
         obs_dim = env.observation_space(agents[0]).shape[0]

@@ -1,0 +1,120 @@
+"""Agent kinds held fixed during training: a kind's agents driven by a controller inside the env.
+
+``TrainConfig.frozen`` maps a kind (``cav``, ``tls``) to a controller name: a scripted one
+(``idle``, ``shockwave`` for CAVs; ``fixed``, ``preempt``, ``max_pressure`` for signals) or a
+bundle ``rl:PATH``. The learner then sees only the other kinds' agents; the frozen ones act by
+their controller every step, exactly as in ``marl-ems evaluate``. This is how one kind learns
+against a fixed partner (a CAV policy under signal preemption, a signal policy with idle CAVs),
+in both training backends.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from marl_ems.config import ConfigError
+
+KINDS = {"cav": "cav_", "tls": "tls_"}  # kind -> agent-name prefix
+
+
+def check_frozen(frozen: dict[str, str], source: str = "frozen") -> dict[str, str]:
+    """The mapping, checked: known kinds, controller names of that kind (bundles must exist)."""
+    from pathlib import Path
+
+    from marl_ems.controllers import SIMULATED
+    from marl_ems.controllers.signals import SIGNAL_CONTROLLERS
+
+    known = {"cav": SIMULATED, "tls": SIGNAL_CONTROLLERS}
+    for kind, name in frozen.items():
+        if kind not in KINDS:
+            raise ConfigError(f"{source}: unknown agent kind '{kind}'; kinds: {sorted(KINDS)}")
+        if not isinstance(name, str):
+            raise ConfigError(f"{source}.{kind}: {name!r} is not a controller name")
+        if name.startswith("rl:"):
+            if not Path(name[3:]).exists():
+                raise ConfigError(f"{source}.{kind}: no policy bundle at {name[3:]}")
+        elif name not in known[kind]:
+            raise ConfigError(f"{source}.{kind}: unknown controller '{name}'; for {kind}: "
+                              f"{', '.join(known[kind])}, rl:PATH")  # fmt: skip
+    return dict(frozen)
+
+
+def make_frozen_controller(kind: str, name: str):
+    """The controller that drives a frozen kind's agents."""
+    if kind == "tls" and not name.startswith("rl:"):
+        from marl_ems.controllers.signals import make_signal_controller
+
+        return make_signal_controller(name)
+    from marl_ems.controllers import make_controller
+
+    return make_controller(name)
+
+
+class FrozenKinds:
+    """An EmsCorridorEnv whose frozen kinds' agents act by their controllers: ``possible_agents``,
+    observations, rewards and infos are the learning agents' only. What a trainer reads of the
+    env beyond the PettingZoo calls (``simulation``, ``cfg``, ``close``) passes through."""
+
+    def __init__(self, env: Any, frozen: dict[str, str]):
+        self.env = env
+        self.frozen = check_frozen(frozen)
+        self._controllers = {k: make_frozen_controller(k, n) for k, n in self.frozen.items()}
+        prefixes = tuple(KINDS[k] for k in self.frozen)
+        self._fixed = [a for a in env.possible_agents if a.startswith(prefixes)]
+        fixed = set(self._fixed)
+        self.possible_agents = [a for a in env.possible_agents if a not in fixed]
+        self._learning = frozenset(self.possible_agents)
+        if not self.possible_agents:
+            raise ConfigError(f"frozen: {sorted(self.frozen)} leaves no agent to train")
+        self._by_kind = {k: [a for a in self._fixed if a.startswith(KINDS[k])]
+                         for k in self.frozen}  # fmt: skip
+        self._obs: dict[str, Any] = {}
+
+    def __getattr__(self, name: str) -> Any:  # cfg, simulation, files, episode_snapshots, ...
+        return getattr(self.env, name)
+
+    @property
+    def agents(self) -> list[str]:
+        return [a for a in self.env.agents if a in self._learning]
+
+    def observation_space(self, agent: str):
+        return self.env.observation_space(agent)
+
+    def action_space(self, agent: str):
+        return self.env.action_space(agent)
+
+    def _split(self, d: dict[str, Any]) -> dict[str, Any]:
+        return {a: d[a] for a in self.possible_agents if a in d}
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        from marl_ems.rollout import episode_context
+
+        obs, infos = self.env.reset(seed=seed, options=options)
+        context = episode_context(self.env)
+        for c in self._controllers.values():
+            c.reset(context)
+        self._obs = obs
+        return self._split(obs), self._split(infos)
+
+    def step(self, actions: dict[str, Any]):
+        full = dict(actions)
+        for kind, ctl in self._controllers.items():
+            full.update(ctl.act({a: self._obs[a] for a in self._by_kind[kind] if a in self._obs}))
+        obs, rew, term, trunc, infos = self.env.step(full)
+        self._obs = obs
+        return (self._split(obs), self._split(rew), self._split(term), self._split(trunc),
+                self._split(infos))  # fmt: skip
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def make_training_env(env_kwargs: dict[str, Any]):
+    """The env a trainer's worker steps: EmsCorridorEnv(**env_kwargs) without the key
+    ``frozen``, wrapped in FrozenKinds when that key names any kind."""
+    from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+
+    kwargs = dict(env_kwargs)
+    frozen = kwargs.pop("frozen", None) or {}
+    env = EmsCorridorEnv(**kwargs)
+    return FrozenKinds(env, frozen) if frozen else env
