@@ -175,8 +175,9 @@ def _env_class():
 
     class CorridorMultiAgentEnv(MultiAgentEnv):
         """``EmsCorridorEnv`` as an RLlib MultiAgentEnv, without PettingZoo's wrapper: SUMO
-        starts at the first reset (RLlib's seeded one), not when the env is built; every agent
-        slot is in every step (inactive slots carry zero observations, as in the SB3 path)."""
+        starts at the first reset (RLlib's seeded one), not when the env is built; every CAV
+        slot is in every step (inactive slots carry zero observations, as in the SB3 path), a
+        signal at its decision steps."""
 
         def __init__(self, config: dict[str, Any] | None = None):
             super().__init__()
@@ -201,7 +202,19 @@ def _env_class():
             self._raw = 0.0
             if self._scale is not None:
                 self._scale.new_episode()
-            return obs, infos
+            return self._deciding(obs, infos)
+
+        @staticmethod
+        def _deciding(obs: dict[str, Any], infos: dict[str, Any]):
+            """Only agents whose action the env reads next step observe (and so act): a
+            signal between its decision steps (infos ``decides`` false) does not, and RLlib
+            adds its rewards up until it next does. Samples of actions the env would ignore
+            would only add noise to the signal policy's gradient."""
+            skip = [a for a, i in infos.items() if i.get("decides") is False]
+            if not skip:
+                return obs, infos
+            return ({a: o for a, o in obs.items() if a not in skip},
+                    {a: i for a, i in infos.items() if a not in skip})  # fmt: skip
 
         def step(self, actions: dict[str, Any]):
             obs, rew, term, trunc, infos = self.env.step(actions)
@@ -219,6 +232,8 @@ def _env_class():
                     "r": self._raw / len(self.possible_agents),
                     **infos[first].get("episode_summary", {}),
                 }
+                return obs, rew, term, trunc, infos  # every agent's last observation
+            obs, infos = self._deciding(obs, infos)
             return obs, rew, term, trunc, infos
 
         def close(self) -> None:

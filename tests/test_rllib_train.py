@@ -319,3 +319,34 @@ def test_lean_sampling_log_probs_are_the_distributions():
     assert draws.mean() == pytest.approx(math.exp(2) / (1 + math.exp(2)), abs=0.03)
     cat = torch.distributions.Categorical(logits=torch.tensor(logits[:1]))
     np.testing.assert_allclose(logp, cat.log_prob(torch.tensor(draws)).numpy(), rtol=1e-5)
+
+
+def test_signals_observe_only_at_their_decision_steps():
+    from marl_ems.rllib_train import _env_class
+
+    deciding = _env_class()._deciding
+    obs = {"cav_0": 1, "tls_0": 2, "tls_1": 3}
+    infos = {"cav_0": {"active": True}, "tls_0": {"decides": False}, "tls_1": {"decides": True}}
+    o, i = deciding(obs, infos)
+    assert list(o) == ["cav_0", "tls_1"] and list(i) == ["cav_0", "tls_1"]
+    assert deciding({"cav_0": 1}, {"cav_0": {}}) == ({"cav_0": 1}, {"cav_0": {}})
+
+
+def test_joint_training_of_cav_and_signal_policies(tmp_path):
+    """paper_1x1_signals: one policy per kind trained together; both bundles load, the signal
+    one as a categorical with the signal observation."""
+    from marl_ems.policy import load_bundle
+
+    run = tmp_path / "joint"
+    p = _cli("train", "--backend", "rllib", "--out", str(run), "--scenario", "paper_1x1_signals",
+             "--total-steps", "1500", "--set", "ppo.n_steps=256", "--set", "ppo.batch_size=128",
+             "--set", "ppo.n_epochs=1", "--set", "eval_every=0")  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["policy_mapping"] == {"cav_0": "cav", "tls_0": "tls"}
+    cav_params, cav_meta = load_bundle(run / "policy")
+    tls_params, tls_meta = load_bundle(run / "policy_tls")
+    assert cav_meta["kind"] == "cav" and "log_std" in cav_params
+    assert tls_meta["kind"] == "tls" and "log_std" not in tls_params
+    assert tls_params["action_net.weight"].shape[0] == 2  # logits of keep / advance
+    assert tls_meta["observation"]["features"][0] == "phase_0"
