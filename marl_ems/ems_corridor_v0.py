@@ -61,6 +61,13 @@ With ``agents.slot_indicator`` a one-hot of the agent slot follows (``slot_0 .. 
 {0, 1}; ``env.observation_features`` names them all), zero like the rest while a slot is
 inactive. Off by default (the paper's observation).
 
+With ``agents.spat`` (SPaT to CAVs, off by default) two features follow the ten (before the
+slot one-hot): ``sig_next``, the corridor state of the CAV's next signal (the first stop line
+ahead of it: 1 green, 0.5 yellow, 0 red; 0 past the last), and ``t_switch``, the time until
+that state next changes / 60 s, clipped to [0, 1]: the plan's switch under fixed-time signals,
+the earliest the safety rules allow under signal agents (the rest of the minimum green, of a
+yellow or all-red, and of the phases that keep the state, greens at their minimum).
+
 ## Rewards
 
 The paper's Eq. 7 with p = p_cav - p_ev (m) and speeds in m/s (``marl_ems.rewards``):
@@ -69,13 +76,6 @@ the lanes differ; ``v_cav`` if p <= 0 in the same lane or the EMS vehicle has le
 nu comes from the scenario (1x1: 0.1, 0.9, 0, 1; 1x2: 1, 0.6, 1, 1). A CAV that has left the
 network gets 0 (``reward.after_exit: zero``, the default), or with ``free_flow`` the reward of
 driving on ahead at the speed limit (used for training: see train/configs).
-
-With ``agents.spat`` (SPaT to CAVs, off by default) two features follow the ten (before the
-slot one-hot): ``sig_next``, the corridor state of the CAV's next signal (the first stop line
-ahead of it: 1 green, 0.5 yellow, 0 red; 0 past the last), and ``t_switch``, the time until
-that state next changes / 60 s, clipped to [0, 1]: the plan's switch under fixed-time signals,
-the earliest the safety rules allow under signal agents (the rest of the minimum green, of a
-yellow or all-red, and of the phases that keep the state, greens at their minimum).
 
 ## Signal agents (``signals.agents: true``)
 
