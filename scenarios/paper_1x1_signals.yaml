@@ -45,10 +45,10 @@ demand:
                           # paper, favouring the corridor costs nothing). Undersaturated: under
                           # the plan at most 6 vehicles halt per cross lane (a lane holds 23), so
                           # queues clear every cycle and a preemption's cost shows up as delay,
-                          # not gridlock. Measured (1x2, 2 seeds x d 16/38.5/61, 120 s, SUMO 1.28):
-                          # fixed plan 1,978 veh s of cross delay, T_ev 80 s at d 61 (it misses
-                          # green at signal 2); preempt 2,003 veh s, T_ev 37 s; max_pressure
-                          # 1,274 veh s, T_ev 37-89 s.
+                          # not gridlock. Measured (1x2, 2 seeds x d 16/38.5/61, 120 s, SUMO 1.28;
+                          # cross-street stopped delay, both signals): fixed plan 1,392 veh s,
+                          # T_ev 80 s at d 61 (it misses green at signal 2); preempt 1,423 veh s,
+                          # T_ev 37 s there; max_pressure 697 veh s, T_ev 37-89 s.
   queue_slots: 12         # standing vehicles per lane before intersection 1 at t0 (7.5 m apart)
   downstream_queue_slots: 0  # no second intersection
 sim:
