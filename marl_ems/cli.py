@@ -88,6 +88,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     kwargs = dict(grid=args.grid, seeds=args.seeds, workers=args.workers, out=args.out,
                   record=record, overrides=_overrides(args.set), strict=args.strict,
                   backend=args.backend, address=args.address)  # fmt: skip
+    if args.signal_controllers:
+        kwargs["signal_controllers"] = args.signal_controllers.split(",")
     controllers = args.controllers.split(",")
     with backend_session(args.backend, args.address, args.workers):  # Ray starts once
         paths = _evaluate_scenarios(args, controllers, kwargs)
@@ -309,6 +311,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--max-cavs", type=int, default=64, help="agent slots with --penetration")
     e.add_argument("--strict", action="store_true", help=STRICT_HELP)
     _add_backend(e)
+    e.add_argument("--signal-controllers", default=None,
+                   help="scenarios with signal agents: fixed,preempt,max_pressure,rl:PATH "
+                   "(default fixed); every controller runs with each")  # fmt: skip
     e.set_defaults(func=cmd_evaluate)
 
     t = sub.add_parser("train", help="shared-policy PPO over the CAV slots")

@@ -63,9 +63,52 @@ class Task:
     seed: int  # seed index 0..n-1
     sumo_seed: int
     record: bool  # save this episode's corridor trajectories
+    # scenarios with signal agents: the controller of the tls_* agents (fixed, preempt, ...)
+    signal_controller: str = ""
 
     def key(self, scenario: str) -> tuple:
-        return (scenario, self.controller, self.setting, self.x_a_req, self.d_req, self.seed)
+        """The row's key: KEY_COLUMNS' values, then the signal controller's if it has one
+        (key_columns)."""
+        k = (scenario, self.controller, self.setting, self.x_a_req, self.d_req, self.seed)
+        return (*k, self.signal_controller) if self.signal_controller else k
+
+    @property
+    def pair(self) -> str:
+        """The controller's name with the signal controller's: a file name's part."""
+        return (
+            f"{self.controller}+{self.signal_controller}"
+            if self.signal_controller
+            else self.controller
+        )
+
+
+def key_columns(cfg: ScenarioConfig) -> tuple[str, ...]:
+    """A row's key columns: KEY_COLUMNS, and ``signal_controller`` where signals are agents."""
+    return (*KEY_COLUMNS, "signal_controller") if cfg.signals.agents else KEY_COLUMNS
+
+
+def validate_signal_controllers(cfg: ScenarioConfig, names: Sequence[str] | None) -> list[str]:
+    """The signal controllers of a sweep: ``fixed`` (the plan) unless given; none for a
+    scenario without signal agents (naming one there is an error)."""
+    from marl_ems.controllers.signals import SIGNAL_CONTROLLERS
+
+    names = [n.strip() for n in (names or []) if n.strip()]
+    if not cfg.signals.agents:
+        if names:
+            raise ValueError(f"--signal-controllers: scenario '{cfg.name}' has no signal agents "
+                             "(signals.agents: false); try paper_1x2_signals")  # fmt: skip
+        return []
+    names = names or ["fixed"]
+    for n in names:
+        if n.startswith("rl:"):
+            if not Path(n[3:]).exists():
+                raise ValueError(f"signal controller '{n}': no policy bundle at {n[3:]}")
+        elif n not in SIGNAL_CONTROLLERS:
+            raise ValueError(f"unknown signal controller '{n}'; known: "
+                             f"{', '.join(SIGNAL_CONTROLLERS)}, rl:PATH")  # fmt: skip
+    if len(set(names)) != len(names):
+        raise ValueError(f"signal controllers listed twice: {names}")
+    return names
 
 
 def sumo_seed_for(base_seed: int, setting: int, seed: int) -> int:
@@ -224,7 +267,7 @@ def read_rows(path: Path) -> list[dict[str, Any]]:
             )
         d: dict[str, Any] = {}
         for k, v in zip(header, fields, strict=True):
-            if k in ("scenario", "controller"):
+            if k in ("scenario", "controller", "signal_controller"):
                 d[k] = v
                 continue
             try:
@@ -236,13 +279,17 @@ def read_rows(path: Path) -> list[dict[str, Any]]:
 
 
 def _columns(rows: Iterable[dict[str, Any]]) -> list[str]:
-    cols = list(KEY_COLUMNS + INFO_COLUMNS)
+    rows = list(rows)
+    keys = KEY_COLUMNS
+    if any("signal_controller" in r for r in rows):  # after the controller, in the key
+        keys = (*KEY_COLUMNS[:2], "signal_controller", *KEY_COLUMNS[2:])
+    cols = list(keys + INFO_COLUMNS)
     extra = sorted({k for r in rows for k in r} - set(cols))
     return cols + extra
 
 
 def _sort_key(r: dict[str, Any]) -> tuple:
-    return (r["controller"], int(r["setting"]), int(r["seed"]))
+    return (r["controller"], r.get("signal_controller", ""), int(r["setting"]), int(r["seed"]))
 
 
 # --- workers -----------------------------------------------------------------------------
@@ -273,12 +320,23 @@ def _worker_init(cfg: ScenarioConfig, policies: dict[str, tuple[dict, dict]] | N
     _WORKER["policies"] = policies or {}
 
 
-def cached_controller(cache: dict[str, Any], name: str, policies: dict[str, tuple[dict, dict]]):
+def cached_controller(cache: dict[Any, Any], name: str, policies: dict[str, tuple[dict, dict]],
+                      signal: str = ""):  # fmt: skip
+    """The controller of a row (with a signal controller: both, as a JointController),
+    made once per worker."""
     from marl_ems.controllers import make_controller
 
-    if name not in cache:  # bundles come read and checked by the parent: no torch here
-        cache[name] = make_controller(name, policies)
-    return cache[name]
+    key = (name, signal)
+    if key not in cache:  # bundles come read and checked by the parent: no torch here
+        ctl = make_controller(name, policies)
+        if signal:
+            from marl_ems.controllers.signals import JointController, make_signal_controller
+
+            tls = make_controller(signal, policies) if signal.startswith("rl:") else (
+                make_signal_controller(signal))  # fmt: skip
+            ctl = JointController(ctl, tls)
+        cache[key] = ctl
+    return cache[key]
 
 
 def episode_row(
@@ -299,9 +357,13 @@ def episode_row(
     except Exception as e:  # libsumo exceptions do not pickle: send the message
         raise RuntimeError(f"{task}: {type(e).__name__}: {e}") from None
     rec = res.record
-    row: dict[str, Any] = dict(zip(KEY_COLUMNS, task.key(cfg.name), strict=True))
+    row: dict[str, Any] = dict(zip(key_columns(cfg), task.key(cfg.name), strict=True))
     row.update(x_a=rec.meta["x_a"][0], d=rec.meta["d"], sumo_seed=task.sumo_seed, steps=res.steps)
-    row.update(episode_metrics(rec, tuple(env.possible_agents), cfg.network.speed_limit))
+    row.update(episode_metrics(rec, tuple(env.cav_agents), cfg.network.speed_limit))
+    if "signals" in rec.meta:
+        from marl_ems.metrics import signal_metrics
+
+        row.update(signal_metrics(rec.meta["signals"]))
     if cfg.agents.placement == "penetration":
         row.update(penetration=cfg.agents.penetration, cav_overflow=rec.meta["cav_overflow"])
     traj = corridor_trajectories(env.episode_snapshots) if task.record else None
@@ -310,14 +372,18 @@ def episode_row(
 
 def run_task(task: Task) -> tuple[dict[str, Any], dict | None]:
     """One episode in this pool worker: (row, trajectories or None)."""
-    ctrl = cached_controller(_WORKER["controllers"], task.controller, _WORKER["policies"])
+    ctrl = cached_controller(_WORKER["controllers"], task.controller, _WORKER["policies"],
+                             task.signal_controller)  # fmt: skip
     return episode_row(_WORKER["cfg"], _WORKER["env"], ctrl, task)
 
 
 def save_trajectory(out_dir: Path, row: dict[str, Any], traj: dict) -> None:
     """Write the trajectories of a row's episode atomically (by the driver: on a cluster,
     the workers' disks are not its disk)."""
-    path = trajectory_path(out_dir, row["controller"], row["setting"], row["seed"])
+    name = row["controller"]
+    if row.get("signal_controller"):
+        name = f"{name}+{row['signal_controller']}"
+    path = trajectory_path(out_dir, name, row["setting"], row["seed"])
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
     try:
@@ -341,7 +407,7 @@ def oracle_row(cfg: ScenarioConfig, task: Task) -> dict[str, Any]:
     from marl_ems.start_state import plan_start
 
     plan = plan_start(cfg, task.x_a_req, task.d_req)
-    row: dict[str, Any] = dict(zip(KEY_COLUMNS, task.key(cfg.name), strict=True))
+    row: dict[str, Any] = dict(zip(key_columns(cfg), task.key(cfg.name), strict=True))
     row.update(x_a=plan.x_a[0], d=plan.d, sumo_seed=-1, steps=0)
     row.update(oracle_times(cfg, plan.x_a[0], plan.d))
     return row
@@ -363,16 +429,20 @@ def evaluate(
     strict: bool = False,
     backend: str = "local",
     address: str | None = None,
+    signal_controllers: Sequence[str] | None = None,
 ) -> Path:
     """Run a sweep and return the path of its episodes.csv. Inputs are checked before any
     simulation starts; a policy trained on another scenario is warned about (refused with
     ``strict``). Ctrl-C writes the rows done and raises EvaluationInterrupted.
 
     ``backend``: ``local`` (a pool of ``workers`` processes) or ``ray`` (a Ray task per
-    episode: a local Ray with ``workers`` CPUs, or the cluster at ``address``)."""
+    episode: a local Ray with ``workers`` CPUs, or the cluster at ``address``).
+    ``signal_controllers`` (scenarios with signal agents; default ``fixed``): every controller
+    runs with each, one row per pair (column ``signal_controller``)."""
     check_backend(backend, address)
     cfg = load_scenario(scenario, overrides)
     names = validate_controllers(controllers)
+    signal_names = validate_signal_controllers(cfg, signal_controllers)
     pairs = parse_grid(cfg, grid)
     if seeds < 1:
         raise ValueError(f"seeds must be >= 1, got {seeds}")
@@ -398,7 +468,7 @@ def evaluate(
         raise ValueError(f"output folder {out_dir} is not writable: {e}") from None
     with _results_lock(out_dir):
         return _evaluate_locked(cfg, names, pairs, seeds, workers, out_dir, rec_settings,
-                                progress, strict, backend, address)  # fmt: skip
+                                progress, strict, backend, address, signal_names)  # fmt: skip
 
 
 BACKENDS = ("local", "ray")
@@ -477,9 +547,11 @@ def _evaluate_locked(
     strict: bool,
     backend: str = "local",
     address: str | None = None,
+    signal_names: list[str] | None = None,
 ) -> Path:
     csv_path, manifest_path = out_dir / "episodes.csv", out_dir / "manifest.json"
     chash = config_hash(cfg)
+    keys = key_columns(cfg)
     done: dict[tuple, dict[str, Any]] = {}
     old: dict[str, Any] = {}
     # Read under the lock: rows another run wrote before this one started are kept.
@@ -499,7 +571,7 @@ def _evaluate_locked(
                 f"{old.get('config_hash')} vs {chash}); choose another --out or delete it"
             )
         for r in read_rows(csv_path):
-            done[tuple(r[k] for k in KEY_COLUMNS)] = r
+            done[tuple(r[k] for k in keys)] = r
 
     tasks = [
         Task(
@@ -510,8 +582,10 @@ def _evaluate_locked(
             s,
             sumo_seed_for(cfg.evaluation.base_seed, i, s),
             i in rec_settings and s == 0,
+            sc,
         )
         for c in names
+        for sc in (signal_names or [""])
         for i, (a, d) in enumerate(pairs)
         for s in range(seeds)
     ]
@@ -520,9 +594,10 @@ def _evaluate_locked(
     todo += [
         t for t in tasks
         if t.key(cfg.name) in done and t.record and t.controller not in ANALYTIC
-        and not trajectory_path(out_dir, t.controller, t.setting, t.seed).exists()
+        and not trajectory_path(out_dir, t.pair, t.setting, t.seed).exists()
     ]  # fmt: skip
     sim_names = {t.controller for t in todo if t.controller not in ANALYTIC}
+    sim_names |= {t.signal_controller for t in todo if t.signal_controller.startswith("rl:")}
     # Bundles are read (hash-checked, torch.load weights_only) once here and sent to the
     # workers as numpy arrays, so a worker starts without importing torch.
     policies: dict[str, tuple[dict, dict]] = {}
@@ -538,6 +613,7 @@ def _evaluate_locked(
         "config_hash": chash,
         "config": cfg.to_dict(),
         "controllers": earlier + names,  # those of earlier runs into this folder first
+        "signal_controllers": signal_names,
         "grid": [list(p) for p in pairs],
         "seeds": seeds,
         "sumo_seeds": "SeedSequence([evaluation.base_seed, setting, seed]) per row (column sumo_seed)",
@@ -565,7 +641,7 @@ def _evaluate_locked(
         last_flush[0] = time.perf_counter()
 
     def add(row: dict[str, Any]) -> None:
-        rows[tuple(row[k] for k in KEY_COLUMNS)] = row
+        rows[tuple(row[k] for k in keys)] = row
         if time.perf_counter() - last_flush[0] > 2.0:
             flush("incomplete")
 
@@ -651,23 +727,32 @@ def evaluate_penetration(
 
 
 def sweep_summary(csv_path: Path) -> str:
-    """Mean T_ev, T_cav and q per controller: a few lines for the terminal."""
+    """Mean T_ev, T_cav and q per controller (per controller and signal controller where
+    signals are agents, with the cross street's delay): a few lines for the terminal."""
     rows = read_rows(csv_path)
     by: dict[str, list[dict[str, Any]]] = {}
     for r in rows:
-        by.setdefault(r["controller"], []).append(r)
+        name = r["controller"]
+        if r.get("signal_controller"):
+            name = f"{name} + {r['signal_controller']}"
+        by.setdefault(name, []).append(r)
+    signals = any("cross_delay" in r for r in rows)
 
     def mean(vals: list[float]) -> float:
         v = [x for x in vals if isinstance(x, float | int) and not math.isnan(x)]
         return sum(v) / len(v) if v else math.nan
 
-    lines = [
-        f"{'controller':12s} {'rows':>5s} {'T_ev (s)':>9s} {'T_cav (s)':>10s} {'q (veh/h)':>10s} {'collisions':>10s}"
-    ]
+    width = max([12, *(len(c) for c in by)])
+    head = (f"{'controller':{width}s} {'rows':>5s} {'T_ev (s)':>9s} {'T_cav (s)':>10s} "
+            f"{'q (veh/h)':>10s} {'collisions':>10s}")  # fmt: skip
+    lines = [head + (f" {'cross delay (veh s)':>20s}" if signals else "")]
     for c, rs in by.items():
-        lines.append(
-            f"{c:12s} {len(rs):5d} {mean([r['T_ev'] for r in rs]):9.2f} "
+        line = (
+            f"{c:{width}s} {len(rs):5d} {mean([r['T_ev'] for r in rs]):9.2f} "
             f"{mean([r['T_cav'] for r in rs]):10.2f} {mean([r.get('q', math.nan) for r in rs]):10.0f} "
             f"{sum(r.get('collisions', 0) or 0 for r in rs if isinstance(r.get('collisions'), int)):10d}"
         )
+        if signals:
+            line += f" {mean([r.get('cross_delay', math.nan) for r in rs]):20.0f}"
+        lines.append(line)
     return "\n".join(lines)

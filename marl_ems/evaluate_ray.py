@@ -107,7 +107,8 @@ def _episode(chash: str, shared: list, task: Task) -> tuple[dict[str, Any], dict
         _CACHE.update(key=chash, cfg=cfg, env=eval_env(cfg))
     if _CACHE.get("policies_ref") != pol_ref.hex():  # a new sweep: its own bundles
         _CACHE.update(policies_ref=pol_ref.hex(), policies=ray.get(pol_ref), controllers={})
-    ctrl = cached_controller(_CACHE["controllers"], task.controller, _CACHE["policies"])
+    ctrl = cached_controller(_CACHE["controllers"], task.controller, _CACHE["policies"],
+                             task.signal_controller)  # fmt: skip
     row, traj = episode_row(_CACHE["cfg"], _CACHE["env"], ctrl, task)
     return row, traj, ray.get_runtime_context().get_node_id()
 

@@ -177,3 +177,16 @@ def episode_metrics(
     row["hard_brakes"] = hard_brakes(rec)
     row["teleports"] = rec.teleports
     return row
+
+
+# What a sweep row reports of the signals (the episode summary's sums and counts, all signals
+# added up): cross-street stopped delay (veh s) and halting (veh steps), halting on every
+# approach (veh steps), preemptions (early greens + green extensions with the EMS vehicle in
+# range), advances refused during a minimum green and greens ended at the maximum.
+SIGNAL_COLUMNS = ("cross_delay", "cross_queue", "queue", "preemptions", "early_greens",
+                  "green_extensions", "advances", "refused_advances", "forced_advances")  # fmt: skip
+
+
+def signal_metrics(summary: dict[str, float]) -> dict[str, float]:
+    """A row's signal columns from an episode summary's signal keys (0 where absent)."""
+    return {k: float(summary.get(k, 0.0)) for k in SIGNAL_COLUMNS}

@@ -225,6 +225,13 @@ def check_bundle_fits(
     from marl_ems.errors import warn
 
     features = observation_features(cfg)
+    if meta.get("kind") == "tls":  # a signal policy takes the signal agents' observation
+        from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+
+        if not cfg.signals.agents:
+            raise BundleError(f"{folder} is a signal policy; scenario '{cfg.name}' has no "
+                              "signal agents (signals.agents: false)")  # fmt: skip
+        features = tuple(EmsCorridorEnv(cfg).signal_observation_features)
     theirs = meta.get("observation", {}).get("features")
     if theirs != list(features):
         raise BundleError(

@@ -79,4 +79,6 @@ def run_episode(
         "terminated": terminated,
         "controller": controller.name,
     }
+    if env.tls_agents:  # the signals' counts and sums of the episode (metrics.signal_metrics)
+        rec.meta["signals"] = dict(last_info.get("episode_summary", {}))
     return EpisodeResult(rec, steps, terminated, wall, total)
