@@ -197,11 +197,37 @@ def _timed_sweep(scenario: str, seeds: int, workers: int, backend: str = "local"
         return wall, json.loads((Path(path).parent / "manifest.json").read_text())
 
 
+def tree_cpu_s() -> float:
+    """CPU seconds (user + system) this process and its living descendants have used: a
+    pool's workers, or a local Ray's GCS, raylet, agents and workers (Ray started from here
+    runs them as its children)."""
+    from pathlib import Path
+
+    tick = os.sysconf("SC_CLK_TCK")
+    parent, cpu = {}, {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue  # gone meanwhile
+        parent[int(d.name)] = int(fields[1])
+        cpu[int(d.name)] = int(fields[11]) + int(fields[12])  # utime, stime
+    tree, grew = {os.getpid()}, True
+    while grew:
+        more = {pid for pid, pp in parent.items() if pp in tree} - tree
+        tree |= more
+        grew = bool(more)
+    return sum(cpu.get(pid, 0) for pid in tree) / tick
+
+
 def _steady_episode_s(scenario: str, seeds: int, workers: int, backend: str,
-                      address: str | None) -> float:  # fmt: skip
-    """Seconds per episode once every worker has returned its first row: the sweep's
-    simulated tasks straight through the backend's runner (no results folder), so neither
-    the pool's spawn nor Ray's worker start-up is counted."""
+                      address: str | None) -> tuple[float, float]:  # fmt: skip
+    """Wall and CPU seconds per episode once every worker has returned its first row (the
+    CPU of this process's tree, so not of a cluster's nodes): the sweep's simulated
+    tasks straight through the backend's runner (no results folder), so neither the pool's
+    spawn nor Ray's worker start-up is counted."""
     import contextlib
 
     from marl_ems.evaluate import Task, _run_pool, parse_grid, sumo_seed_for
@@ -216,20 +242,24 @@ def _steady_episode_s(scenario: str, seeds: int, workers: int, backend: str,
         rows = run_ray(cfg, tasks, workers, {}, address, {})
     else:
         rows = _run_pool(cfg, tasks, workers, {})
-    stamps = []
-    with contextlib.closing(rows):
-        for _ in rows:
-            stamps.append(time.perf_counter())
-    k = min(workers, len(stamps) - 1)  # the first row of each worker: start-up behind it
-    return (stamps[-1] - stamps[k - 1]) / (len(stamps) - k)
+    k = min(workers, len(tasks) - 1)  # the first row of each worker: start-up behind it
+    marks: dict[int, tuple[float, float]] = {}
+    with contextlib.closing(rows):  # sampled before closing: the pool's workers exit then
+        for n, _ in enumerate(rows, 1):
+            if n in (k, len(tasks)):
+                marks[n] = (time.perf_counter(), tree_cpu_s())
+    (t0, c0), (t1, c1) = marks[k], marks[len(tasks)]
+    return (t1 - t0) / (len(tasks) - k), (c1 - c0) / (len(tasks) - k)
 
 
 def bench_sweep(scenario: str = "paper_1x2", seeds: int = 5, workers: int = 2,
-                backend: str = "local", address: str | None = None) -> dict[str, float]:  # fmt: skip
+                backend: str = "local", address: str | None = None,
+                rounds: int = 3) -> dict[str, float]:  # fmt: skip
     """Wall time of the default sweep on the local pool; with ``backend="ray"`` the same
     sweep then on Ray (a local Ray with ``workers`` CPUs, or the cluster at ``address``),
     timed end to end with and without ray.init, and both backends' steady-state time per
-    episode: Ray's overhead per episode against the pool."""
+    episode (``rounds`` interleaved passes each): Ray's overhead per episode against the
+    pool."""
     from marl_ems.evaluate import check_backend
 
     check_backend(backend, address)
@@ -252,8 +282,13 @@ def bench_sweep(scenario: str = "paper_1x2", seeds: int = 5, workers: int = 2,
         init = time.perf_counter() - t
         cpus = int(ray.cluster_resources().get("CPU", 0))
         ray_wall, rm = _timed_sweep(scenario, seeds, workers, "ray", address)
-        ray_ep = _steady_episode_s(scenario, seeds, workers, "ray", address)
-    local_ep = _steady_episode_s(scenario, seeds, workers, "local", None)
+        # interleaved rounds, medians: this machine's speed drifts over seconds
+        steady: dict[str, list[tuple[float, float]]] = {"local": [], "ray": []}
+        for _ in range(rounds):
+            for b in ("local", "ray"):
+                steady[b].append(_steady_episode_s(scenario, seeds, workers, b, address))
+    med = {b: [statistics.median(v[i] for v in steady[b]) for i in (0, 1)] for b in steady}
+    (local_ep, local_cpu), (ray_ep, ray_cpu) = med["local"], med["ray"]
     total = init + ray_wall
     out.update(ray_init_s=init, ray_wall_s=ray_wall, ray_cpus=cpus,
                ray_episodes_per_s=sims / total, ray_episodes_per_s_after_init=sims / ray_wall,
@@ -267,9 +302,17 @@ def bench_sweep(scenario: str = "paper_1x2", seeds: int = 5, workers: int = 2,
           f"({sims / total:.1f} with ray.init)")  # fmt: skip
     print(f"  end to end vs the pool: {out['after_init_pct']:+.1f} % after ray.init, "
           f"{out['end_to_end_pct']:+.1f} % with it (each backend's start-up included)")  # fmt: skip
-    print(f"  steady state per episode (after each worker's first row): pool "
-          f"{1000 * local_ep:.1f} ms, Ray {1000 * ray_ep:.1f} ms: Ray's overhead per episode "
+    ms = {b: ", ".join(f"{1000 * v[0]:.1f}" for v in steady[b]) for b in steady}
+    print(f"  steady state, wall per episode (after each worker's first row; {rounds} "
+          f"interleaved rounds, median): pool {1000 * local_ep:.1f} ms ({ms['local']}), Ray "
+          f"{1000 * ray_ep:.1f} ms ({ms['ray']}): Ray's overhead per episode "
           f"{out['overhead_pct']:+.1f} % (target < 10 %)")  # fmt: skip
+    if address is None:  # a cluster's processes are not this session's: not counted
+        out.update(local_cpu_ms=1000 * local_cpu, ray_cpu_ms=1000 * ray_cpu,
+                   cpu_overhead_pct=100 * (ray_cpu - local_cpu) / local_cpu)  # fmt: skip
+        print(f"  steady state, CPU per episode (every process: driver, workers, and Ray's "
+              f"raylet, GCS, agents): pool {1000 * local_cpu:.1f} ms, Ray {1000 * ray_cpu:.1f} "
+              f"ms: {out['cpu_overhead_pct']:+.1f} %")  # fmt: skip
     return out
 
 
