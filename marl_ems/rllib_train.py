@@ -54,6 +54,7 @@ from marl_ems.training import (
     _is_user_error,
     _references,
     _sigint_deferred,
+    held_out_pair,
     load_train_config_from_dict,
     non_finite_tensors,
     selection_beats,
@@ -912,11 +913,14 @@ def evaluate_held_out(r: _RllibRun, on_eval: Callable[[dict[str, Any]], None] | 
 
     r.phase = "evaluate"
     r.next_eval += r.tcfg.eval_every
-    bundle = export_policies(r, r.path / "evals" / "current_policy")
-    name = f"rl:{bundle}"
+    export_policies(r, r.path / "evals" / "current_policy")
+    folder = r.path / "evals" / "current_policy"
+    bundles = {kind: f"rl:{folder if kind == 'cav' else folder.with_name(f'{folder.name}_{kind}')}"
+               for kind in r.policies}  # fmt: skip
+    name, signals = held_out_pair(r.tcfg, r.scfg, bundles)
     path = evaluate(r.scfg, [name], grid="held_out", seeds=r.tcfg.eval_seeds,
                     workers=r.tcfg.eval_workers, out=r.path / "evals" / f"step_{r.steps:012d}",
-                    progress=False)  # fmt: skip
+                    progress=False, signal_controllers=signals)  # fmt: skip
     rl = _held_out_means(path, name)
     beat = selection_beats(r.tcfg, rl, r.refs)
     if beat and r.first_beat is None:

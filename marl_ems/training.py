@@ -129,7 +129,9 @@ class TrainConfig:
     selection_ems_tolerance: float = field(default=0.02, metadata=_rng(0.0, 1.0))
     # paper: EMS kept (within the tolerance of shockwave), then CAV travel time; penetration
     # (several CAVs): EMS travel time, humans' travel time no worse than under shockwave
-    selection: Literal["paper", "penetration"] = "paper"
+    # signals (signal agents learning): EMS travel time, cross-street delay no worse than
+    # under deployed preemption (references: shockwave CAVs with the plan and with preempt)
+    selection: Literal["paper", "penetration", "signals"] = "paper"
     rllib: RllibConfig = field(default_factory=RllibConfig)
     # Agent kinds held fixed, each driven by a controller (marl_ems.frozen), e.g.
     # {tls: preempt} trains the CAVs under signal preemption; the other kinds learn.
@@ -515,8 +517,11 @@ def _nanmean(vals: list[float]) -> float:
 # --- evaluation during training ----------------------------------------------------------
 
 
-def _held_out_means(csv_path: Path, controller: str) -> dict[str, float]:
-    rows = [r for r in read_rows(csv_path) if r["controller"] == controller]
+def _held_out_means(
+    csv_path: Path, controller: str, signal_controller: str = ""
+) -> dict[str, float]:
+    rows = [r for r in read_rows(csv_path) if r["controller"] == controller
+            and (not signal_controller or r.get("signal_controller") == signal_controller)]  # fmt: skip
     # Censored times (window end for a vehicle that never passed): stuck CAVs count.
     return {
         "T_ev": _nanmean([r["T_ev_c"] for r in rows]),
@@ -526,6 +531,8 @@ def _held_out_means(csv_path: Path, controller: str) -> dict[str, float]:
         "human_tt": _nanmean([r.get("human_tt", math.nan) for r in rows]),
         "collisions": float(sum(r.get("collisions", 0) for r in rows)),
         "ems_failed": float(sum(1 for r in rows if not r["ems_passed"])),
+        # scenarios with signal agents: the cross street's stopped delay (veh s per episode)
+        "cross_delay": _nanmean([r.get("cross_delay", math.nan) for r in rows]),
     }
 
 
@@ -558,6 +565,11 @@ def selection_score(
     at no more cost to the other traffic than the shockwave controller's)."""
     if tcfg.selection == "paper":
         return eval_score(rl, refs["shockwave"], tcfg.selection_ems_tolerance)
+    if tcfg.selection == "signals":
+        # EMS travel time, with cross-street delay beyond deployed preemption's counted at
+        # 0.1 s per veh s (a choice: preemption spends ~30 veh s of it for ~40 s of EMS time)
+        excess = max(0.0, rl["cross_delay"] - refs["preempt"]["cross_delay"])
+        return rl["T_ev"] + 0.1 * excess + 100.0 * (rl["collisions"] + rl["ems_failed"])
     excess = max(0.0, rl["human_tt"] - refs["shockwave"]["human_tt"])
     return rl["T_ev"] + 10.0 * excess + 100.0 * (rl["collisions"] + rl["ems_failed"])
 
@@ -569,6 +581,13 @@ def selection_beats(
     travel time no higher than under the shockwave controller, no collisions."""
     if tcfg.selection == "paper":
         return beats_shockwave(rl, refs["shockwave"], tcfg.selection_ems_tolerance)
+    if tcfg.selection == "signals":  # beats deployed preemption on both counts
+        return (
+            rl["T_ev"] < refs["preempt"]["T_ev"]
+            and rl["cross_delay"] <= refs["preempt"]["cross_delay"]
+            and rl["collisions"] == 0
+            and rl["ems_failed"] == 0
+        )
     return (
         rl["T_ev"] < refs["idle"]["T_ev"]
         and rl["human_tt"] <= refs["shockwave"]["human_tt"]
@@ -1057,11 +1076,31 @@ def _references(scfg, tcfg: TrainConfig, run: Path) -> dict[str, dict[str, float
     """The held-out means the selection compares with: shockwave (and idle for ``penetration``)."""
     from marl_ems.evaluate import evaluate
 
+    if scfg.signals.agents:
+        # the CAV reference under the plan (key shockwave) and under preemption (preempt);
+        # a frozen signal kind: under its controller
+        plan = tcfg.frozen.get("tls", "fixed")
+        signals = [plan] if tcfg.selection != "signals" else sorted({plan, "fixed", "preempt"})
+        path = evaluate(scfg, ["shockwave"], grid="held_out", seeds=tcfg.eval_seeds,
+                        workers=tcfg.eval_workers, out=run / "evals" / "references",
+                        progress=False, signal_controllers=signals)  # fmt: skip
+        refs = {sc: _held_out_means(path, "shockwave", sc) for sc in signals}
+        return {"shockwave": refs[plan], **{k: v for k, v in refs.items() if k != plan}}
     names = ["shockwave"] if tcfg.selection == "paper" else ["shockwave", "idle"]
     folder = "shockwave" if tcfg.selection == "paper" else "references"
     path = evaluate(scfg, names, grid="held_out", seeds=tcfg.eval_seeds,
                     workers=tcfg.eval_workers, out=run / "evals" / folder, progress=False)  # fmt: skip
     return {c: _held_out_means(path, c) for c in names}
+
+
+def held_out_pair(tcfg: TrainConfig, scfg, bundles: dict[str, str]) -> tuple[str, list[str] | None]:
+    """(controller, signal controllers) of a held-out evaluation: each kind's bundle being
+    trained (``bundles``: kind -> rl:PATH), else its frozen controller, else idle CAVs and the
+    signals' plan."""
+    cav = bundles.get("cav") or tcfg.frozen.get("cav", "idle")
+    if not scfg.signals.agents:
+        return cav, None
+    return cav, [bundles.get("tls") or tcfg.frozen.get("tls", "fixed")]
 
 
 def _evaluate_now(model, tcfg: TrainConfig, scfg, run: Path, wall: float) -> dict[str, float]:
@@ -1070,6 +1109,8 @@ def _evaluate_now(model, tcfg: TrainConfig, scfg, run: Path, wall: float) -> dic
     bundle = _export(model, run / "evals" / "current_policy", tcfg, scfg, wall, run)
     name = f"rl:{bundle}"
     out = run / "evals" / f"step_{model.num_timesteps:012d}"
+    _, signals = held_out_pair(tcfg, scfg, {"cav": name})
     path = evaluate(scfg, [name], grid="held_out", seeds=tcfg.eval_seeds,
-                    workers=tcfg.eval_workers, out=out, progress=False)  # fmt: skip
+                    workers=tcfg.eval_workers, out=out, progress=False,
+                    signal_controllers=signals)  # fmt: skip
     return _held_out_means(path, name)

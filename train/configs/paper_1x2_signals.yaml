@@ -21,6 +21,7 @@ torch_threads: 1
 checkpoint_every: 50000
 keep_checkpoints: 2
 eval_every: 50000            # held-out settings: the pair (cav + tls) vs shockwave under the plan
+selection: signals           # best/: EMS time, cross-street delay no worse than under preemption
 selection_ems_tolerance: 0.01
 eval_seeds: 3
 eval_workers: 2
