@@ -244,14 +244,27 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from marl_ems.bench import bench_penetration
 
         bench_penetration(args.scenario, rate=args.penetration, episodes=args.episodes)
+    elif args.train and args.backend == "rllib":
+        from marl_ems.bench_rllib import bench_rllib
+
+        bench_rllib(args.scenario, steps=args.steps, samplers=args.samplers,
+                    overrides=_overrides(args.set))  # fmt: skip
     elif args.train:
+        if args.backend != "local":
+            raise ValueError("bench --train takes --backend rllib (or none: the project's own)")
         bench_train(args.scenario, steps=args.steps, workers=args.workers,
                     overrides=_overrides(args.set))  # fmt: skip
+    elif args.backend == "rllib":
+        raise ValueError("--backend rllib goes with bench --train")
     elif args.sweep:
         bench_sweep(args.scenario, seeds=args.seeds, workers=args.workers, backend=args.backend,
                     address=args.address)  # fmt: skip
     elif args.backend != "local" or args.address:
         raise ValueError("--backend and --address go with bench --sweep")
+    elif load_scenario(args.scenario).signals.agents:
+        from marl_ems.bench_signals import bench_signals
+
+        bench_signals(args.scenario, episodes=args.episodes)  # with and without signal agents
     else:
         bench_env(args.scenario, episodes=args.episodes)
     return 0
@@ -385,7 +398,11 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--out", default="report/timespace")
     ts.set_defaults(func=cmd_timespace)
 
-    b = sub.add_parser("bench", help="env steps/s vs raw libsumo and reset time; or --sweep")
+    b = sub.add_parser(
+        "bench",
+        help="env steps/s vs raw libsumo and reset time (a scenario with "
+        "signal agents: with vs without them); or --sweep, --train, --soak",
+    )
     b.add_argument("--scenario", default="paper_1x2")
     b.add_argument(
         "--episodes", type=int, default=10, help="rounds (raw, idle env, commanded env each)"
@@ -405,8 +422,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--workers", type=int, default=2, help="with --sweep, --train or --soak")
     b.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="with --train: override a training key (ppo.overlap_update=true)")  # fmt: skip
-    _add_backend(b, "with --sweep: ray times the sweep on the local pool and then on Ray "
-                 "(same --workers) and prints Ray's overhead per episode")  # fmt: skip
+    b.add_argument("--backend", choices=("local", "ray", "rllib"), default="local",
+                   help="with --sweep: ray times the sweep on the local pool and then on Ray "
+                   "(same --workers) and prints Ray's overhead per episode; with --train: "
+                   "rllib times RLlib against the project's rollout workers (--samplers each)")  # fmt: skip
+    b.add_argument("--address", default=None,
+                   help="with --sweep --backend ray: Ray cluster (auto | HOST:PORT)")  # fmt: skip
+    b.add_argument("--samplers", type=int, default=1,
+                   help="with --train --backend rllib: env runners / rollout workers each")  # fmt: skip
     b.set_defaults(func=cmd_bench)
     return p
 
