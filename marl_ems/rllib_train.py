@@ -671,6 +671,25 @@ def _write_meta(r: _RllibRun) -> None:
     )
 
 
+def _env_runner_nodes(algo: Any) -> dict[str, int]:
+    """How many env runners each Ray node holds (node IP: count), for run.json."""
+    import ray
+
+    if not algo.config.num_env_runners:
+        return {ray.util.get_node_ip_address(): 0}
+    ips = algo.env_runner_group.foreach_env_runner(
+        lambda runner: ray.util.get_node_ip_address(), local_env_runner=False
+    )
+    ids = algo.env_runner_group.foreach_env_runner(
+        lambda runner: ray.get_runtime_context().get_node_id()[:8], local_env_runner=False
+    )
+    out: dict[str, int] = {}
+    for ip, nid in zip(ips, ids, strict=True):
+        key = f"{ip}/{nid}"  # the node id too: nodes of a one-host cluster share the IP
+        out[key] = out.get(key, 0) + 1
+    return out
+
+
 def _init_ray(address: str | None, num_env_runners: int) -> bool:
     """Connect to ``address`` or start a local Ray (with a CPU per env runner and one for the
     driver); True if this call started it."""
@@ -762,6 +781,10 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
             run / "run.json", json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n"
         )
         algo = algorithm_config(tcfg, scfg, seed).build_algo()
+        meta["ray"]["env_runner_nodes"] = _env_runner_nodes(algo)
+        atomic_write_text(
+            run / "run.json", json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n"
+        )
         if ckpt is not None:
             algo.restore_from_path(str(ckpt))
     except BaseException:
