@@ -17,7 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("ray.rllib")
+if os.environ.get("CI"):
+    import ray.rllib  # noqa: F401 - CI installs the [ray] extra: these tests must run there
+else:
+    pytest.importorskip("ray.rllib")
 
 from marl_ems.config import ConfigError  # noqa: E402
 from marl_ems.rllib_train import (  # noqa: E402
@@ -179,6 +182,7 @@ def test_run_folder_like_the_sb3_path(trained):
     assert meta["policy_mapping"] == {"cav_0": "cav"}
     assert meta["seeds"]["rllib_seed"] == 0 and meta["resume_exact"] is False
     assert meta["seeds"]["env_runners"] == {"1": 1}  # seed + env runner index
+    assert sum(meta["ray"]["env_runner_nodes"].values()) == 1
     rows = (trained / "progress.csv").read_text().splitlines()
     assert len(rows) == 1 + 4  # a header and 4 iterations of 256 steps
     header = rows[0].split(",")
