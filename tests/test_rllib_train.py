@@ -354,3 +354,21 @@ def test_joint_training_of_cav_and_signal_policies(tmp_path):
     assert tls_meta["kind"] == "tls" and "log_std" not in tls_params
     assert tls_params["action_net.weight"].shape[0] == 2  # logits of keep / advance
     assert tls_meta["observation"]["features"][0] == "phase_0"
+
+
+def test_same_seed_same_weights_with_both_kinds(tmp_path):
+    """Two runs with one seed, in separate processes (one env runner each): bit-identical cav
+    and tls weights."""
+    from marl_ems.policy import load_bundle
+
+    args = ["--scenario", "paper_1x1_signals", "--total-steps", "768", "--set", "ppo.n_steps=256",
+            "--set", "ppo.batch_size=128", "--set", "ppo.n_epochs=2", "--set", "eval_every=0"]  # fmt: skip
+    for name in ("a", "b"):
+        p = _cli("train", "--backend", "rllib", "--out", str(tmp_path / name), *args)
+        assert p.returncode == 0, p.stderr[-3000:]
+    for bundle in ("policy", "policy_tls"):
+        pa, _ = load_bundle(tmp_path / "a" / bundle)
+        pb, _ = load_bundle(tmp_path / "b" / bundle)
+        assert pa.keys() == pb.keys()
+        for k in pa:
+            np.testing.assert_array_equal(pa[k], pb[k], err_msg=f"{bundle} {k}")
