@@ -299,8 +299,10 @@ def penetration_section(info: dict[str, Any], fig_dir: Path) -> tuple[list[str],
 
 def write_report(sweeps: dict[str, dict[str, Any]], out: Path, command: str, wall_s: float,
                  penetration: dict[str, Any] | None = None,
-                 search_root: Path | None = None) -> Path:  # fmt: skip
-    """``search_root``: the folder holding SCENARIO/trials.csv (default: train/search)."""
+                 search_root: Path | None = None,
+                 signals: dict[str, Any] | None = None) -> Path:  # fmt: skip
+    """``search_root``: the folder holding SCENARIO/trials.csv (default: train/search);
+    ``signals``: run_signal_study's result (the signal-CAV section)."""
     fig_dir = out / "figures"
     body = ["# marl-ems: reproduction of Suo, Jayawardana & Wu (corridor clearance)", ""]
     prov = provenance()
@@ -321,6 +323,12 @@ def write_report(sweeps: dict[str, dict[str, Any]], out: Path, command: str, wal
         body += [f"Results: `{info['csv']}` (manifest beside it).", ""]
     if penetration:
         lines, figs = penetration_section(penetration, fig_dir)
+        body += lines
+        figures += figs
+    if signals:
+        from marl_ems.analysis.signals import signals_section
+
+        lines, figs = signals_section(signals, fig_dir)
         body += lines
         figures += figs
     body += ["## Versions", "", "```", json.dumps(prov["versions"], indent=1), "```", ""]
@@ -394,14 +402,16 @@ def reproduce(quick: bool = False, out: str | os.PathLike = "report",
               address: str | None = None) -> Path:  # fmt: skip
     """The sweeps (``backend`` ``ray``: as Ray tasks, on the cluster at ``address`` if given;
     one Ray session for all of them), the figures and the report."""
+    from marl_ems.analysis.signals import run_signal_study
     from marl_ems.evaluate import backend_session
 
     t = time.perf_counter()
     with backend_session(backend, address, workers):
         sweeps = run_sweeps(Path(results), quick, workers, backend, address)
         pen = run_penetration(Path(results), quick, workers, backend, address)
+        sig = run_signal_study(Path(results), quick, workers, backend, address)
     command = command_line()
-    return write_report(sweeps, Path(out), command, time.perf_counter() - t, pen)
+    return write_report(sweeps, Path(out), command, time.perf_counter() - t, pen, signals=sig)
 
 
 __all__ = ["TIME_METRICS", "reproduce", "write_report"]
