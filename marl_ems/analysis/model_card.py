@@ -1,6 +1,8 @@
 """Model cards for shipped policies: how the bundle was trained and how it does on the
 scenario's default grid against the shockwave controller, the unassisted baseline and the
-oracle (``marl-ems card --policy train/policies/paper_1x2``)."""
+oracle (``marl-ems card --policy train/policies/paper_1x2``). A bundle of a scenario with
+signal agents (a signal policy, ``"kind": "tls"``, or a CAV policy trained next to signals)
+is evaluated in CAV controller x signal controller pairs instead (``signal_card``)."""
 
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from marl_ems.config import load_scenario
 from marl_ems.evaluate import atomic_write_text, evaluate, read_rows
 from marl_ems.policy import load_bundle
 from marl_ems.summary import controller_means, fmt, same_rows, summary_table
@@ -59,12 +62,20 @@ def search_lines(search: str | os.PathLike) -> list[str]:
 def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2,
                      results: str | os.PathLike | None = None, notes: str = "",
                      search: str | os.PathLike | None = None,
-                     seed_search: str | os.PathLike | None = None) -> Path:  # fmt: skip
+                     seed_search: str | os.PathLike | None = None,
+                     grids: dict[str, Any] | None = None) -> Path:  # fmt: skip
     """The card of ``policy``; with ``search`` the ``marl-ems tune`` search that chose its
-    config, with ``seed_search`` every training seed of that config on the default grid."""
+    config, with ``seed_search`` every training seed of that config on the default grid.
+    ``grids`` (name -> settings, signal scenarios only): where ``signal_card`` evaluates."""
     policy = Path(policy)
     _, meta = load_bundle(policy)
     scen = meta["scenario"]["name"]
+    if meta.get("kind") == "tls" or load_scenario(scen).signals.agents:
+        if search or seed_search:
+            raise ValueError("--search and --seed-search: cards of signal-scenario bundles do "
+                             "not take them")  # fmt: skip
+        return signal_card(policy, seeds=seeds, workers=workers, results=results, notes=notes,
+                           grids=grids)  # fmt: skip
     tr = meta["training"]
     run = Path(tr["run"])
     run_meta: dict[str, Any] = {}
@@ -160,6 +171,161 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
     if notes:
         lines += ["## Notes", "", notes.strip(), ""]
     lines += [f"Results: `{csv_path}`.", ""]
+    path = policy / "MODEL_CARD.md"
+    atomic_write_text(path, "\n".join(lines))
+    return path
+
+
+# --- bundles of scenarios with signal agents ------------------------------------------------
+
+
+def partner_bundle(policy: Path, kind: str) -> Path | None:
+    """The other half of a jointly trained pair (``NAME/cav`` next to ``NAME/tls``), if shipped."""
+    if policy.name not in ("cav", "tls"):
+        return None
+    other = policy.parent / ("tls" if kind == "cav" else "cav")
+    return other if (other / "SHA256SUMS").exists() else None
+
+
+def card_grids(scen: str) -> dict[str, Any]:
+    """Where a signal-scenario card evaluates: the held-out settings, and on paper_1x2_signals
+    also the study's arrivals after the green (where preemption fires)."""
+    from marl_ems.analysis.signals import LATE_GRID, SCENARIO
+
+    grids: dict[str, Any] = {"held_out": "held_out"}
+    if scen == SCENARIO:
+        grids["late"] = list(LATE_GRID)
+    return grids
+
+
+def _run_command(tr: dict[str, Any]) -> str:
+    run = Path(tr.get("run", "")) / "run.json"
+    if tr.get("run") and run.exists():
+        return json.loads(run.read_text()).get("command", "see run.json")
+    return "see run.json"
+
+
+def _trained_lines(meta: dict[str, Any], kind: str, partner: Path | None) -> list[str]:
+    """What the bundle is and how it was trained (either backend's bundle)."""
+    tr = meta["training"]
+    tc = tr.get("train_config", {})
+    arch = meta.get("architecture", {})
+    layers = " x ".join(str(n) for n in arch.get("pi", [])) or "?"
+    backend = tr.get("backend", "sb3")
+    how = ("RLlib PPO (one policy per agent kind, mapped by "
+           f"{json.dumps(tc.get('rllib', {}).get('policy_mapping', {}))})" if backend == "rllib"
+           else "shared-policy PPO (stable-baselines3 update, marl-ems rollout workers)")  # fmt: skip
+    what = (f"A signal policy (kind tls): one network shared by every signal agent (tls_*), "
+            f"{arch.get('action', 'keep / advance')}; the env enforces minimum green, yellow and "
+            "maximum green whatever it asks." if kind == "tls" else
+            "A CAV policy (kind cav) trained on a scenario whose signals are agents.")  # fmt: skip
+    frozen = tc.get("frozen") or {}
+    others = (f"the other kinds held by controllers {json.dumps(frozen)}" if frozen
+              else "no kind frozen (every kind learned)")  # fmt: skip
+    beat = tr.get("first_beats_shockwave_wall_s")
+    lines = [
+        what, "",
+        f"Trained with {how}, MLP {layers} tanh, on `{meta['scenario']['name']}` with "
+        f"{others}; (x_a, d) sampled per episode from the training ranges "
+        f"{json.dumps(tc.get('scenario_overrides', {}))}.", "",
+        "## Training", "",
+        f"- command: `{tr.get('command') or _run_command(tr)}`",
+        f"- total steps: {tr['total_steps']:,} (agent steps), workers: {tr.get('workers')}, "
+        f"seed: {tr.get('seed')}",
+        f"- wall time: {tr['wall_s'] / 60:.1f} min on {meta['versions']['platform']}, SUMO "
+        f"{meta['versions'].get('eclipse-sumo')}, torch {meta['versions'].get('torch')}",
+        f"- git commit at training: `{meta.get('git_commit')}`",
+        f"- held-out selection: `{tc.get('selection', 'paper')}`; this bundle: "
+        f"{tr.get('selected_by', 'the final policy')}; first held-out evaluation that met the "
+        "selection's bar: " + (f"{beat / 60:.1f} min" if beat else "not reached during training"),
+        f"- trained together with: `{partner}`" if partner else "- trained together with: "
+        "no partner bundle shipped next to it",
+        f"- PPO settings: {json.dumps(tc.get('ppo', {}))}",
+        "",
+    ]  # fmt: skip
+    return lines
+
+
+def _comparison_lines(rows: list[dict[str, Any]], rl: str, kind: str) -> list[str]:
+    """Seed-paired differences of this policy against the scripted ones it replaces."""
+    from marl_ems.analysis.signals import _diff_text, label, paired_diff
+
+    have = {(r["controller"], r["signal_controller"]) for r in rows}
+    out = []
+    if kind == "tls":
+        cavs = sorted({c for c, _ in have}, key=lambda c: (c != "idle", c != "shockwave", c))
+        for ref in ("fixed", "preempt"):
+            for c in cavs:
+                if (c, rl) in have and (c, ref) in have:
+                    ev = paired_diff(rows, (c, rl), (c, ref), "T_ev_c")
+                    cd = paired_diff(rows, (c, rl), (c, ref), "cross_delay")
+                    out.append(f"- vs {ref}, {label(c)} CAVs: EMS time {_diff_text(ev, 's')}, "
+                               f"cross delay {_diff_text(cd, 'veh s', '.0f')}")  # fmt: skip
+    else:
+        sigs = sorted({s for _, s in have}, key=lambda s: (s != "fixed", s != "preempt", s))
+        for ref in ("shockwave", "idle"):
+            for s in sigs:
+                if (rl, s) in have and (ref, s) in have:
+                    ev = paired_diff(rows, (rl, s), (ref, s), "T_ev_c")
+                    cv = paired_diff(rows, (rl, s), (ref, s), "T_cav_c")
+                    out.append(f"- vs {ref}, signals {label(s)}: EMS time {_diff_text(ev, 's')}, "
+                               f"CAV time {_diff_text(cv, 's')}")  # fmt: skip
+    return out
+
+
+def signal_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2,
+                results: str | os.PathLike | None = None, notes: str = "",
+                grids: dict[str, Any] | None = None) -> Path:  # fmt: skip
+    """The card of a bundle of a scenario with signal agents. A signal policy runs as the
+    signal controller next to fixed and preempt, with idle and shockwave CAVs (and its jointly
+    trained CAV partner); a CAV policy runs next to shockwave and idle under fixed and preempt
+    (and its signal partner). Per grid: the study's table, its answers and this policy's paired
+    differences."""
+    from marl_ems.analysis.signals import signals_paragraph, signals_table, study_rows
+
+    policy = Path(policy)
+    _, meta = load_bundle(policy)
+    scen = meta["scenario"]["name"]
+    kind = meta.get("kind", "cav")
+    rl = f"rl:{policy}"
+    partner = partner_bundle(policy, kind)
+    if kind == "tls":
+        cavs = ["idle", "shockwave", *([f"rl:{partner}"] if partner else [])]
+        signals = [rl, "fixed", "preempt"]
+    else:
+        cavs = [rl, "shockwave", "idle"]
+        signals = ["fixed", "preempt", *([f"rl:{partner}"] if partner else [])]
+    grids = grids if grids is not None else card_grids(scen)
+    out_dir = Path(results) if results else policy / "evaluation"
+    what = "signal policy" if kind == "tls" else "CAV policy"
+    lines = [f"# Model card: `{policy.name}` ({scen}, {what})", "",
+             *_trained_lines(meta, kind, partner)]  # fmt: skip
+    csvs = []
+    for name, grid in grids.items():
+        t = time.perf_counter()
+        csv_path = evaluate(scen, cavs, grid=grid, seeds=seeds, workers=workers,
+                            out=out_dir / name, progress=False, signal_controllers=signals)  # fmt: skip
+        wall = time.perf_counter() - t
+        csvs.append(csv_path)
+        manifest = json.loads((Path(csv_path).parent / "manifest.json").read_text())
+        took = f"{wall:.0f} s" if manifest.get("rows_run", 1) else "rows reused from an earlier run"
+        rows = study_rows(csv_path, cavs, signals)
+        n_set = len({r["setting"] for r in rows})
+        where = ("the held-out settings (the training selected on these: not independent of "
+                 "the selection)" if name == "held_out" else f"`{name}`")  # fmt: skip
+        if name == "late":
+            where = "arrivals after the green (d 53.5-61 m, outside the training's held-out set)"
+        lines += [f"## Evaluation: {where}, {n_set} setting(s) x {seeds} seed(s)", "",
+                  f"Command: `marl-ems card --policy {policy} --seeds {seeds}` ({took}). Means "
+                  "over the settings with 95 % intervals over seeds; travel times censored at "
+                  "the 120 s window; cross delay: the cross street's stopped delay per episode.",
+                  "", *signals_table(rows), "",
+                  "This policy against the scripted controllers (paired over settings and "
+                  "seeds; negative = less time or delay):", "",
+                  *_comparison_lines(rows, rl, kind), "", *signals_paragraph(rows)]  # fmt: skip
+    if notes:
+        lines += ["## Notes", "", notes.strip(), ""]
+    lines += ["Results: " + ", ".join(f"`{c}`" for c in csvs) + ".", ""]
     path = policy / "MODEL_CARD.md"
     atomic_write_text(path, "\n".join(lines))
     return path
