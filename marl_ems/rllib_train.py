@@ -57,8 +57,7 @@ from marl_ems.training import (
     held_out_pair,
     load_train_config_from_dict,
     non_finite_tensors,
-    selection_beats,
-    selection_score,
+    score_evaluation,
 )
 from marl_ems.versions import command_line, provenance
 
@@ -945,24 +944,8 @@ def evaluate_held_out(r: _RllibRun, on_eval: Callable[[dict[str, Any]], None] | 
                     workers=r.tcfg.eval_workers, out=r.path / "evals" / f"step_{r.steps:012d}",
                     progress=False, signal_controllers=signals)  # fmt: skip
     rl = _held_out_means(path, name)
-    beat = selection_beats(r.tcfg, rl, r.refs)
-    if beat and r.first_beat is None:
-        r.first_beat = r.wall()
-    score = selection_score(r.tcfg, rl, r.refs)
-    if score < r.best_score:
-        r.best_score = score
-        export_policies(r, r.path / "best", {
-            "command": r.meta["command"], "first_beats_shockwave_wall_s": r.first_beat,
-            "selected_by": f"held-out score {score:.2f} at {r.steps} steps"})  # fmt: skip
-    row = {
-        "steps": r.steps, "wall_s": round(r.wall(), 1),
-        **{f"rl_{k}": v for k, v in rl.items()},
-        **{f"{c}_{k}": v for c, means in r.refs.items() for k, v in means.items()},
-        "beats_shockwave": beat, "score": score,
-    }  # fmt: skip
-    r.eval_log.add(row)
-    if on_eval is not None:
-        on_eval({**row, "best_score": r.best_score})
+    score_evaluation(r, r.steps, rl, lambda facts: export_policies(r, r.path / "best", facts),
+                     on_eval)  # fmt: skip
 
 
 def checkpoint(r: _RllibRun) -> None:

@@ -891,17 +891,34 @@ def evaluate_held_out(r: _Run, on_eval: Callable[[dict[str, Any]], None] | None)
     r.phase = "evaluate"
     r.next_eval += tcfg.eval_every
     rl = _evaluate_now(model, tcfg, r.scfg, r.path, r.wall())
-    beat = selection_beats(tcfg, rl, r.refs)
+
+    def export_best(facts: dict[str, Any]) -> None:
+        _export(model, r.path / "best", tcfg, r.scfg, r.wall(), r.path, facts)
+
+    score_evaluation(r, model.num_timesteps, rl, export_best, on_eval)
+
+
+def score_evaluation(
+    r: Any,
+    steps: int,
+    rl: dict[str, float],
+    export_best: Callable[[dict[str, Any]], None],
+    on_eval: Callable[[dict[str, Any]], None] | None,
+) -> None:
+    """What a held-out evaluation's means ``rl`` do to a run of either backend (``r``: its
+    tcfg, refs, meta, eval_log, best_score, first_beat and wall()): the selection's verdict
+    and score, best/ exported (``export_best(facts)``) when the score improves, a row of
+    evals.csv, and ``on_eval`` told."""
+    beat = selection_beats(r.tcfg, rl, r.refs)
     if beat and r.first_beat is None:
         r.first_beat = r.wall()
-    score = selection_score(tcfg, rl, r.refs)
+    score = selection_score(r.tcfg, rl, r.refs)
     if score < r.best_score:
         r.best_score = score
-        _export(model, r.path / "best", tcfg, r.scfg, r.wall(), r.path,
-                {"command": r.meta["command"], "first_beats_shockwave_wall_s": r.first_beat,
-                 "selected_by": f"held-out score {score:.2f} at {model.num_timesteps} steps"})  # fmt: skip
+        export_best({"command": r.meta["command"], "first_beats_shockwave_wall_s": r.first_beat,
+                     "selected_by": f"held-out score {score:.2f} at {steps} steps"})  # fmt: skip
     eval_row = {
-        "steps": model.num_timesteps, "wall_s": round(r.wall(), 1),
+        "steps": steps, "wall_s": round(r.wall(), 1),
         **{f"rl_{k}": v for k, v in rl.items()},
         **{f"{c}_{k}": v for c, means in r.refs.items() for k, v in means.items()},
         "beats_shockwave": beat, "score": score,
