@@ -128,6 +128,13 @@ def test_paragraph_follows_the_numbers(rows, tmp_path):
     assert "The shockwave CAV under preempt: +0.0 +- 0.0 s (+0 %) against idle CAVs (no " \
            "difference beyond the interval)" in text2  # fmt: skip
     assert "preempt with idle CAVs +200 +- " in text2  # (400 + 120 + 80) / 3
+    for r in rs:  # preempt now slows the EMS vehicle down: it has no share of the cut
+        if r["signal_controller"] == "preempt":
+            r["T_ev_c"] += 15.0
+    text3 = "\n".join(signals_paragraph(write(tmp_path, rs, "slower.csv")))
+    assert "preempt alone changes it by +5.0 +- " in text3
+    assert "The largest cut is shockwave with fixed (4.0 s); of it, preempt alone none (it is " \
+           "slower)." in text3  # fmt: skip
 
 
 def test_one_seed_says_so(tmp_path):

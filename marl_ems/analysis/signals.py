@@ -268,7 +268,9 @@ def signals_paragraph(rows: list[dict[str, Any]]) -> list[str]:
     text = parts[0] + ", " + "; ".join(parts[1:]) + "." if len(parts) > 1 else parts[0] + "."
     if best is not None and cuts[best].mean < 0:
         saved = -cuts[best].mean
+        # a share only of a signal that cuts it at all (a slower one's "share" reads as noise)
         shares = [f"{label(s)} alone {fmt(100 * -cuts[('idle', s)].mean / saved + 0.0, '.0f')} %"
+                  if cuts[("idle", s)].mean <= 0 else f"{label(s)} alone none (it is slower)"
                   for s in v2i if ("idle", s) in have]  # fmt: skip
         text += (f" The largest cut is {label(best[0])} with {label(best[1])} ({saved:.1f} s)"
                  + (f"; of it, {', '.join(shares)}." if shares else "."))  # fmt: skip
