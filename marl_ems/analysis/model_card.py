@@ -207,6 +207,8 @@ def _run_command(tr: dict[str, Any]) -> str:
 
 def _trained_lines(meta: dict[str, Any], kind: str, partner: Path | None) -> list[str]:
     """What the bundle is and how it was trained (either backend's bundle)."""
+    from marl_ems.analysis.signals import _shown
+
     tr = meta["training"]
     tc = tr.get("train_config", {})
     arch = meta.get("architecture", {})
@@ -238,7 +240,7 @@ def _trained_lines(meta: dict[str, Any], kind: str, partner: Path | None) -> lis
         f"- held-out selection: `{tc.get('selection', 'paper')}`; this bundle: "
         f"{tr.get('selected_by', 'the final policy')}; first held-out evaluation that met the "
         "selection's bar: " + (f"{beat / 60:.1f} min" if beat else "not reached during training"),
-        f"- trained together with: `{partner}`" if partner else "- trained together with: "
+        f"- trained together with: `{_shown(partner)}`" if partner else "- trained together with: "
         "no partner bundle shipped next to it",
         f"- PPO settings: {json.dumps(tc.get('ppo', {}))}",
         "",
