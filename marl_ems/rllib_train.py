@@ -195,8 +195,12 @@ def _env_class():
             self._scale = _ReturnScale(gamma) if gamma is not None else None
             self._raw = 0.0
             self.last_summary: dict[str, Any] | None = None
+            self.action_rng: np.random.Generator | None = None
 
         def reset(self, *, seed: int | None = None, options: dict | None = None):
+            if seed is not None or self.action_rng is None:
+                # the exploration noise's generator (LeanModuleToEnv), from RLlib's seed
+                self.action_rng = np.random.default_rng([0 if seed is None else seed, 7])
             obs, infos = self.env.reset(seed=seed, options=options)
             self.agents = list(self.possible_agents)
             self._raw = 0.0
@@ -335,13 +339,15 @@ def _module_class():
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
-def _gaussian(inputs: np.ndarray, explore: bool) -> tuple[np.ndarray, np.ndarray]:
+def _gaussian(
+    inputs: np.ndarray, explore: bool, rng: np.random.Generator | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Samples (the mean when not exploring) of diagonal Gaussians given as [mean, log_std]
     rows, as RLlib's TorchDiagGaussian, and their log-probabilities."""
     k = inputs.shape[1] // 2
     mean, log_std = inputs[:, :k], inputs[:, k:]
     if explore:
-        noise = np.random.standard_normal(mean.shape).astype(np.float32)
+        noise = (rng or np.random.default_rng()).standard_normal(mean.shape, dtype=np.float32)
         act = mean + np.exp(log_std) * noise
     else:
         noise = np.zeros_like(mean)
@@ -349,13 +355,15 @@ def _gaussian(inputs: np.ndarray, explore: bool) -> tuple[np.ndarray, np.ndarray
     return act, (-0.5 * noise * noise - log_std - _HALF_LOG_2PI).sum(axis=-1)
 
 
-def _categorical(logits: np.ndarray, explore: bool) -> tuple[np.ndarray, np.ndarray]:
+def _categorical(
+    logits: np.ndarray, explore: bool, rng: np.random.Generator | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Samples (the argmax when not exploring) of categoricals given by logit rows, as RLlib's
     TorchCategorical, and their log-probabilities."""
     z = logits - logits.max(axis=1, keepdims=True)
     logp_all = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
     if explore:
-        u = np.random.random_sample((len(z), 1))
+        u = (rng or np.random.default_rng()).random((len(z), 1))
         act = (np.cumsum(np.exp(logp_all), axis=1) < u).sum(axis=1)
         act = np.minimum(act, logits.shape[1] - 1)
     else:
@@ -397,8 +405,15 @@ def _connector_classes():
         """Actions sampled from the diagonal Gaussian (mean and log-std, as RLlib's
         TorchDiagGaussian; the mean when not exploring), with their log-probabilities and the
         distribution inputs that PPO's loss reads from the episodes. Unclipped samples go to
-        the env (it clips to [-1, 1]), as in the SB3 path. The noise comes from numpy's global
-        generator, which RLlib seeds per env runner."""
+        the env (it clips to [-1, 1]), as in the SB3 path. The noise comes from the first
+        sub-env's own generator, seeded at its first (RLlib-seeded) reset: numpy's global
+        generator is shared with whatever else runs in the env runner's process (under load
+        two runs with one seed drew different noise from it)."""
+
+        def __init__(self, env: Any = None, **kwargs: Any) -> None:
+            super().__init__(**kwargs)
+            envs = getattr(env, "envs", None) or []
+            self._wrapper = envs[0].unwrapped if envs else None
 
         def __call__(self, *, rl_module, batch, episodes, explore=None, shared_data=None,
                      **kwargs):  # fmt: skip
@@ -409,10 +424,11 @@ def _connector_classes():
             dists: list[dict] = [{} for _ in range(n)]
             for mid, data in batch.items():
                 logits = np.asarray(data[Columns.ACTION_DIST_INPUTS], dtype=np.float32)
+                rng = getattr(self._wrapper, "action_rng", None)
                 if isinstance(rl_module[mid].action_space, gymnasium.spaces.Discrete):
-                    act, logp = _categorical(logits, explore)
+                    act, logp = _categorical(logits, explore, rng)
                 else:
-                    act, logp = _gaussian(logits, explore)
+                    act, logp = _gaussian(logits, explore, rng)
                 for j, (i, aid) in enumerate(rows[mid]):
                     acts[i][aid] = act[j]
                     logps[i][aid] = logp[j]
@@ -479,7 +495,7 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int, lean: b
     if lean:
         connectors = {
             "env_to_module_connector": lambda env=None, spaces=None, device=None: to_module(),
-            "module_to_env_connector": lambda env=None, spaces=None: to_env(),
+            "module_to_env_connector": lambda env=None, spaces=None: to_env(env),
             "add_default_connectors_to_env_to_module_pipeline": False,
             "add_default_connectors_to_module_to_env_pipeline": False,
         }
@@ -770,6 +786,9 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
         "runners' reward scaling starts over"
     )
     run.mkdir(parents=True, exist_ok=True)
+    import torch
+
+    torch.set_num_threads(tcfg.torch_threads)  # the update runs here (as the SB3 path's)
     started = _init_ray(address, tcfg.rllib.num_env_runners)
     try:
         import ray
@@ -826,6 +845,15 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
     return r
 
 
+def _count(v: Any) -> int:
+    """An RLlib count (0 when missing or NaN: an iteration that finished no episode)."""
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return 0
+    return int(f) if math.isfinite(f) else 0
+
+
 def _get(result: dict[str, Any], *keys: str, default: float = math.nan) -> Any:
     cur: Any = result
     for k in keys:
@@ -870,7 +898,7 @@ def train_iteration(r: _RllibRun) -> None:
         "update_s": round(float(update_s), 3) if not math.isnan(update_s) else math.nan,
         # agent steps sampled per second of sampling, all env runners together
         "sample_steps_per_s": round(n_new / sample_s, 1) if sample_s and sample_s > 0 else math.nan,
-        "episodes": int(mm.get("episodes", 0) or 0),
+        "episodes": _count(mm.get("episodes")),
         "ep_reward": float(mm.get("r", math.nan)),
         "T_ev": float(mm.get("T_ev", math.nan)),
         "T_cav": float(mm.get("T_cav", math.nan)),
