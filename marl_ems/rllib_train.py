@@ -206,7 +206,9 @@ def _env_class():
             self._raw = 0.0
             if self._scale is not None:
                 self._scale.new_episode()
-            return self._deciding(obs, infos)
+            # every agent observes at the reset (an episode that starts with none to act made
+            # RLlib's sampler stall for its 60 s timeout when only signals learn)
+            return obs, infos
 
         @staticmethod
         def _deciding(obs: dict[str, Any], infos: dict[str, Any]):
