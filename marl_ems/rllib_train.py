@@ -92,6 +92,12 @@ def ppo_settings(tcfg: TrainConfig, num_agents: int) -> dict[str, Any]:
                 f"{default!r} or train with --backend sb3"
             )
     samplers = max(1, r.num_env_runners) * r.envs_per_env_runner
+    batch = p.n_steps * num_agents * samplers
+    if p.batch_size > batch:
+        raise ConfigError(
+            f"ppo.batch_size: {p.batch_size} is more than an iteration's batch, ppo.n_steps x "
+            f"agents x env runners = {p.n_steps} x {num_agents} x {samplers} = {batch}"
+        )
     return {
         "lr": p.learning_rate,
         "gamma": p.gamma,
@@ -104,7 +110,7 @@ def ppo_settings(tcfg: TrainConfig, num_agents: int) -> dict[str, Any]:
         "grad_clip_by": "global_norm",  # SB3's clip_grad_norm_
         "num_epochs": p.n_epochs,
         "minibatch_size": p.batch_size,
-        "train_batch_size_per_learner": p.n_steps * num_agents * samplers,
+        "train_batch_size_per_learner": batch,
         "use_kl_loss": r.use_kl_loss,
         "kl_coeff": r.kl_coeff,
         "kl_target": r.kl_target,
@@ -737,6 +743,11 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
         import ray  # noqa: F401
     except ImportError:
         raise ValueError("--backend rllib needs Ray: pip install -e '.[ray]'") from None
+    if address:  # before anything is written: ray.init retries a dead address for ever
+        from marl_ems.evaluate_ray import _probe, check_ray
+
+        check_ray(address)
+        _probe(address)
     state: dict[str, Any] | None = None
     ckpt: Path | None = None
     if resume:

@@ -372,3 +372,16 @@ def test_same_seed_same_weights_with_both_kinds(tmp_path):
         assert pa.keys() == pb.keys()
         for k in pa:
             np.testing.assert_array_equal(pa[k], pb[k], err_msg=f"{bundle} {k}")
+
+
+def test_user_errors_are_one_line_and_write_nothing(tmp_path):
+    """A batch RLlib would refuse and a dead cluster address: one line each, no run folder."""
+    run = tmp_path / "r"
+    p = _cli("train", "--backend", "rllib", "--scenario", "paper_1x1", "--total-steps", "100",
+             "--set", "ppo.n_steps=64", "--out", str(run))  # fmt: skip
+    assert p.returncode == 2
+    assert p.stderr.strip().splitlines()[-1].startswith("marl-ems: error: ppo.batch_size: 512")
+    p = _cli("train", "--backend", "rllib", "--scenario", "paper_1x1", "--total-steps", "100",
+             "--address", "127.0.0.1:1", "--out", str(run))  # fmt: skip
+    assert p.returncode == 2 and "no Ray head answers at 127.0.0.1:1" in p.stderr
+    assert not run.exists()
