@@ -44,6 +44,7 @@ from marl_ems.evaluate import atomic_write_text, umask_mode
 from marl_ems.policy import file_sha256
 from marl_ems.training import (
     RESUME_NOTE,
+    Backend,
     CheckpointError,
     CsvLog,
     RunComplete,
@@ -51,9 +52,8 @@ from marl_ems.training import (
     TrainingFailed,
     _bundle_meta,
     _held_out_means,
-    _is_user_error,
-    _references,
     _sigint_deferred,
+    drive,
     held_out_pair,
     load_train_config_from_dict,
     non_finite_tensors,
@@ -1048,31 +1048,9 @@ def train_rllib(
     except KeyboardInterrupt:
         _mark_interrupted_in_set_up(run)
         raise
-    try:
-        r.phase = "evaluate"
-        if r.tcfg.eval_every:
-            r.refs = _references(r.scfg, r.tcfg, run)
-        while r.steps < r.tcfg.total_steps:
-            train_iteration(r)
-            if r.steps >= r.next_eval or (r.tcfg.eval_every and r.steps >= r.tcfg.total_steps):
-                evaluate_held_out(r, on_eval)
-            if r.steps >= r.next_ckpt or r.wall() >= r.next_ckpt_wall:
-                checkpoint(r)
-    except KeyboardInterrupt:
-        finish(r, "interrupted")
-        raise
-    except BaseException as e:
-        reason = f"{type(e).__name__}: {e}"
-        finish(r, "failed", reason)
-        if not _is_user_error(e) and not _is_ray_error(e):
-            raise
-        raise TrainingFailed(
-            f"training {run} failed at {r.steps} steps ({r.phase}): {reason}; run.json says "
-            f"so; continue with marl-ems train --resume {run}"
-        ) from e
-    bundle = finish(r, "complete")
-    assert bundle is not None
-    return bundle
+    rllib = Backend(lambda r: r.steps, train_iteration, evaluate_held_out, checkpoint, finish,
+                    run_error=_is_ray_error)  # fmt: skip
+    return drive(r, rllib, on_eval)
 
 
 def _mark_interrupted_in_set_up(run: Path) -> None:

@@ -989,36 +989,58 @@ def train(
         if meta.get("status") == "complete" and (run / "policy" / "SHA256SUMS").exists():
             raise RunComplete(run)
     r = set_up(tcfg, run, resume, progress)
+    sb3 = Backend(lambda r: r.model.num_timesteps, collect_and_update, evaluate_held_out,
+                  checkpoint, finish)  # fmt: skip
+    return drive(r, sb3, on_eval)
+
+
+@dataclass(frozen=True)
+class Backend:
+    """A training backend's steps, as drive() runs them."""
+
+    steps: Callable[[Any], int]  # the run's step count so far
+    iterate: Callable[[Any], None]  # one rollout (or RLlib iteration) and its update
+    evaluate: Callable[[Any, Callable[[dict[str, Any]], None] | None], None]
+    checkpoint: Callable[[Any], None]
+    finish: Callable[..., Path | None]  # (run, status, reason="") -> the bundle of a complete run
+    run_error: Callable[[BaseException], bool] = lambda e: False  # a failure, not a bug
+
+
+def drive(r: Any, b: Backend, on_eval: Callable[[dict[str, Any]], None] | None) -> Path:
+    """A run of either backend from its set-up to its end: references, then iterate, evaluate
+    and checkpoint on their schedules until total_steps; every way out ends in ``finish`` with
+    its status (interrupted, stopped by Ray Tune, failed with the reason, complete)."""
+    run = r.path
     try:
         r.phase = "evaluate"
         if r.tcfg.eval_every:
             r.refs = _references(r.scfg, r.tcfg, run)
-        while r.model.num_timesteps < r.tcfg.total_steps:
-            collect_and_update(r)
-            n = r.model.num_timesteps
+        while b.steps(r) < r.tcfg.total_steps:
+            b.iterate(r)
+            n = b.steps(r)
             if n >= r.next_eval or (r.tcfg.eval_every and n >= r.tcfg.total_steps):
-                evaluate_held_out(r, on_eval)
+                b.evaluate(r, on_eval)
             if n >= r.next_ckpt or r.wall() >= r.next_ckpt_wall:
-                checkpoint(r)
+                b.checkpoint(r)
     except KeyboardInterrupt:
-        finish(r, "interrupted")
+        b.finish(r, "interrupted")
         raise
     except SystemExit:
         # Ray Tune ends a trial (ASHA's stop, or its step budget reached) by sys.exit(0) in
         # tune.report: the run stopped as asked; complete if it got to total_steps
-        done = r.model.num_timesteps >= r.tcfg.total_steps and r.phase == "evaluate"
-        finish(r, "complete" if done else "stopped")
+        done = b.steps(r) >= r.tcfg.total_steps and r.phase == "evaluate"
+        b.finish(r, "complete" if done else "stopped")
         raise
     except BaseException as e:
         reason = f"{type(e).__name__}: {e}"
-        finish(r, "failed", reason)
-        if not _is_user_error(e):
+        b.finish(r, "failed", reason)
+        if not _is_user_error(e) and not b.run_error(e):
             raise  # a bug keeps its traceback (run.json says failed all the same)
         raise TrainingFailed(
-            f"training {run} failed at {r.model.num_timesteps} steps ({r.phase}): {reason}; "
+            f"training {run} failed at {b.steps(r)} steps ({r.phase}): {reason}; "
             f"run.json says so; continue with marl-ems train --resume {run}"
         ) from e
-    bundle = finish(r, "complete")
+    bundle = b.finish(r, "complete")
     assert bundle is not None
     return bundle
 
