@@ -145,7 +145,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.resume:
         backend = _run_backend(args.resume, args.backend)
     if backend == "rllib":
-        from marl_ems.rllib_train import train_rllib as train  # noqa: F811 - same signature
+        from marl_ems.rllib_train import HASH_SEED  # noqa: F811
+        from marl_ems.rllib_train import train_rllib as train
+
+        if os.environ.get("PYTHONHASHSEED") != HASH_SEED:
+            # RLlib iterates sets of module ids, whose order follows the string hash seed: with
+            # several policies, one training seed gives the same weights only under one hash
+            # seed. Start over in a process that has it (this process has run nothing yet).
+            env = {**os.environ, "PYTHONHASHSEED": HASH_SEED}
+            argv = [sys.executable, "-m", "marl_ems.cli", *sys.argv[1:]]
+            os.execve(sys.executable, argv, env)
 
         train = functools.partial(train, address=args.address)
     if args.resume:

@@ -62,6 +62,10 @@ from marl_ems.training import (
 from marl_ems.versions import command_line, provenance
 
 CKPT_STATE = "marl_ems_state.json"  # the project's part of an RLlib checkpoint
+# The string hash seed of a run's processes: RLlib iterates sets of module ids, so with several
+# policies the weights of one seed depend on it (marl-ems train re-executes itself with it; the
+# env runners get it through Ray's runtime env).
+HASH_SEED = "0"
 
 # SB3 MlpPolicy names of the RLModule's parameters (the bundle's layout)
 _SB3_NAMES = (
@@ -721,7 +725,8 @@ def _init_ray(address: str | None, num_env_runners: int) -> bool:
     if ray.is_initialized():
         return False
     kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
-                              "configure_logging": False}  # fmt: skip
+                              "configure_logging": False,
+                              "runtime_env": {"env_vars": {"PYTHONHASHSEED": HASH_SEED}}}  # fmt: skip
     if address:
         kwargs["address"] = address
     else:
@@ -793,6 +798,12 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
             )
         },
     }
+    meta["seeds"]["python_hash_seed"] = os.environ.get("PYTHONHASHSEED", "random")
+    if len(set(mapping.values())) > 1 and os.environ.get("PYTHONHASHSEED") != HASH_SEED:
+        from marl_ems.errors import warn
+
+        warn(f"PYTHONHASHSEED is not {HASH_SEED}: with several policies RLlib's results then "
+             "depend on the hash seed too (marl-ems train sets it)")  # fmt: skip
     meta["resume_exact"] = False
     meta["resume_note"] = RESUME_NOTE.replace("the trainer's torch/numpy/python RNGs, ", "") + (
         "; with --backend rllib: RLlib's checkpoint (modules, optimizer, counters); the env "

@@ -161,8 +161,10 @@ SMALL = [
 ]  # fmt: skip
 
 
-def _cli(*args: str, **kw) -> subprocess.CompletedProcess:
+def _cli(*args: str, hash_seed: str | None = None, **kw) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
+    if hash_seed is not None:
+        env["PYTHONHASHSEED"] = hash_seed
     return subprocess.run([sys.executable, "-m", "marl_ems.cli", *args], capture_output=True,
                           text=True, env=env, cwd=REPO, timeout=600, **kw)  # fmt: skip
 
@@ -182,6 +184,7 @@ def test_run_folder_like_the_sb3_path(trained):
     assert meta["policy_mapping"] == {"cav_0": "cav"}
     assert meta["seeds"]["rllib_seed"] == 0 and meta["resume_exact"] is False
     assert meta["seeds"]["env_runners"] == {"1": 1}  # seed + env runner index
+    assert meta["seeds"]["python_hash_seed"] == "0"  # marl-ems train re-executed itself
     assert sum(meta["ray"]["env_runner_nodes"].values()) == 1
     rows = (trained / "progress.csv").read_text().splitlines()
     assert len(rows) == 1 + 4  # a header and 4 iterations of 256 steps
@@ -357,14 +360,16 @@ def test_joint_training_of_cav_and_signal_policies(tmp_path):
 
 
 def test_same_seed_same_weights_with_both_kinds(tmp_path):
-    """Two runs with one seed, in separate processes (one env runner each): bit-identical cav
-    and tls weights."""
+    """Two runs with one seed, in separate processes (one env runner each) started with
+    different string hash seeds (RLlib iterates sets of module ids; marl-ems train fixes the
+    hash seed): bit-identical cav and tls weights."""
     from marl_ems.policy import load_bundle
 
     args = ["--scenario", "paper_1x1_signals", "--total-steps", "768", "--set", "ppo.n_steps=256",
             "--set", "ppo.batch_size=128", "--set", "ppo.n_epochs=2", "--set", "eval_every=0"]  # fmt: skip
-    for name in ("a", "b"):
-        p = _cli("train", "--backend", "rllib", "--out", str(tmp_path / name), *args)
+    for name, hash_seed in (("a", "1"), ("b", "2")):
+        p = _cli("train", "--backend", "rllib", "--out", str(tmp_path / name), *args,
+                 hash_seed=hash_seed)  # fmt: skip
         assert p.returncode == 0, p.stderr[-3000:]
     for bundle in ("policy", "policy_tls"):
         pa, _ = load_bundle(tmp_path / "a" / bundle)
