@@ -146,19 +146,22 @@ def validate_controllers(names: Sequence[str]) -> list[str]:
 def parse_grid(
     cfg: ScenarioConfig, grid: str | Sequence[tuple[float, float]]
 ) -> list[tuple[float, float]]:
-    """``"default"`` (the scenario's evaluation.grid), ``"held_out"``, or 'x_a,d;x_a,d;...'."""
+    """``"default"`` (the scenario's evaluation.grid), ``"held_out"``, or 'x_a,d;x_a,d;...',
+    whose items may also be ``default`` or ``held_out`` ('held_out;1,61': those and one more)."""
     if isinstance(grid, str):
-        if grid == "default":
-            pairs = list(cfg.evaluation.grid)
-        elif grid == "held_out":
-            pairs = list(cfg.evaluation.held_out)
-        else:
-            try:
-                pairs = [
-                    tuple(float(v) for v in item.split(",")) for item in grid.split(";") if item
-                ]
-            except ValueError:
-                raise ValueError(f"grid '{grid}': write 'default' or 'x_a,d;x_a,d'") from None
+        named = {"default": cfg.evaluation.grid, "held_out": cfg.evaluation.held_out}
+        pairs = []
+        try:
+            for item in (i.strip() for i in grid.split(";")):
+                if item in named:
+                    pairs += list(named[item])
+                elif item:
+                    pairs.append(tuple(float(v) for v in item.split(",")))
+        except ValueError:
+            raise ValueError(
+                f"grid '{grid}': write default, held_out or 'x_a,d;x_a,d' (items may be "
+                "default or held_out)"
+            ) from None
     else:
         pairs = [tuple(map(float, p)) for p in grid]
     if not pairs:

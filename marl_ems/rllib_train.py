@@ -992,7 +992,7 @@ def evaluate_held_out(r: _RllibRun, on_eval: Callable[[dict[str, Any]], None] | 
     bundles = {kind: f"rl:{folder if kind == 'cav' else folder.with_name(f'{folder.name}_{kind}')}"
                for kind in r.policies}  # fmt: skip
     name, signals = held_out_pair(r.tcfg, r.scfg, bundles)
-    path = evaluate(r.scfg, [name], grid="held_out", seeds=r.tcfg.eval_seeds,
+    path = evaluate(r.scfg, [name], grid=r.tcfg.eval_grid, seeds=r.tcfg.eval_seeds,
                     workers=r.tcfg.eval_workers, out=r.path / "evals" / f"step_{r.steps:012d}",
                     progress=False, signal_controllers=signals)  # fmt: skip
     rl = _held_out_means(path, name)

@@ -119,6 +119,9 @@ class TrainConfig:
     keep_checkpoints: int = field(default=2, metadata=_rng(1, 100))
     eval_every: int = field(default=50_000, metadata=_rng(0, 10**10))  # 0: no periodic eval
     eval_seeds: int = field(default=2, metadata=_rng(1, 100))
+    # the settings of the held-out evaluations that pick best/ (an evaluate --grid: held_out,
+    # default, 'x_a,d;...', items may be held_out or default: 'held_out;1,61')
+    eval_grid: str = "held_out"
     eval_workers: int = field(default=2, metadata=_rng(1, 64))
     ppo: PPOConfig = field(default_factory=PPOConfig)
     # A policy bundle whose weights start the training (same architecture), e.g. a single-CAV
@@ -164,6 +167,13 @@ def load_train_config(
     from marl_ems.frozen import check_frozen
 
     check_frozen(cfg.frozen)
+    from marl_ems.config import ConfigError
+    from marl_ems.evaluate import parse_grid
+
+    try:
+        parse_grid(load_scenario(cfg.scenario, cfg.scenario_overrides or None), cfg.eval_grid)
+    except (ValueError, ConfigError) as e:
+        raise ConfigError(f"eval_grid: {e}") from None
     return cfg
 
 
@@ -1120,14 +1130,14 @@ def _references(scfg, tcfg: TrainConfig, run: Path) -> dict[str, dict[str, float
         # a frozen signal kind: under its controller
         plan = tcfg.frozen.get("tls", "fixed")
         signals = [plan] if tcfg.selection != "signals" else sorted({plan, "fixed", "preempt"})
-        path = evaluate(scfg, ["shockwave"], grid="held_out", seeds=tcfg.eval_seeds,
+        path = evaluate(scfg, ["shockwave"], grid=tcfg.eval_grid, seeds=tcfg.eval_seeds,
                         workers=tcfg.eval_workers, out=run / "evals" / "references",
                         progress=False, signal_controllers=signals)  # fmt: skip
         refs = {sc: _held_out_means(path, "shockwave", sc) for sc in signals}
         return {"shockwave": refs[plan], **{k: v for k, v in refs.items() if k != plan}}
     names = ["shockwave"] if tcfg.selection == "paper" else ["shockwave", "idle"]
     folder = "shockwave" if tcfg.selection == "paper" else "references"
-    path = evaluate(scfg, names, grid="held_out", seeds=tcfg.eval_seeds,
+    path = evaluate(scfg, names, grid=tcfg.eval_grid, seeds=tcfg.eval_seeds,
                     workers=tcfg.eval_workers, out=run / "evals" / folder, progress=False)  # fmt: skip
     return {c: _held_out_means(path, c) for c in names}
 
@@ -1149,7 +1159,7 @@ def _evaluate_now(model, tcfg: TrainConfig, scfg, run: Path, wall: float) -> dic
     name = f"rl:{bundle}"
     out = run / "evals" / f"step_{model.num_timesteps:012d}"
     _, signals = held_out_pair(tcfg, scfg, {"cav": name})
-    path = evaluate(scfg, [name], grid="held_out", seeds=tcfg.eval_seeds,
+    path = evaluate(scfg, [name], grid=tcfg.eval_grid, seeds=tcfg.eval_seeds,
                     workers=tcfg.eval_workers, out=out, progress=False,
                     signal_controllers=signals)  # fmt: skip
     return _held_out_means(path, name)

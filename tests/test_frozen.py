@@ -78,3 +78,17 @@ def test_frozen_signals_act_as_their_controller_in_evaluate():
     ]
     assert sum(v is not None for v in ev_frozen) > 20  # the EMS vehicle was there to compare
     assert math.isfinite(summary["T_ev"])  # and it got through
+
+
+def test_eval_grid_expands_named_items_and_is_checked():
+    from marl_ems.config import load_scenario
+    from marl_ems.evaluate import parse_grid
+
+    cfg = load_scenario("paper_1x2_signals")
+    held = [tuple(p) for p in cfg.evaluation.held_out]
+    assert parse_grid(cfg, "held_out;1,61") == [*held, (1.0, 61.0)]
+    assert parse_grid(cfg, "1,61;held_out") == [(1.0, 61.0), *held]
+    tcfg = load_train_config("train/configs/paper_1x2_signals.yaml")
+    assert len(parse_grid(cfg, tcfg.eval_grid)) == len(held) + 6
+    with pytest.raises(ConfigError, match="eval_grid"):
+        load_train_config(None, {"scenario": "paper_1x2_signals", "eval_grid": "held_out;1,x"})

@@ -24,6 +24,11 @@ eval_every: 50000            # held-out settings: the pair (cav + tls) vs shockw
 selection: signals           # best/: EMS time, cross-street delay no worse than under preemption
 selection_ems_tolerance: 0.01
 eval_seeds: 3
+# The held-out settings plus six where the EMS vehicle arrives after the green (d 53.5-61 m,
+# the report's late grid): on the held-out ones alone preemption never fires and no signal can
+# change the EMS time, so selection rewarded cross-street delay only (the shipped policies were
+# selected before this line: see train/policies/paper_1x2_signals_*.notes.md).
+eval_grid: "held_out;1,61;16,61;40,61;-179.8,61;1,53.5;40,53.5"
 eval_workers: 2
 ppo:
   n_steps: 1024
