@@ -182,8 +182,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     try:
         bundle = train(tcfg, args.out)
     except KeyboardInterrupt:
-        print(f"interrupted: checkpoint saved in {args.out}/checkpoints; resume with "
-              f"marl-ems train --resume {args.out}", file=sys.stderr)  # fmt: skip
+        from pathlib import Path
+
+        saved = any((Path(args.out) / "checkpoints").glob("*"))
+        where = (f"checkpoint saved in {args.out}/checkpoints" if saved
+                 else "before the first checkpoint (--resume starts it over)")  # fmt: skip
+        print(f"interrupted: {where}; resume with marl-ems train --resume {args.out}",
+              file=sys.stderr)  # fmt: skip
         return 130
     print(f"policy bundle: {bundle}")
     return 0

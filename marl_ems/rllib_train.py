@@ -893,10 +893,6 @@ def train_iteration(r: _RllibRun) -> None:
     t = time.perf_counter()
     with _sigint_deferred():
         result = r.algo.train()
-    if os.environ.get("MARL_EMS_DUMP_RESULT"):
-        Path(os.environ["MARL_EMS_DUMP_RESULT"]).write_text(
-            json.dumps({k: v for k, v in result.items() if k != "config"}, indent=1, default=str)
-        )
     dt = time.perf_counter() - t
     r.iteration += 1
     before = r.steps

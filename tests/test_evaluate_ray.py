@@ -14,6 +14,7 @@ import time
 import numpy as np
 import pytest
 from conftest import ROOT
+from sweeps import assert_interrupted_sweep
 
 if os.environ.get("CI"):
     import ray  # CI installs the [ray] extra: these tests must run there, not skip
@@ -137,14 +138,7 @@ def test_ctrl_c_keeps_the_rows_and_cancels_the_tasks(tmp_path):
     os.killpg(p.pid, signal.SIGINT)
     p.communicate(timeout=60)
     err = log.read_text()
-    assert p.returncode == 130, err
-    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
-    line = [ln for ln in err.splitlines() if ln.startswith("marl-ems: interrupted: ")]
-    assert line and "run the same command again to resume" in line[0], err
-    kept = int(line[0].split("interrupted: ")[1].split()[0])
-    m = json.loads((tmp_path / "paper_1x1" / "manifest.json").read_text())
-    assert m["status"] == "incomplete" and m["rows_done"] == kept == len(read_rows(csv_path))
-    assert 0 < kept < 800
+    assert_interrupted_sweep(p.returncode, err, tmp_path / "paper_1x1", 800)
     end = time.monotonic() + 15  # its session: raylet, gcs, workers (with their SUMOs) gone
     while left := [ln for ln in subprocess.run(["ps", "-o", "pid=,comm=", "-s", str(p.pid)],
                    capture_output=True, text=True).stdout.splitlines() if ln.strip()]:  # fmt: skip

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 from conftest import ROOT
 from proctable import alive, descendants
+from sweeps import assert_interrupted_sweep
 
 from marl_ems.errors import MarlEmsWarning
 from marl_ems.evaluate import ResultsError, evaluate, read_rows
@@ -123,14 +124,7 @@ def test_ctrl_c_keeps_the_rows_and_says_so(tmp_path):
     os.killpg(p.pid, signal.SIGINT)  # what a terminal's Ctrl-C sends: the whole group
     p.communicate(timeout=60)
     err = log.read_text()
-    assert p.returncode == 130, err
-    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
-    line = [ln for ln in err.splitlines() if ln.startswith("marl-ems: interrupted: ")]
-    assert line and "run the same command again to resume" in line[0], err
-    kept = int(line[0].split("interrupted: ")[1].split()[0])
-    m = json.loads((tmp_path / "paper_1x2" / "manifest.json").read_text())
-    assert m["status"] == "incomplete" and m["rows_done"] == kept == len(read_rows(csv_path))
-    assert 0 < kept < 800
+    assert_interrupted_sweep(p.returncode, err, tmp_path / "paper_1x2", 800)
     wait_for(lambda: not any(alive(c) for c in left), 10, f"processes {left} to end")
 
 
