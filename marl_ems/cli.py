@@ -163,7 +163,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         except RunComplete as e:
             print(f"marl-ems: {e}; its policy bundle: {e.run / 'policy'}")
             return 0
-        print(f"policy bundle: {bundle}")
+        _print_bundles(bundle)
         return 0
     if not args.out:
         raise ValueError("--out runs/NAME is required (or --resume runs/NAME)")
@@ -190,8 +190,19 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(f"interrupted: {where}; resume with marl-ems train --resume {args.out}",
               file=sys.stderr)  # fmt: skip
         return 130
-    print(f"policy bundle: {bundle}")
+    _print_bundles(bundle)
     return 0
+
+
+def _print_bundles(bundle) -> None:
+    """The run's bundle and its other kinds' beside it (policy_tls/ next to policy/)."""
+    from pathlib import Path
+
+    bundle = Path(bundle)
+    print(f"policy bundle: {bundle}")
+    for other in sorted(bundle.parent.glob(f"{bundle.name}_*")):
+        if (other / "SHA256SUMS").exists():
+            print(f"policy bundle ({other.name[len(bundle.name) + 1 :]}): {other}")
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
@@ -343,8 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default fixed); every controller runs with each")  # fmt: skip
     e.set_defaults(func=cmd_evaluate)
 
-    t = sub.add_parser("train", help="shared-policy PPO over the CAV slots")
-    t.add_argument("--scenario", default=None, help="paper_1x1 | paper_1x2 (default: the config's)")
+    t = sub.add_parser("train", help="shared-policy PPO, one policy per agent kind (cav, tls)")
+    t.add_argument("--scenario", default=None,
+                   help="a scenario name or YAML (default: the config's)")  # fmt: skip
     t.add_argument(
         "--config", default=None, help="training YAML (default train/configs/SCENARIO.yaml)"
     )
@@ -356,7 +368,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--resume", default=None, metavar="RUN", help="continue runs/NAME from its last checkpoint"
     )
     t.add_argument("--backend", choices=("sb3", "rllib"), default="sb3",
-                   help="sb3: the project's rollout workers and SB3's PPO update; rllib: RLlib "
+                   help="sb3: the project's rollout workers and SB3's PPO update (one per kind); rllib: RLlib "
                    "PPO (new API stack) with policy mapping by agent kind (the [ray] extra)")  # fmt: skip
     t.add_argument("--address", default=None,
                    help="with --backend rllib: Ray cluster (auto | HOST:PORT); default: local")  # fmt: skip

@@ -118,3 +118,20 @@ def make_training_env(env_kwargs: dict[str, Any]):
     frozen = kwargs.pop("frozen", None) or {}
     env = EmsCorridorEnv(**kwargs)
     return FrozenKinds(env, frozen) if frozen else env
+
+
+def bundle_layout(scfg: Any, kind: str) -> tuple[tuple[list[str], Any, Any] | None, str | None]:
+    """(observation override, action text) of a kind's bundle (export_bundle's arguments):
+    none for the CAVs (the scenario's CAV observation); the signal observation and a
+    categorical over keep/advance for ``tls``."""
+    if kind == "cav":
+        return None, None
+    from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+
+    env = EmsCorridorEnv(scfg)  # built, not started: spaces only
+    agent = next(a for a in env.possible_agents if a.startswith(KINDS[kind]))
+    space = env.observation_space(agent)
+    features = list(env.signal_observation_features)
+    n = env.action_space(agent).n
+    action = f"argmax of a categorical over Discrete({n}) (signals: 0 keep, 1 advance)"
+    return (features, space.low, space.high), action

@@ -959,22 +959,11 @@ def export_policies(r: _RllibRun, folder: Path, facts: dict[str, Any] | None = N
 def _policy_kind(scfg: ScenarioConfig, pid: str, mapping: dict[str, str]):
     """(kind, observation override, action text) of a policy's bundle: ``cav`` (the scenario's
     CAV observation) or ``tls`` (the signal observation, a categorical over keep/advance)."""
-    from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+    from marl_ems.frozen import bundle_layout
 
     agents = sorted(a for a, p in mapping.items() if p == pid)
-    if all(a.startswith("cav_") for a in agents):
-        return "cav", None, None
-    env = EmsCorridorEnv(scfg)
-    space = env.observation_space(agents[0])
-    features = list(getattr(env, "signal_observation_features", [])) if agents[0].startswith(
-        "tls_") else [f"x{i}" for i in range(space.shape[0])]  # fmt: skip
-    n = env.action_space(agents[0]).n
-    action = f"argmax of a categorical over Discrete({n}) (signals: 0 keep, 1 advance)"
-    return (
-        ("tls" if agents[0].startswith("tls_") else pid),
-        (features, space.low, space.high),
-        action,
-    )
+    kind = "cav" if all(a.startswith("cav_") for a in agents) else "tls"
+    return (kind, *bundle_layout(scfg, kind))
 
 
 def evaluate_held_out(r: _RllibRun, on_eval: Callable[[dict[str, Any]], None] | None) -> None:

@@ -7,7 +7,10 @@ rollout of ``n_steps`` on its own, and sends it back in one message: one round t
 instead of one per step. This is the rollout-worker design of RLlib; the PPO update itself stays
 stable-baselines3's (its ``PPO.train()``, called by ``marl_ems.training``).
 
-Every worker runs one env (all CAV slots, one row each, one shared policy) and is seeded
+Every worker runs one env: every learning agent one row, grouped by kind (``cav`` slots, then
+``tls`` signals when the scenario has signal agents), each kind's rows sampled by its own shared
+policy (a diagonal Gaussian for CAVs, a categorical for signals), so that the trainer updates
+one PPO per kind. A worker is seeded
 explicitly: env seed ``seed * 1000 + i`` (its env then draws a distinct SUMO ``--seed`` per
 episode) and action-noise seed ``[seed, i]``. Workers ignore Ctrl-C (the trainer handles it
 and closes them) and report errors as text (libsumo exceptions do not pickle).
@@ -34,7 +37,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from marl_ems.worker_loop import Rollout, WorkerError, _worker
 
-__all__ = ["Rollout", "RolloutWorkers", "WorkerError", "death_message"]
+__all__ = ["Rollout", "RolloutWorkers", "SpacesVecEnv", "WorkerError", "death_message"]
 
 # How long close() waits for workers to finish an uncollected rollout and say goodbye when no
 # rollout_timeout_s is set; then they are killed (the rollout is thrown away anyway).
@@ -59,7 +62,47 @@ def death_message(i: int, proc: mp.process.BaseProcess) -> str:
     return f"rollout worker {i} (pid {proc.pid}) {how}"
 
 
-class RolloutWorkers(VecEnv):
+class SpacesVecEnv(VecEnv):
+    """Only what SB3's PPO reads of an env when it is built (spaces, the number of rows):
+    stepping is the rollout workers' (start/finish), never SB3's."""
+
+    def __init__(self, num_envs: int, obs_space: Any, act_space: Any, obs_dim: int) -> None:
+        self.obs_dim = obs_dim
+        super().__init__(num_envs, obs_space, act_space)
+
+    def reset(self):
+        return np.zeros((self.num_envs, self.obs_dim), dtype=np.float32)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        raise NotImplementedError("RolloutWorkers collect whole rollouts: start()/finish()")
+
+    def step_wait(self):
+        raise NotImplementedError("RolloutWorkers collect whole rollouts: start()/finish()")
+
+    def close(self) -> None:
+        pass
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        if attr_name == "render_mode":
+            return [None] * len(list(self._get_indices(indices)))
+        raise AttributeError(attr_name)
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        raise NotImplementedError
+
+    def env_method(
+        self, method_name: str, *args, indices: VecEnvIndices = None, **kwargs
+    ) -> list[Any]:
+        raise NotImplementedError
+
+    def env_is_wrapped(self, wrapper_class, indices: VecEnvIndices = None) -> list[bool]:
+        return [False] * len(list(self._get_indices(indices)))
+
+    def seed(self, seed: int | None = None):
+        return [None] * self.num_envs  # seeded at construction, per worker
+
+
+class RolloutWorkers(SpacesVecEnv):
     """``num_workers`` processes x CAV slots. Looks like a VecEnv to SB3 (spaces, num_envs) but
     is driven by ``start(params, n_steps)`` and ``finish()``; per-step stepping is deliberately
     absent."""
@@ -102,11 +145,15 @@ class RolloutWorkers(VecEnv):
         except BaseException:
             self.close()
             raise
-        n, obs_dim, obs_space, act_space = first[0]
+        # kind -> (agents, obs_dim, observation space, action space); the first kind (cav
+        # when it learns) is the VecEnv's own face, every kind has a view()
+        self.kinds: dict[str, tuple[list[str], int, Any, Any]] = first[0]
+        self.primary = next(iter(self.kinds))
+        agents, obs_dim, obs_space, act_space = self.kinds[self.primary]
         self.num_workers = num_workers
-        self.agents_per_worker = n
+        self.agents_per_worker = len(agents)
         self.obs_dim = obs_dim
-        super().__init__(num_workers * n, obs_space, act_space)
+        super().__init__(num_workers * len(agents), obs_space, act_space, obs_dim)
 
     def _deadline_from_now(self) -> float | None:
         t = self.rollout_timeout_s
@@ -131,9 +178,20 @@ class RolloutWorkers(VecEnv):
             raise WorkerError(f"rollout worker {i} (pid {self._procs[i].pid}): {payload}")
         return payload
 
-    def start(self, params: dict[str, np.ndarray], n_steps: int) -> None:
-        """Send every worker the policy and let it collect ``n_steps`` while the caller goes
-        on (e.g. with the update); ``finish()`` waits for the rollouts."""
+    def view(self, kind: str) -> SpacesVecEnv:
+        """A VecEnv of one kind's spaces and rows (all workers), for its SB3 model."""
+        agents, obs_dim, obs_space, act_space = self.kinds[kind]
+        return SpacesVecEnv(self.num_workers * len(agents), obs_space, act_space, obs_dim)
+
+    def start(self, params: dict[str, Any], n_steps: int) -> None:
+        """Send every worker the policies (kind -> weights; a single kind's weights alone
+        also do) and let it collect ``n_steps`` while the caller goes on (e.g. with the
+        update); ``finish()`` or ``finish_kinds()`` waits for the rollouts."""
+        if not all(isinstance(v, dict) for v in params.values()):
+            params = {self.primary: params}
+        if set(params) != set(self.kinds):
+            raise ValueError(f"policies for {sorted(params)}; the workers' kinds: "
+                             f"{sorted(self.kinds)}")  # fmt: skip
         if self._in_flight:
             raise RuntimeError("a rollout is already being collected: finish() it first")
         if self._closed:
@@ -151,21 +209,18 @@ class RolloutWorkers(VecEnv):
         """A rollout has been started and not yet finished."""
         return self._in_flight
 
-    def finish(self) -> list[Rollout]:
+    def finish_kinds(self) -> list[dict[str, Rollout]]:
+        """Each worker's rollouts, kind -> Rollout."""
         if not self._in_flight:
             raise RuntimeError("no rollout is being collected: start() one first")
         self._in_flight = False
         return [self._recv(i) for i in range(len(self._conns))]
 
-    # --- the VecEnv surface SB3 touches at set-up ---------------------------------------
-    def reset(self):
-        return np.zeros((self.num_envs, self.obs_dim), dtype=np.float32)
-
-    def step_async(self, actions: np.ndarray) -> None:
-        raise NotImplementedError("RolloutWorkers collect whole rollouts: start()/finish()")
-
-    def step_wait(self):
-        raise NotImplementedError("RolloutWorkers collect whole rollouts: start()/finish()")
+    def finish(self) -> list[Rollout]:
+        """Each worker's rollout of the one kind the workers run (see finish_kinds)."""
+        if len(self.kinds) > 1 and self._in_flight:
+            raise RuntimeError(f"the workers run {sorted(self.kinds)}: use finish_kinds()")
+        return [r[self.primary] for r in self.finish_kinds()]
 
     def close(self) -> None:
         """Ask every worker to close its env (an uncollected rollout is taken and dropped
@@ -208,25 +263,6 @@ class RolloutWorkers(VecEnv):
             p.join(timeout=5)
         for c in self._conns:
             c.close()
-
-    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        if attr_name == "render_mode":
-            return [None] * len(list(self._get_indices(indices)))
-        raise AttributeError(attr_name)
-
-    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        raise NotImplementedError
-
-    def env_method(
-        self, method_name: str, *args, indices: VecEnvIndices = None, **kwargs
-    ) -> list[Any]:
-        raise NotImplementedError
-
-    def env_is_wrapped(self, wrapper_class, indices: VecEnvIndices = None) -> list[bool]:
-        return [False] * len(list(self._get_indices(indices)))
-
-    def seed(self, seed: int | None = None):
-        return [None] * self.num_envs  # seeded at construction, per worker
 
     def __del__(self) -> None:
         with contextlib.suppress(Exception):

@@ -1,8 +1,11 @@
-"""Shared-policy PPO (stable-baselines3) over the CAV slots, with rollout workers.
+"""Shared-policy PPO (stable-baselines3) per agent kind, with rollout workers.
 
-One policy serves every CAV slot of every simulation. Rollouts come from ``RolloutWorkers``
-(one SUMO per process, each running a numpy copy of the current policy, one message per
-rollout); the update is stable-baselines3's PPO ``train()`` unchanged. A run folder holds:
+One policy serves every agent of a kind (every CAV slot; with signal agents, every signal) of
+every simulation. Rollouts come from ``RolloutWorkers`` (one SUMO per process, each running a
+numpy copy of the current policies, one message per rollout); the update is
+stable-baselines3's PPO ``train()`` unchanged, once per learning kind (``frozen`` holds a kind
+fixed under a controller). A signal's samples between its decision steps carry no decision and
+get no advantage. A run folder holds:
 
 * ``run.json``: resolved training and scenario config, seeds, versions, git commit, command,
   status, resumes;
@@ -10,7 +13,8 @@ rollout); the update is stable-baselines3's PPO ``train()`` unchanged. A run fol
   travel times, throughput, collisions); ``tb/``: the same for TensorBoard;
 * ``evals.csv``: periodic evaluation on the scenario's held-out settings next to the shockwave
   controller; ``best/``: the best policy so far by that evaluation;
-* ``checkpoints/``: the last two checkpoints (atomic); ``policy/``: the final bundle.
+* ``checkpoints/``: the last two checkpoints (atomic); ``policy/``: the final bundle (the
+  CAVs'; another kind's beside it as ``policy_<kind>/``, e.g. ``policy_tls/``, as ``best_tls/``).
 """
 
 from __future__ import annotations
@@ -74,7 +78,7 @@ class PPOConfig:
     # updated, so every rollout after the first is one update old when it is trained on
     # (PPO's ratio and clipping are then taken against the policy that acted). Keeps both
     # cores busy during the update, but changes the algorithm and learned worse on paper_1x2
-    # (README, Speed), so off by default (the shipped policies ran without it).
+    # (docs/lab-notes/speed.md), so off by default (the shipped policies ran without it).
     overlap_update: bool = False
 
 
@@ -178,19 +182,12 @@ def load_train_config(
 
 
 def check_sb3_kinds(tcfg: TrainConfig, scfg) -> None:
-    """The SB3 path trains one Box-action kind (the CAVs): signal agents must be frozen."""
+    """Some kind must learn: frozen.tls on a scenario without signal agents means nothing."""
     from marl_ems.config import ConfigError
 
-    if scfg.signals.agents and "tls" not in tcfg.frozen:
-        raise ConfigError(
-            f"scenario '{scfg.name}' has signal agents (tls_*, Discrete actions), which the SB3 "
-            "path does not train: train them with --backend rllib (a policy per kind), or hold "
-            "them fixed: --set frozen.tls=preempt (fixed, max_pressure, rl:PATH)"
-        )
-    if "cav" in tcfg.frozen:
-        raise ConfigError(
-            "frozen.cav: the SB3 path trains the CAVs; freeze them with --backend rllib"
-        )
+    if "tls" in tcfg.frozen and not scfg.signals.agents:
+        raise ConfigError(f"frozen.tls: scenario '{scfg.name}' has no signal agents "
+                          "(signals.agents: false)")  # fmt: skip
 
 
 def _with_scenario_overrides(tcfg: TrainConfig, scenario_keys: dict[str, Any]) -> TrainConfig:
@@ -263,7 +260,14 @@ class RunningReturnNorm:
         self.ret = np.array(s["ret"], dtype=np.float64)
 
 
-def make_model(tcfg: TrainConfig, workers):
+def masks_inactive(tcfg: TrainConfig, kind: str) -> bool:
+    """Whether a kind's samples without a decision get no advantage: a CAV slot's by
+    ``ppo.mask_inactive``; a signal's always (its action is read at decision steps only)."""
+    return tcfg.ppo.mask_inactive if kind == "cav" else True
+
+
+def make_model(tcfg: TrainConfig, workers, kind: str = "cav"):
+    """SB3's PPO for one agent kind over ``workers`` (its spaces and rows)."""
     import torch
     from stable_baselines3 import PPO
 
@@ -280,7 +284,7 @@ def make_model(tcfg: TrainConfig, workers):
         learning_rate=p.learning_rate,
         gamma=p.gamma,
         gae_lambda=p.gae_lambda,
-        normalize_advantage=not p.mask_inactive,  # masked: normalized in collect() instead
+        normalize_advantage=not masks_inactive(tcfg, kind),  # masked: normalized in collect()
         clip_range=p.clip_range,
         ent_coef=p.ent_coef,
         target_kl=p.target_kl or None,
@@ -343,21 +347,54 @@ def policy_params(model) -> dict[str, np.ndarray]:
 
 
 def collect(
-    model, workers, norm: RunningReturnNorm | None, mask_inactive: bool = False
+    model,
+    workers,
+    norm: RunningReturnNorm | None,
+    mask_inactive: bool = False,
+    others: dict[str, tuple[Any, RunningReturnNorm | None]] | None = None,
 ) -> tuple[list[dict[str, Any]], float, dict[str, float]]:
-    """Fill the model's rollout buffer from the workers and compute advantages (with
-    ``mask_inactive``, normalized here over the active samples, empty slots' set to 0).
-    Takes the rollout the workers are collecting (``ppo.overlap_update``: started, with the
-    policy of then, during the previous update), else sends them the current policy first.
-    Returns the finished episodes, the seconds it took, and where the workers' time went
-    (means over workers, s: the whole rollout, SUMO's own steps, episode resets)."""
-    import torch
-    from stable_baselines3.common.utils import obs_as_tensor
-
+    """Fill the models' rollout buffers from the workers and compute advantages (with
+    ``mask_inactive``, normalized here over the active samples, empty slots' set to 0):
+    ``model`` is the workers' first kind's (``workers.primary``), ``others`` kind -> (model,
+    reward normalization) the other kinds' (signals: their samples without a decision are
+    masked). Takes the rollout the workers are collecting (``ppo.overlap_update``: started,
+    with the policy of then, during the previous update), else sends them the current
+    policies first. Returns the finished episodes (with ``r_<kind>``, each other kind's
+    episode reward), the seconds it took, and where the workers' time went (means over
+    workers, s: the whole rollout, SUMO's own steps, episode resets)."""
+    others = others or {}
     t = time.perf_counter()
     if not workers.in_flight:
-        workers.start(policy_params(model), model.n_steps)
-    rolls = workers.finish()
+        workers.start(all_params(workers, model, others), model.n_steps)
+    rolls = workers.finish_kinds()
+    mine = [r[workers.primary] for r in rolls]
+    _fill_buffer(model, mine, norm, mask_inactive)
+    episodes = [e for r in mine for e in r.episodes]
+    for kind, (m, nrm) in others.items():
+        theirs = [r[kind] for r in rolls]
+        _fill_buffer(m, theirs, nrm, True)
+        # a worker's episodes end together for every kind, in the same order
+        for e, o in zip(episodes, [e for r in theirs for e in r.episodes], strict=True):
+            e[f"r_{kind}"] = o["r"]
+    timing = {
+        k: float(np.mean([getattr(r, k) for r in mine])) for k in ("worker_s", "sumo_s", "reset_s")
+    }
+    return episodes, time.perf_counter() - t, timing
+
+
+def all_params(workers, model, others: dict[str, tuple[Any, Any]]) -> dict[str, Any]:
+    """What the workers run: the one kind's weights alone, else kind -> weights."""
+    if not others:
+        return policy_params(model)
+    return {workers.primary: policy_params(model),
+            **{k: policy_params(m) for k, (m, _) in others.items()}}  # fmt: skip
+
+
+def _fill_buffer(model, rolls: list[Any], norm: RunningReturnNorm | None,
+                 mask_inactive: bool) -> None:  # fmt: skip
+    """One kind's rollouts (one per worker) into its model's buffer, with GAE advantages."""
+    import torch
+    from stable_baselines3.common.utils import obs_as_tensor
 
     def cat(name: str) -> np.ndarray:
         return np.concatenate([getattr(r, name) for r in rolls], axis=1)
@@ -393,12 +430,7 @@ def collect(
         if on.size > 1:
             adv[active] = (on - on.mean()) / (on.std() + 1e-8)
         adv[~active] = 0.0
-    model.num_timesteps += model.n_steps * workers.num_envs
-    episodes = [e for r in rolls for e in r.episodes]
-    timing = {
-        k: float(np.mean([getattr(r, k) for r in rolls])) for k in ("worker_s", "sumo_s", "reset_s")
-    }
-    return episodes, time.perf_counter() - t, timing
+    model.num_timesteps += model.n_steps * model.n_envs
 
 
 # --- checkpoints -------------------------------------------------------------------------
@@ -425,23 +457,36 @@ def _set_rng_states(s: dict[str, Any]) -> None:
     random.setstate((py[0], tuple(py[1]), py[2]))
 
 
-def save_checkpoint(run: Path, model, norm, extra: dict[str, Any], keep: int) -> Path:
-    """``checkpoints/ckpt_<steps>.pt`` and its ``.sha256`` beside it, each written atomically
-    (the checksum last, so a checkpoint without one was cut short)."""
-    import torch
-
-    folder = run / "checkpoints"
-    folder.mkdir(parents=True, exist_ok=True)
-    state = {
-        "format": CHECKPOINT_FORMAT,
+def _learner_state(model, norm) -> dict[str, Any]:
+    return {
         "num_timesteps": int(model.num_timesteps),
         "policy": model.policy.state_dict(),
         "optimizer": model.policy.optimizer.state_dict(),
         "reward_norm": norm.state() if norm is not None else None,
+    }
+
+
+def save_checkpoint(run: Path, model, norm, extra: dict[str, Any], keep: int,
+                    others: dict[str, tuple[Any, Any]] | None = None) -> Path:  # fmt: skip
+    """``checkpoints/ckpt_<steps>.pt`` and its ``.sha256`` beside it, each written atomically
+    (the checksum last, so a checkpoint without one was cut short). ``others``: the other
+    kinds' (model, reward normalization), under ``kinds``."""
+    import torch
+
+    folder = run / "checkpoints"
+    folder.mkdir(parents=True, exist_ok=True)
+    others = others or {}
+    steps = run_steps(model, others)
+    state = {
+        "format": CHECKPOINT_FORMAT,
+        **_learner_state(model, norm),
         "rng": _rng_states(),
         **extra,
     }
-    path = folder / f"ckpt_{model.num_timesteps:012d}.pt"
+    if others:
+        state["steps"] = steps
+        state["kinds"] = {k: _learner_state(m, n) for k, (m, n) in others.items()}
+    path = folder / f"ckpt_{steps:012d}.pt"
     fd, tmp = tempfile.mkstemp(prefix=".ckpt.", dir=folder)
     os.close(fd)
     try:
@@ -456,6 +501,11 @@ def save_checkpoint(run: Path, model, norm, extra: dict[str, Any], keep: int) ->
         old.unlink()
         _sum_path(old).unlink(missing_ok=True)
     return path
+
+
+def run_steps(model, others: dict[str, tuple[Any, Any]] | None = None) -> int:
+    """A run's steps: agent steps of every learning kind (CAV rows, signal rows)."""
+    return int(model.num_timesteps) + sum(int(m.num_timesteps) for m, _ in (others or {}).values())
 
 
 def _sum_path(ckpt: Path) -> Path:
@@ -492,7 +542,8 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     missing = {"format", "num_timesteps", "policy", "optimizer", "rng"} - set(state)
     if not isinstance(state, dict) or missing or state.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"checkpoint {path} is not a marl-ems checkpoint (missing {missing})")
-    bad = non_finite_tensors({"policy": state["policy"], "optimizer": state["optimizer"]})
+    bad = non_finite_tensors({"policy": state["policy"], "optimizer": state["optimizer"],
+                              "kinds": state.get("kinds", {})})  # fmt: skip
     if bad:
         raise CheckpointError(f"checkpoint {path} holds non-finite values in {', '.join(bad[:4])}"
                               f"{' ...' if len(bad) > 4 else ''}{hint}")  # fmt: skip
@@ -671,9 +722,20 @@ class _Run:
     refs: dict[str, dict[str, float]] = field(default_factory=dict)  # held-out references
     # where the run is: a failure during "update" leaves half-updated weights (no checkpoint)
     phase: str = "set-up"
+    # the kind ``model`` trains (the workers' first: cav when it learns), and every other
+    # learning kind's (model, reward normalization): one PPO update per kind
+    kind: str = "cav"
+    others: dict[str, tuple[Any, RunningReturnNorm | None]] = field(default_factory=dict)
 
     def wall(self) -> float:
         return self.wall_before + time.perf_counter() - self.t0
+
+    def steps(self) -> int:
+        return run_steps(self.model, self.others)
+
+    def learners(self) -> dict[str, tuple[Any, RunningReturnNorm | None]]:
+        """kind -> (model, reward normalization), the workers' first kind first."""
+        return {self.kind: (self.model, self.norm), **self.others}
 
     def extra(self) -> dict[str, Any]:
         return {"wall_s": self.wall(), "best_score": self.best_score,
@@ -706,7 +768,7 @@ def _run_meta(tcfg: TrainConfig | None, run: Path, resume: bool):
         ckpt = latest_checkpoint(run)
         state = load_checkpoint(ckpt)
         meta.setdefault("resumes", []).append(
-            {"from_checkpoint": ckpt.name, "at_steps": state["num_timesteps"],
+            {"from_checkpoint": ckpt.name, "at_steps": state.get("steps", state["num_timesteps"]),
              "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "command": command_line()}
         )  # fmt: skip
         meta["resumed"] = True
@@ -726,7 +788,6 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool) ->
     """Run folder and run.json, seeds, rollout workers, the SB3 model (from scratch, from
     ``init_policy`` or from the checkpoint), logs and the progress bar."""
     import torch
-    from stable_baselines3.common.logger import configure
 
     tcfg, meta, state = _run_meta(tcfg, run, resume)
     scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
@@ -756,46 +817,62 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool) ->
     workers = RolloutWorkers({"scenario": scfg, "frozen": tcfg.frozen}, tcfg.workers, worker_seed,
                              rollout_timeout_s=tcfg.rollout_timeout_s or None)  # fmt: skip
     try:
-        model = make_model(tcfg, workers)
-        model.set_logger(configure(str(run / "tb"), ["tensorboard"] if _has_tensorboard() else []))
-        norm = (
-            RunningReturnNorm(workers.num_envs, tcfg.ppo.gamma)
-            if tcfg.ppo.normalize_reward
-            else None
-        )
+        # one SB3 PPO per learning kind, each over its own rows of every worker
+        learners = {k: _make_learner(tcfg, workers if k == workers.primary else workers.view(k),
+                                     k, run, primary=k == workers.primary)
+                    for k in workers.kinds}  # fmt: skip
+        model, norm = learners.pop(workers.primary)
         if state is None and tcfg.init_policy:
+            if workers.primary != "cav":
+                raise ValueError("init_policy is a CAV policy; this run trains no CAVs")
             _load_init_policy(model, tcfg, scfg)
         progress_rows: list[dict[str, Any]] = []
         eval_rows: list[dict[str, Any]] = []
         if state is not None:
             _restore(model, norm, state)
+            for kind, (m, nrm) in learners.items():
+                _restore(m, nrm, state["kinds"][kind])
+            _set_rng_states(state["rng"])  # last: as the checkpoint left them
+            done = run_steps(model, learners)
             for name, rows in (("progress.csv", progress_rows), ("evals.csv", eval_rows)):
                 if (run / name).exists():
                     with open(run / name, newline="") as fh:
-                        rows.extend(
-                            r for r in csv.DictReader(fh) if int(r["steps"]) <= model.num_timesteps
-                        )
-        model._setup_learn(tcfg.total_steps, None, reset_num_timesteps=False, progress_bar=False)
-        model._total_timesteps = tcfg.total_steps
+                        rows.extend(r for r in csv.DictReader(fh) if int(r["steps"]) <= done)
+        for m in [model, *(m for m, _ in learners.values())]:
+            m._setup_learn(tcfg.total_steps, None, reset_num_timesteps=False, progress_bar=False)
+            m._total_timesteps = tcfg.total_steps
     except BaseException:
         workers.close()
         raise
     from tqdm import tqdm
 
-    bar = tqdm(total=tcfg.total_steps, initial=model.num_timesteps, unit="step", disable=not progress,
-               desc=f"train {scfg.name}", smoothing=0.1)  # fmt: skip
+    bar = tqdm(total=tcfg.total_steps, initial=run_steps(model, learners), unit="step",
+               disable=not progress, desc=f"train {scfg.name}", smoothing=0.1)  # fmt: skip
     r = _Run(run, tcfg, scfg, meta, workers, model, norm, CsvLog(run / "progress.csv", progress_rows),
-             CsvLog(run / "evals.csv", eval_rows), bar)  # fmt: skip
+             CsvLog(run / "evals.csv", eval_rows), bar, kind=workers.primary,
+             others=learners)  # fmt: skip
     if state is not None:
         r.wall_before = float(state.get("wall_s", 0.0))
         r.best_score = float(state.get("best_score", math.inf))
         r.first_beat = state.get("first_beat_wall_s")
     r.t0 = time.perf_counter()
-    n = model.num_timesteps
+    n = r.steps()
     r.next_ckpt = (n // tcfg.checkpoint_every + 1) * tcfg.checkpoint_every
     r.next_eval = (n // tcfg.eval_every + 1) * tcfg.eval_every if tcfg.eval_every else math.inf
     r.next_ckpt_wall = r.wall() + (tcfg.checkpoint_every_s or math.inf)
     return r
+
+
+def _make_learner(tcfg: TrainConfig, env, kind: str, run: Path, primary: bool):
+    """A kind's (SB3 PPO, reward normalization); its TensorBoard scalars under tb/ (the
+    workers' first kind) or tb/<kind>."""
+    from stable_baselines3.common.logger import configure
+
+    model = make_model(tcfg, env, kind)
+    tb = run / "tb" if primary else run / "tb" / kind
+    model.set_logger(configure(str(tb), ["tensorboard"] if _has_tensorboard() else []))
+    norm = RunningReturnNorm(env.num_envs, tcfg.ppo.gamma) if tcfg.ppo.normalize_reward else None
+    return model, norm
 
 
 def _load_init_policy(model, tcfg: TrainConfig, scfg) -> None:
@@ -820,7 +897,6 @@ def _restore(model, norm: RunningReturnNorm | None, state: dict[str, Any]) -> No
     model.num_timesteps = state["num_timesteps"]
     if norm is not None and state.get("reward_norm"):
         norm.load(state["reward_norm"])
-    _set_rng_states(state["rng"])
 
 
 @contextlib.contextmanager
@@ -844,30 +920,34 @@ def _sigint_deferred():
 
 
 def collect_and_update(r: _Run) -> None:
-    """One PPO iteration: a rollout from the workers, SB3's update, a progress row."""
+    """One PPO iteration: a rollout from the workers, SB3's update (one per learning kind), a
+    progress row."""
     model, tcfg = r.model, r.tcfg
-    steps_before = model.num_timesteps
+    steps_before = r.steps()
     r.phase = "collect"
-    episodes, t_collect, timing = collect(model, r.workers, r.norm, tcfg.ppo.mask_inactive)
-    if tcfg.ppo.overlap_update and model.num_timesteps < tcfg.total_steps:
-        # the next rollout runs on the policy this update starts from, during the update
-        r.workers.start(policy_params(model), model.n_steps)
-    model._update_current_progress_remaining(model.num_timesteps, tcfg.total_steps)
+    episodes, t_collect, timing = collect(model, r.workers, r.norm, masks_inactive(tcfg, r.kind),
+                                          r.others)  # fmt: skip
+    if tcfg.ppo.overlap_update and r.steps() < tcfg.total_steps:
+        # the next rollout runs on the policies this update starts from, during the update
+        r.workers.start(all_params(r.workers, model, r.others), model.n_steps)
     r.phase = "update"
     t_train = time.perf_counter()
-    with _unchecked_distributions(), _sigint_deferred():
-        model.train()
+    for kind, (m, _) in r.learners().items():
+        m._update_current_progress_remaining(r.steps(), tcfg.total_steps)
+        with _unchecked_distributions(), _sigint_deferred():
+            m.train()
+        bad = non_finite_tensors(m.policy.state_dict())
+        if bad:
+            which = "the policy's" if not r.others else f"the {kind} policy's"
+            raise TrainingFailed(
+                f"{which} weights became non-finite in the update at {r.steps()} steps "
+                f"({', '.join(bad[:3])}); nothing of this update is saved"
+            )
     t_train = time.perf_counter() - t_train
-    bad = non_finite_tensors(model.policy.state_dict())
-    if bad:
-        raise TrainingFailed(
-            f"the policy's weights became non-finite in the update at {model.num_timesteps} "
-            f"steps ({', '.join(bad[:3])}); nothing of this update is saved"
-        )
     r.phase = "logging"
-    n_new = model.num_timesteps - steps_before
+    n_new = r.steps() - steps_before
     row = {
-        "steps": model.num_timesteps,
+        "steps": r.steps(),
         "wall_s": round(r.wall(), 2),
         "steps_per_s": round(n_new / (t_collect + t_train), 1),
         "collect_s": round(t_collect, 3),
@@ -878,6 +958,7 @@ def collect_and_update(r: _Run) -> None:
         "worker_reset_s": round(timing["reset_s"], 4),
         "episodes": len(episodes),
         "ep_reward": _nanmean([e["r"] for e in episodes]),
+        **{f"ep_reward_{k}": _nanmean([e[f"r_{k}"] for e in episodes]) for k in r.others},
         "ep_length": _nanmean([e["l"] for e in episodes]),
         "T_ev": _nanmean([e["T_ev"] for e in episodes]),
         "T_cav": _nanmean([e["T_cav"] for e in episodes]),
@@ -886,10 +967,12 @@ def collect_and_update(r: _Run) -> None:
         "reward_scale": r.norm.scale() if r.norm is not None else 1.0,
     }
     r.progress_log.add(row)
-    for k in ("ep_reward", "T_ev", "T_cav", "q", "collisions", "steps_per_s"):
+    for k in ("ep_reward", "T_ev", "T_cav", "q", "collisions", "steps_per_s",
+              *(f"ep_reward_{k}" for k in r.others)):  # fmt: skip
         if not (isinstance(row[k], float) and math.isnan(row[k])):
             model.logger.record(f"marl_ems/{k}", row[k])
-    model.logger.dump(model.num_timesteps)
+    for m, _ in r.learners().values():
+        m.logger.dump(r.steps())
     r.bar.update(n_new)
     r.bar.set_postfix(steps_s=f"{row['steps_per_s']:.0f}", T_cav=f"{row['T_cav']:.1f}",
                       T_ev=f"{row['T_ev']:.1f}")  # fmt: skip
@@ -897,15 +980,14 @@ def collect_and_update(r: _Run) -> None:
 
 def evaluate_held_out(r: _Run, on_eval: Callable[[dict[str, Any]], None] | None) -> None:
     """The held-out settings against the shockwave controller; a better score exports best/."""
-    model, tcfg = r.model, r.tcfg
     r.phase = "evaluate"
-    r.next_eval += tcfg.eval_every
-    rl = _evaluate_now(model, tcfg, r.scfg, r.path, r.wall())
+    r.next_eval += r.tcfg.eval_every
+    rl = _evaluate_now(r)
 
     def export_best(facts: dict[str, Any]) -> None:
-        _export(model, r.path / "best", tcfg, r.scfg, r.wall(), r.path, facts)
+        export_policies(r, r.path / "best", facts)
 
-    score_evaluation(r, model.num_timesteps, rl, export_best, on_eval)
+    score_evaluation(r, r.steps(), rl, export_best, on_eval)
 
 
 def score_evaluation(
@@ -941,10 +1023,10 @@ def score_evaluation(
 def checkpoint(r: _Run) -> None:
     """A checkpoint every ``checkpoint_every`` steps and every ``checkpoint_every_s`` seconds."""
     r.phase = "checkpoint"
-    while r.next_ckpt <= r.model.num_timesteps:  # a wall-time checkpoint keeps the step grid
+    while r.next_ckpt <= r.steps():  # a wall-time checkpoint keeps the step grid
         r.next_ckpt += r.tcfg.checkpoint_every
     r.next_ckpt_wall = r.wall() + (r.tcfg.checkpoint_every_s or math.inf)
-    save_checkpoint(r.path, r.model, r.norm, r.extra(), r.tcfg.keep_checkpoints)
+    save_checkpoint(r.path, r.model, r.norm, r.extra(), r.tcfg.keep_checkpoints, r.others)
 
 
 def finish(r: _Run, status: str, reason: str = "") -> Path | None:
@@ -958,20 +1040,21 @@ def finish(r: _Run, status: str, reason: str = "") -> Path | None:
         # a failure inside the update may leave half-updated weights; a Ctrl-C cannot (it is
         # deferred to the update's end, _sigint_deferred)
         consistent = not (status == "failed" and r.phase == "update")
-        have = (r.path / "checkpoints" / f"ckpt_{r.model.num_timesteps:012d}.pt").exists()
+        have = (r.path / "checkpoints" / f"ckpt_{r.steps():012d}.pt").exists()
         if consistent and not have:
-            save_checkpoint(r.path, r.model, r.norm, r.extra(), r.tcfg.keep_checkpoints)
+            save_checkpoint(r.path, r.model, r.norm, r.extra(), r.tcfg.keep_checkpoints,
+                            r.others)  # fmt: skip
         if status == "complete":
-            bundle = _export(r.model, r.path / "policy", r.tcfg, r.scfg, r.wall(), r.path,
-                             {"command": r.meta["command"], "first_beats_shockwave_wall_s": r.first_beat})  # fmt: skip
+            bundle = export_policies(r, r.path / "policy",
+                                     {"command": r.meta["command"], "first_beats_shockwave_wall_s": r.first_beat})  # fmt: skip
     finally:
-        r.meta.update(status=status, steps=r.model.num_timesteps, wall_s=round(r.wall(), 1),
+        r.meta.update(status=status, steps=r.steps(), wall_s=round(r.wall(), 1),
                       first_beats_shockwave_wall_s=r.first_beat)  # fmt: skip
         if reason:
             r.meta["failure"] = {
                 "reason": reason,
                 "phase": r.phase,
-                "at_steps": r.model.num_timesteps,
+                "at_steps": r.steps(),
             }
         _write_meta(r)
         r.workers.close()
@@ -999,7 +1082,7 @@ def train(
         if meta.get("status") == "complete" and (run / "policy" / "SHA256SUMS").exists():
             raise RunComplete(run)
     r = set_up(tcfg, run, resume, progress)
-    sb3 = Backend(lambda r: r.model.num_timesteps, collect_and_update, evaluate_held_out,
+    sb3 = Backend(lambda r: r.steps(), collect_and_update, evaluate_held_out,
                   checkpoint, finish)  # fmt: skip
     return drive(r, sb3, on_eval)
 
@@ -1110,15 +1193,28 @@ def _has_tensorboard() -> bool:
     return True
 
 
-def _export(
-    model, folder: Path, tcfg: TrainConfig, scfg, wall: float, run: Path,
-    facts: dict[str, Any] | None = None,
-) -> Path:  # fmt: skip
+def kind_folder(folder: Path, kind: str) -> Path:
+    """Where a kind's bundle goes: ``folder`` for the CAVs', ``folder_<kind>`` for another's
+    (both backends)."""
+    return folder if kind == "cav" else folder.with_name(f"{folder.name}_{kind}")
+
+
+def export_policies(r: _Run, folder: Path, facts: dict[str, Any] | None = None) -> Path:
+    """Each learning kind's policy as a bundle (kind_folder); returns the CAVs' (else the
+    first one's)."""
+    from marl_ems.frozen import bundle_layout
     from marl_ems.policy import export_bundle
 
-    meta = _bundle_meta(tcfg, scfg, model.num_timesteps, wall, run)
+    meta = _bundle_meta(r.tcfg, r.scfg, r.steps(), r.wall(), r.path)
     meta["training"].update(facts or {})
-    return export_bundle(model.policy.state_dict(), folder, meta, scfg)
+    out: list[Path] = []
+    for kind, (m, _) in r.learners().items():
+        observation, action = bundle_layout(r.scfg, kind)
+        kind_meta = meta if not r.others and kind == "cav" else {**meta, "kind": kind,
+                                                                  "policy_id": kind}  # fmt: skip
+        out.append(export_bundle(m.policy.state_dict(), kind_folder(folder, kind), kind_meta,
+                                 r.scfg, observation=observation, action=action))  # fmt: skip
+    return out[0]
 
 
 def _references(scfg, tcfg: TrainConfig, run: Path) -> dict[str, dict[str, float]]:
@@ -1152,14 +1248,15 @@ def held_out_pair(tcfg: TrainConfig, scfg, bundles: dict[str, str]) -> tuple[str
     return cav, [bundles.get("tls") or tcfg.frozen.get("tls", "fixed")]
 
 
-def _evaluate_now(model, tcfg: TrainConfig, scfg, run: Path, wall: float) -> dict[str, float]:
+def _evaluate_now(r: _Run) -> dict[str, float]:
     from marl_ems.evaluate import evaluate
 
-    bundle = _export(model, run / "evals" / "current_policy", tcfg, scfg, wall, run)
-    name = f"rl:{bundle}"
-    out = run / "evals" / f"step_{model.num_timesteps:012d}"
-    _, signals = held_out_pair(tcfg, scfg, {"cav": name})
-    path = evaluate(scfg, [name], grid=tcfg.eval_grid, seeds=tcfg.eval_seeds,
-                    workers=tcfg.eval_workers, out=out, progress=False,
+    folder = r.path / "evals" / "current_policy"
+    export_policies(r, folder)
+    bundles = {k: f"rl:{kind_folder(folder, k)}" for k in r.learners()}
+    name, signals = held_out_pair(r.tcfg, r.scfg, bundles)
+    out = r.path / "evals" / f"step_{r.steps():012d}"
+    path = evaluate(r.scfg, [name], grid=r.tcfg.eval_grid, seeds=r.tcfg.eval_seeds,
+                    workers=r.tcfg.eval_workers, out=out, progress=False,
                     signal_controllers=signals)  # fmt: skip
     return _held_out_means(path, name)

@@ -26,6 +26,8 @@ class WorkerError(RuntimeError):
 
 @dataclass
 class Rollout:
+    """One agent kind's rollout from one worker (rows: the kind's agents)."""
+
     obs: np.ndarray  # (n_steps, n_agents, obs_dim)
     actions: np.ndarray  # (n_steps, n_agents, 1), unclipped samples
     rewards: np.ndarray  # (n_steps, n_agents), the env's reward
@@ -59,6 +61,83 @@ def _die_with_parent() -> None:
         os._exit(1)  # the parent died before the prctl: nobody is left to work for
 
 
+def _kinds_of(env) -> dict[str, list[str]]:
+    """The learning agents grouped by kind (cav, then tls), in the env's agent order."""
+    from marl_ems.frozen import KINDS
+
+    out = {k: [a for a in env.possible_agents if a.startswith(p)] for k, p in KINDS.items()}
+    return {k: v for k, v in out.items() if v}
+
+
+class _Kind:
+    """One agent kind's share of a worker's rollout: its agents (rows), its numpy policy, and
+    how it samples (a diagonal Gaussian's mean + noise, or a categorical by the Gumbel-max
+    trick over noise drawn up front)."""
+
+    def __init__(self, agents: list[str], obs_space: Any, act_space: Any) -> None:
+        self.agents = agents
+        self.n = len(agents)
+        self.obs_dim = obs_space.shape[0]
+        self.n_actions = int(getattr(act_space, "n", 0))  # 0: a Box (continuous) action
+        self.spaces = (obs_space, act_space)
+
+    def start(self, params: dict[str, np.ndarray], n_steps: int, rng: np.random.Generator,
+              obs: np.ndarray, start: np.ndarray) -> Rollout:  # fmt: skip
+        from marl_ems.policy import NumpyActorCritic
+
+        n = self.n
+        self.net = NumpyActorCritic(params)
+        self.out = Rollout(
+            obs=np.zeros((n_steps, n, self.obs_dim), np.float32),
+            actions=np.zeros((n_steps, n, 1), np.float32),
+            rewards=np.zeros((n_steps, n), np.float32),
+            terminal_values=np.zeros((n_steps, n), np.float32),
+            episode_starts=np.zeros((n_steps, n), np.float32),
+            values=np.zeros((n_steps, n), np.float32),
+            log_probs=np.zeros((n_steps, n), np.float32),
+            active=np.zeros((n_steps, n), bool),
+            last_obs=obs,
+            last_episode_start=start,
+            episodes=[],
+        )
+        if self.n_actions:
+            self.noise = rng.gumbel(size=(n_steps, n, self.n_actions)).astype(np.float32)
+        else:
+            self.noise = rng.standard_normal((n_steps, n, 1), dtype=np.float32)
+            self.out.actions[:] = self.noise * np.exp(self.net.log_std)
+        self.terminal: list[tuple[int, np.ndarray]] = []
+        return self.out
+
+    def act(self, t: int, obs: np.ndarray) -> list[Any]:
+        """Step t's actions for the env (Gaussian samples are stored unclipped: PPO's
+        log-probs refer to them; the env clips)."""
+        if self.n_actions:
+            a = (self.net.mean(obs) + self.noise[t]).argmax(axis=1)
+            self.out.actions[t, :, 0] = a
+            return a.tolist()
+        act = self.out.actions[t]
+        act += self.net.mean(obs)
+        return list(act)
+
+    def finish(self, obs: np.ndarray, start: np.ndarray) -> None:
+        """Values, log-probs and terminal values, batched over the rollout."""
+        out, net = self.out, self.net
+        steps = out.obs.shape[0]
+        flat = out.obs.reshape(steps * self.n, self.obs_dim)
+        out.values[:] = net.value(flat).reshape(steps, self.n)
+        if self.n_actions:
+            z = net.mean(flat)
+            z = z - z.max(axis=1, keepdims=True)
+            logp = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
+            chosen = out.actions.reshape(steps * self.n).astype(np.int64)
+            out.log_probs[:] = logp[np.arange(len(chosen)), chosen].reshape(steps, self.n)
+        else:
+            out.log_probs[:] = net.log_prob(self.noise)
+        for t, term_obs in self.terminal:
+            out.terminal_values[t] = net.value(term_obs)
+        out.last_obs, out.last_episode_start = obs, start
+
+
 def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[int]) -> None:
     # Its own process group (with any SUMO it starts over traci), so that RolloutWorkers can
     # kill a hung worker and everything it started at once (os.killpg).
@@ -68,27 +147,34 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
     env = None
     try:
         from marl_ems.frozen import make_training_env
-        from marl_ems.policy import NumpyActorCritic
 
         env = make_training_env(env_kwargs)  # frozen kinds' agents act inside it
-        agents = env.possible_agents
-        n = len(agents)
-        obs_dim = env.observation_space(agents[0]).shape[0]
+        kinds = {
+            k: _Kind(a, env.observation_space(a[0]), env.action_space(a[0]))
+            for k, a in _kinds_of(env).items()
+        }
         rng = np.random.default_rng(noise_seed)
 
-        def new_episode(seed: int | None = None) -> tuple[np.ndarray, list[bool]]:
+        def new_episode(seed: int | None = None) -> tuple[dict, dict]:
             obs_d, infos = env.reset(seed=seed)
-            return np.array([obs_d[a] for a in agents]), [infos[a]["active"] for a in agents]
+            return rows(obs_d, infos)
+
+        def rows(obs_d: dict, infos: dict) -> tuple[dict, dict]:
+            # float32 rows per kind (np.stack: 4x slower); a signal's sample counts (active)
+            # only at its decision steps, where its action is read
+            return (
+                {k: np.array([obs_d[a] for a in s.agents]) for k, s in kinds.items()},
+                {k: [infos[a]["active"] and infos[a].get("decides", True) for a in s.agents]
+                 for k, s in kinds.items()},
+            )  # fmt: skip
 
         obs, active = new_episode(env_seed)
-        is_start = np.ones(n, dtype=np.float32)
-        not_start = np.zeros(n, dtype=np.float32)
+        is_start = {k: np.ones(s.n, dtype=np.float32) for k, s in kinds.items()}
+        not_start = {k: np.zeros(s.n, dtype=np.float32) for k, s in kinds.items()}
         start = is_start
-        ep_sum = 0.0  # the episode's reward summed over steps and agents
+        ep_sum = dict.fromkeys(kinds, 0.0)  # each kind's episode reward, over steps and agents
         ep_len = 0
-        conn.send(
-            ("ok", (n, obs_dim, env.observation_space(agents[0]), env.action_space(agents[0])))
-        )
+        conn.send(("ok", {k: (s.agents, s.obs_dim, *s.spaces) for k, s in kinds.items()}))
         while True:
             cmd, data = conn.recv()
             if cmd == "close":
@@ -102,66 +188,47 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
             reset_s = 0.0
             sim = env.simulation
             sim.sumo_seconds = 0.0  # the adapter adds SUMO's own step time (two clock reads)
-            net = NumpyActorCritic(params)
-            out = Rollout(
-                obs=np.zeros((n_steps, n, obs_dim), np.float32),
-                actions=np.zeros((n_steps, n, 1), np.float32),
-                rewards=np.zeros((n_steps, n), np.float32),
-                terminal_values=np.zeros((n_steps, n), np.float32),
-                episode_starts=np.zeros((n_steps, n), np.float32),
-                values=np.zeros((n_steps, n), np.float32),
-                log_probs=np.zeros((n_steps, n), np.float32),
-                active=np.zeros((n_steps, n), bool),
-                last_obs=obs,
-                last_episode_start=start,
-                episodes=[],
-            )
-            # Per step only the action mean is computed (the policy half of the MLP); values,
-            # log-probs and terminal values come from batched passes after the rollout, where
-            # numpy's per-call overhead is paid once. The action noise is drawn up front.
-            noise = rng.standard_normal((n_steps, n, 1), dtype=np.float32)
-            actions = out.actions
-            actions[:] = noise * np.exp(net.log_std)
-            terminal: list[tuple[int, np.ndarray]] = []
-            mean = net.mean
+            # Per step only the policy half of each MLP runs; values, log-probs and terminal
+            # values come from batched passes after the rollout, where numpy's per-call
+            # overhead is paid once. The sampling noise is drawn up front, kind by kind.
+            outs = {k: s.start(params[k], n_steps, rng, obs[k], start[k]) for k, s in kinds.items()}
             for t in range(n_steps):
-                out.obs[t] = obs
-                out.episode_starts[t] = start
-                out.active[t] = active
-                act = actions[t]
-                act += mean(obs)
-                # Unclipped samples are stored (PPO's log-probs refer to them); the env clips.
-                obs_d, rew, term, trunc, infos = env.step(dict(zip(agents, act, strict=True)))
-                out.rewards[t] = [rew[a] for a in agents]
-                # whether each slot's observation of the next step comes from a CAV
-                active = [infos[a]["active"] for a in agents]
-                ep_sum += sum(rew.values())
+                actions: dict[str, Any] = {}
+                for k, s in kinds.items():
+                    o = s.out
+                    o.obs[t] = obs[k]
+                    o.episode_starts[t] = start[k]
+                    o.active[t] = active[k]
+                    actions.update(zip(s.agents, s.act(t, obs[k]), strict=True))
+                obs_d, rew, term, trunc, infos = env.step(actions)
+                for k, s in kinds.items():
+                    r = [rew[a] for a in s.agents]
+                    s.out.rewards[t] = r
+                    ep_sum[k] += sum(r)
                 ep_len += 1
-                obs = np.array([obs_d[a] for a in agents])  # float32 rows (np.stack: 4x slower)
+                obs, active = rows(obs_d, infos)
                 if env.agents:
                     start = not_start
                     continue
                 # The episode ended. A time-limit end is not a real one: bootstrap from V.
-                if trunc[agents[0]] and not term[agents[0]]:
-                    terminal.append((t, obs))
-                out.episodes.append(
-                    {"r": ep_sum / n, "l": ep_len, **infos[agents[0]]["episode_summary"]}
-                )
+                first = next(iter(kinds.values())).agents[0]
+                truncated = trunc[first] and not term[first]
+                summary = infos[first]["episode_summary"]
+                for k, s in kinds.items():
+                    if truncated:
+                        s.terminal.append((t, obs[k]))
+                    s.out.episodes.append({"r": ep_sum[k] / s.n, "l": ep_len, **summary})
                 t_reset = time.perf_counter()
                 obs, active = new_episode()
                 reset_s += time.perf_counter() - t_reset
                 start = is_start
-                ep_sum = 0.0
+                ep_sum = dict.fromkeys(kinds, 0.0)
                 ep_len = 0
-            flat = out.obs.reshape(n_steps * n, obs_dim)
-            out.values[:] = net.value(flat).reshape(n_steps, n)
-            out.log_probs[:] = net.log_prob(noise)
-            for t, term_obs in terminal:
-                out.terminal_values[t] = net.value(term_obs)
-            out.last_obs, out.last_episode_start = obs, start
-            out.sumo_s, out.reset_s = sim.sumo_seconds, reset_s
-            out.worker_s = time.perf_counter() - t_start
-            conn.send(("ok", out))
+            for k, s in kinds.items():
+                s.finish(obs[k], start[k])
+                s.out.sumo_s, s.out.reset_s = sim.sumo_seconds, reset_s
+                s.out.worker_s = time.perf_counter() - t_start
+            conn.send(("ok", outs))
     except (EOFError, KeyboardInterrupt, BrokenPipeError):
         pass
     except Exception as e:  # noqa: BLE001 - report anything to the trainer, as text

@@ -24,16 +24,18 @@ def test_check_frozen_names_kind_and_controller(tmp_path):
         check_frozen({"cav": f"rl:{tmp_path / 'missing'}"})
 
 
-def test_sb3_path_refuses_unfrozen_signal_agents():
+def test_sb3_path_takes_signal_agents_and_refuses_freezing_absent_ones():
     from marl_ems.config import load_scenario
 
     scfg = load_scenario("paper_1x2_signals")
-    tcfg = load_train_config(None, {"scenario": "paper_1x2_signals"})
-    with pytest.raises(ConfigError, match="frozen.tls=preempt"):
-        check_sb3_kinds(tcfg, scfg)
+    check_sb3_kinds(load_train_config(None, {"scenario": "paper_1x2_signals"}), scfg)
     check_sb3_kinds(load_train_config(None, {"scenario": "paper_1x2_signals",
                                              "frozen": {"tls": "fixed"}}), scfg)  # fmt: skip
-    check_sb3_kinds(load_train_config(None, {"scenario": "paper_1x2"}), load_scenario("paper_1x2"))
+    plain = load_scenario("paper_1x2")
+    check_sb3_kinds(load_train_config(None, {"scenario": "paper_1x2"}), plain)
+    with pytest.raises(ConfigError, match="frozen.tls: scenario 'paper_1x2' has no signal"):
+        check_sb3_kinds(load_train_config(None, {"scenario": "paper_1x2",
+                                                 "frozen": {"tls": "fixed"}}), plain)  # fmt: skip
 
 
 def test_frozen_signals_act_as_their_controller_in_evaluate():

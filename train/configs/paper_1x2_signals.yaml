@@ -1,6 +1,7 @@
 # A CAV policy and a signal policy trained together on paper_1x2_signals (issue 15):
 #   marl-ems train --backend rllib --config train/configs/paper_1x2_signals.yaml --out runs/NAME
-# (the SB3 path trains the CAVs only; hold the signals fixed there: --set frozen.tls=preempt).
+# or, with the project's rollout workers and one SB3 PPO update per kind, without --backend;
+# hold one kind fixed with --set frozen.tls=preempt (or frozen.cav=idle).
 # Everything but the scenario and the rllib section is train/configs/paper_1x2.yaml's (the
 # searched CAV settings); the signals share its PPO settings.
 scenario: paper_1x2_signals
