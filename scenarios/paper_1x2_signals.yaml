@@ -34,7 +34,7 @@ vehicles:
   ems_mode: plain         # plain: obeys signals (paper); bluelight: SUMO's bluelight device
   ems_lc_speed_gain: 10.0 # LC2013 lcSpeedGain of the EMS vehicle: with SUMO's default 1 it
                           # took the gap a holding CAV opens in 1 of 6 1x1 settings (SUMO
-                          # 1.28), with 10 in 3 of 6. The command is in the README.
+                          # 1.28), with 10 in 3 of 6. The command: docs/lab-notes/results.md.
 demand:
   corridor_inflow: 1000.0 # veh/h entering the corridor, both lanes together
   cross_inflow: 1000.0    # veh/h per cross-street direction, both lanes together. Why 1000: the

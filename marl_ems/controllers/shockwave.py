@@ -14,7 +14,7 @@ model the CAV's time is the same for every change point and the EMS vehicle's is
 the CAV held at x_a (``marl_ems.oracle``): x_o would only move the hold/slow threshold, and it is
 negative for d < 44.75 m (U, V, w = 15, 35, 10; z = 195.8). Put in x_L's place for a 2-seed
 sweep of the paper_1x2 grid, it changed every row with x_a >= 0 and was slightly worse there for
-both vehicles (README), so the controller keeps x_L.
+both vehicles (docs/lab-notes/results.md), so the controller keeps x_L.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 # policy shared by the 24 CAV slots. Selection (training's `selection: penetration`): the EMS
 # vehicle's held-out travel time, with the humans' mean travel time above the shockwave
 # controller's weighted heavily; a trial "beats" the baselines when its EMS time is below
-# idle's and the humans' time no higher than under shockwave. Five hand-run attempts (README,
+# idle's and the humans' time no higher than under shockwave. Five hand-run attempts (docs/lab-notes/results.md,
 # train/policies/paper_1x2_p025.notes.md) drove as humans.
 name: paper_1x2_p025
 train_config: train/configs/paper_1x2_p025.yaml
