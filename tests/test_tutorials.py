@@ -4,7 +4,8 @@ Convention (what a page's author writes, what this test executes):
 
 - Fenced blocks marked ```bash and ```python are executed, in page order, in one fresh
   temporary working directory per page: bash blocks with ``bash -euo pipefail``, python blocks
-  with this interpreter (the project's venv), each block a separate process (libsumo runs one
+  with this interpreter (the project's venv) reading the block from stdin (so the working
+  folder is on sys.path), each block a separate process (libsumo runs one
   simulation per process). Blocks of one page share the working directory, so a later block
   reads what an earlier one wrote.
 - Blocks meant only to be read are ```text or ```console (commands for a cluster, output
@@ -149,6 +150,20 @@ def _env() -> dict[str, str]:
     return env
 
 
+def run_block(block: Block, n: int, work: Path, scripts: Path, env: dict[str, str]):
+    """Run one executed block in ``work``: bash as a script, python from stdin (``python -``,
+    so the working folder is on sys.path, as for a reader who pastes the block)."""
+    script = scripts / f"{n:02d}.{'sh' if block.lang == 'bash' else 'py'}"
+    script.write_text(block.code)
+    with open(script) as stdin:
+        if block.lang == "bash":
+            cmd, stdin_ = ["bash", "-euo", "pipefail", str(script)], subprocess.DEVNULL
+        else:
+            cmd, stdin_ = [sys.executable, "-"], stdin
+        return subprocess.run(cmd, cwd=work, env=env, stdin=stdin_, capture_output=True,
+                              text=True, timeout=BLOCK_TIMEOUT_S)  # fmt: skip
+
+
 @pytest.mark.parametrize("page", PAGES)
 def test_tutorial_runs(page: str, tmp_path: Path):
     work, scripts = tmp_path / "work", tmp_path / "blocks"
@@ -156,15 +171,10 @@ def test_tutorial_runs(page: str, tmp_path: Path):
     scripts.mkdir()
     env = _env()
     for n, block in enumerate(executed_blocks((TUTORIALS / f"{page}.md").read_text())):
-        script = scripts / f"{n:02d}.{'sh' if block.lang == 'bash' else 'py'}"
-        script.write_text(block.code)
-        cmd = (["bash", "-euo", "pipefail", str(script)] if block.lang == "bash"
-               else [sys.executable, str(script)])  # fmt: skip
         t = time.perf_counter()
-        proc = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True,
-                              timeout=BLOCK_TIMEOUT_S)  # fmt: skip
-        wall = time.perf_counter() - t
-        print(f"{page}.md block {n} (line {block.line}, {block.lang}): {wall:.1f} s")
+        proc = run_block(block, n, work, scripts, env)
+        print(f"{page}.md block {n} (line {block.line}, {block.lang}): "
+              f"{time.perf_counter() - t:.1f} s")  # fmt: skip
         assert proc.returncode == 0, (
             f"docs/tutorials/{page}.md, the {block.lang} block at line {block.line} exited "
             f"{proc.returncode}:\n{block.code}\n--- stdout (tail) ---\n{proc.stdout[-4000:]}"
