@@ -36,6 +36,7 @@ plugins:
             show_symbol_type_heading: true
             members_order: source
             filters: ["!^_"]
+            show_if_no_docstring: true  # the config dataclasses, parallel_env
             separate_signature: true
             show_signature_annotations: true
             heading_level: 2
