@@ -108,15 +108,15 @@ from SUMO lane-area (E2) detectors over each whole approach lane; an approach no
 enter (the corridor's opposite direction) has none and reads 0
 (``env.signal_observation_features`` names the features):
 
-| idx               | name             | meaning                                        | scale                 |
-|-------------------|------------------|------------------------------------------------|-----------------------|
-| 0 .. P-1          | phase_p          | one-hot of the current program phase           |                       |
-| P                 | t_phase          | time in the current phase (s)                  | / max_green, clipped  |
-| P+1 .. P+4L       | queue_<appr>_<l> | halting vehicles (speed < 1.39 m/s) on the lane| / lane capacity (24)  |
-| P+4L+1 .. P+8L    | occ_<appr>_<l>   | occupancy of the lane (%)                      | / 100                 |
-| P+8L+1            | ems_dist         | EMS distance to this stop line (m), 0 if not in range | / v2i_range    |
-| P+8L+2            | ems_lane         | EMS lane index (0 right), 0 if not in range    | / (lanes - 1)         |
-| P+8L+3            | ems_in_range     | 1 while the EMS vehicle approaches within ``signals.v2i_range`` of the stop line (V2I), else 0 | |
+| idx               | name                 | meaning                                        | scale                 |
+|-------------------|----------------------|------------------------------------------------|-----------------------|
+| 0 .. P-1          | phase_p              | one-hot of the current program phase           |                       |
+| P                 | t_phase              | time in the current phase (s)                  | / max_green, clipped  |
+| P+1 .. P+4L       | ``queue_<appr>_<l>`` | halting vehicles (speed < 1.39 m/s) on the lane| / lane capacity (24)  |
+| P+4L+1 .. P+8L    | ``occ_<appr>_<l>``   | occupancy of the lane (%)                      | / 100                 |
+| P+8L+1            | ems_dist             | EMS distance to this stop line (m), 0 if not in range | / v2i_range    |
+| P+8L+2            | ems_lane             | EMS lane index (0 right), 0 if not in range    | / (lanes - 1)         |
+| P+8L+3            | ems_in_range         | 1 while the EMS vehicle approaches within ``signals.v2i_range`` of the stop line (V2I), else 0 | |
 
 **Reward** (per step, each signal): ``reward_ems_speed * v_ev`` (m/s, while the EMS vehicle
 approaches the signal within V2I range, else 0) ``- reward_queue * Q`` (Q: halting vehicles on
