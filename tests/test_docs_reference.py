@@ -312,10 +312,11 @@ def test_every_column_of_a_penetration_sweep_is_in_the_registry(tmp_path):
 
 
 def build_site(out: Path) -> subprocess.CompletedProcess:
-    """``mkdocs build --strict`` of the repository's site into ``out``."""
+    """``mkdocs build --strict`` of the repository's site into ``out`` (not with ``-q``: in
+    mkdocs 1.6 it hides the warnings from ``--strict`` too, and the build passes)."""
     env = {**os.environ, "NO_MKDOCS_2_WARNING": "1"}
     return subprocess.run(
-        [sys.executable, "-m", "mkdocs", "build", "--strict", "-q", "-f", str(ROOT / "mkdocs.yml"),
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "-f", str(ROOT / "mkdocs.yml"),
          "-d", str(out)],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
@@ -339,6 +340,7 @@ def test_the_site_builds_strictly_with_the_generated_pages(tmp_path):
     site = tmp_path / "site"
     res = build_site(site)
     assert res.returncode == 0, res.stderr[-4000:]
+    assert "WARNING" not in res.stderr, res.stderr[-4000:]
     mdp = (site / "concepts" / "mdp.html").read_text()
     assert observation_table(mdp) is not None, "the MDP page lacks the observation table"
     for page, must in (
