@@ -520,7 +520,7 @@ def option_row(parser: argparse.ArgumentParser, a: argparse.Action) -> str:
     if isinstance(a, argparse._AppendAction):
         extras.append("repeatable")
     if a.nargs == "?" and a.const is not None:
-        extras.append(f"alone: {a.const}")
+        extras.append(f"without a value: {a.const}")
     help_text = (a.help or "") + (f" ({'; '.join(extras)})" if extras else "")
     choices = ", ".join(map(str, a.choices)) if a.choices is not None else ""
     return (

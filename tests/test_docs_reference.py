@@ -113,7 +113,7 @@ def test_cli_markdown_of_a_small_parser():
         "| `--mode {a,b}` | `a` | a, b | a \\| b |",
         "| `--set K=V` |  |  | override (repeatable) |",
         "| `--path PATH` | `(required)` |  |  |",
-        "| `--soak [N]` |  |  | (alone: 100) |",
+        "| `--soak [N]` |  |  | (without a value: 100) |",
         "## tool stop",
         "Stop it.",
     ]
