@@ -323,7 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--x-a", type=finite_float, default=None, help="m from stop line 1 (negative: downstream)"
     )
     r.add_argument("--d", type=finite_float, default=None, help="m from stop line 1, EMS vehicle")
-    r.add_argument("--controller", default="idle", help="idle | shockwave | rl:PATH")
+    r.add_argument("--controller", default="idle",
+                   help="idle | shockwave | platoon_split | rl:PATH | py:MODULE:CLASS")  # fmt: skip
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--backend", choices=("libsumo", "traci"), default="libsumo")
     r.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario key")
@@ -333,7 +334,9 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="sweep (x_a, d) settings x controllers x seeds")
     e.add_argument("--scenario", default="paper_1x2", help="name(s), comma-separated, or YAML path")
     e.add_argument(
-        "--controllers", default="idle,shockwave,oracle", help="idle,shockwave,oracle,rl:PATH"
+        "--controllers",
+        default="idle,shockwave,oracle",
+        help="idle,shockwave,platoon_split,oracle,rl:PATH,py:MODULE:CLASS (or py:FILE.py:CLASS)",
     )
     e.add_argument("--grid", default="default", help="default | held_out | 'x_a,d;x_a,d;...'")
     e.add_argument("--seeds", type=int, default=5)

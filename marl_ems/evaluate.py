@@ -132,9 +132,15 @@ def validate_controllers(names: Sequence[str]) -> list[str]:
             if not path.exists():
                 raise ValueError(f"controller '{n}': no policy bundle at {path}")
             out.append(n)
+        elif n.startswith("py:"):
+            from marl_ems.controllers import load_controller_class
+
+            load_controller_class(n)  # fails here, before any simulation, if it cannot load
+            out.append(n)
         else:
             raise ValueError(
-                f"unknown controller '{n}'; known: {', '.join(SIMULATED + ANALYTIC)}, rl:PATH"
+                f"unknown controller '{n}'; known: {', '.join(SIMULATED + ANALYTIC)}, rl:PATH, "
+                "py:MODULE:CLASS"
             )
     if not out:
         raise ValueError("no controllers given")
