@@ -655,7 +655,7 @@ def save_checkpoint(r: _RllibRun) -> Path:
     tmp = Path(tempfile.mkdtemp(prefix=".iter.", dir=ckdir))
     try:
         os.chmod(tmp, umask_mode(directory=True))
-        r.algo.save_to_path(str(tmp))
+        r.algo.save_to_path(str(tmp.absolute()))  # pyarrow's filesystem takes no relative path
         atomic_write_text(tmp / CKPT_STATE, json.dumps(r.state(), indent=1) + "\n")
         atomic_write_text(tmp / "SHA256SUMS", _tree_sums(tmp))
         if final.exists():
@@ -828,7 +828,7 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
             run / "run.json", json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n"
         )
         if ckpt is not None:
-            algo.restore_from_path(str(ckpt))
+            algo.restore_from_path(str(Path(ckpt).absolute()))
     except BaseException:
         if started:
             import ray

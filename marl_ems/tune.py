@@ -267,6 +267,9 @@ def set_up(config: str | os.PathLike | None, out: str | os.PathLike | None, resu
             raise ConfigError(f"{out_dir} holds no search (search.json) to resume")
         if overrides:
             raise ConfigError("a resumed search keeps the config of its search.json: drop --set")
+        if config is not None:
+            raise ConfigError("a resumed search keeps the config of its search.json: drop "
+                              f"--config {config}")  # fmt: skip
         try:
             meta = json.loads(meta_path.read_text())
             cfg = search_from_dict(meta["search"])
@@ -510,12 +513,19 @@ def run_search(config: str | os.PathLike, out: str | os.PathLike | None = None,
         raise ConfigError("marl-ems tune needs Ray: pip install -e '.[ray]'") from None
     import time
 
+    import ray
+
     t0 = time.perf_counter()
     cfg, out_dir = set_up(config, out, resume, overrides)
     if not (out_dir / "references.csv").exists():
         references(cfg, out_dir)
-    results = run_tuner(cfg, out_dir, address, resume)
-    path = write_trials(cfg, out_dir, results)
+    ours = not ray.is_initialized()  # a Ray this search starts, it stops
+    try:
+        results = run_tuner(cfg, out_dir, address, resume)
+        path = write_trials(cfg, out_dir, results)
+    finally:
+        if ours and ray.is_initialized():
+            ray.shutdown()
     finish(out_dir, time.perf_counter() - t0)
     return path
 

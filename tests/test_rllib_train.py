@@ -172,7 +172,8 @@ def _cli(*args: str, hash_seed: str | None = None, **kw) -> subprocess.Completed
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> Path:
     run = tmp_path_factory.mktemp("rllib") / "run"
-    p = _cli("train", "--backend", "rllib", "--out", str(run), *SMALL)
+    # a relative --out, as users write it (RLlib's checkpoint writer refuses relative paths)
+    p = _cli("train", "--backend", "rllib", "--out", os.path.relpath(run, REPO), *SMALL)
     assert p.returncode == 0, p.stderr[-3000:]
     return run
 

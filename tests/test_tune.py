@@ -88,6 +88,8 @@ def test_a_finished_search_refuses_a_new_start_and_resumes_unchanged(search: Pat
     mtimes = {p: p.stat().st_mtime for p in search.glob("trials/*/run.json")}
     r = _cli("tune", "--out", str(search), "--resume", "--set", "num_samples=3")
     assert r.returncode == 2 and "drop --set" in r.stderr
+    r = _cli("tune", "--config", str(SMOKE), "--out", str(search), "--resume")
+    assert r.returncode == 2 and f"drop --config {SMOKE}" in r.stderr
     r = _cli("tune", "--out", str(search), "--resume")
     assert r.returncode == 0, r.stderr[-3000:]
     assert {r["trial"]: r["score"] for r in _rows(search / "trials.csv")} == before
