@@ -265,3 +265,18 @@ def test_model_cards_of_a_joint_pair(tmp_path):
     meta = json.loads((cav / "evaluation" / "held_out" / "paper_1x2_signals" /
                        "manifest.json").read_text())  # fmt: skip
     assert meta["signal_controllers"] == ["fixed", "preempt", f"rl:{tls}"]
+
+
+def test_card_says_whether_the_selection_saw_the_late_settings():
+    from marl_ems.analysis.model_card import _late_selection
+
+    def meta(grid: str) -> dict:
+        return {"training": {"train_config": {"eval_grid": grid, "eval_seeds": 3}}}
+
+    assert _late_selection(meta("held_out"), "paper_1x2_signals") == (
+        "outside the training's selection settings"
+    )
+    assert _late_selection(meta("held_out;1,61;40,53.5"), "paper_1x2_signals") == (
+        "the training selected on 2 of these 6 settings, with its first 3 seeds: not "
+        "independent of the selection"
+    )

@@ -187,6 +187,27 @@ def partner_bundle(policy: Path, kind: str) -> Path | None:
     return other if (other / "SHA256SUMS").exists() else None
 
 
+def _late_selection(meta: dict[str, Any], scen: str) -> str:
+    """Whether the training's selection (its ``eval_grid``) saw the late settings."""
+    from marl_ems.analysis.signals import LATE_GRID
+    from marl_ems.config import load_scenario
+    from marl_ems.evaluate import parse_grid
+
+    grid = meta["training"].get("train_config", {}).get("eval_grid", "held_out")
+    try:
+        seen = {tuple(map(float, p)) for p in parse_grid(load_scenario(scen), grid)}
+    except ValueError:
+        return f"the training selected on `{grid}`"
+    n = len(seen & {tuple(map(float, p)) for p in LATE_GRID})
+    if not n:
+        return "outside the training's selection settings"
+    return (
+        f"the training selected on {n} of these {len(LATE_GRID)} settings, with its first "
+        f"{meta['training'].get('train_config', {}).get('eval_seeds', '?')} seeds: not "
+        "independent of the selection"
+    )
+
+
 def card_grids(scen: str) -> dict[str, Any]:
     """Where a signal-scenario card evaluates: the held-out settings, and on paper_1x2_signals
     also the study's arrivals after the green (where preemption fires)."""
@@ -316,7 +337,7 @@ def signal_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2,
         where = ("the held-out settings (the training selected on these: not independent of "
                  "the selection)" if name == "held_out" else f"`{name}`")  # fmt: skip
         if name == "late":
-            where = "arrivals after the green (d 53.5-61 m, outside the training's held-out set)"
+            where = "arrivals after the green (d 53.5-61 m, " + _late_selection(meta, scen) + ")"
         lines += [f"## Evaluation: {where}, {n_set} setting(s) x {seeds} seed(s)", "",
                   f"Command: `marl-ems card --policy {policy} --seeds {seeds}` ({took}). Means "
                   "over the settings with 95 % intervals over seeds; travel times censored at "
