@@ -101,7 +101,7 @@ class VehicleConfig:
     ems_speed: float = field(default=35.0, metadata=_rng(0.0, 60.0, lo_open=True))  # m/s, desired
     ems_mode: Literal["plain", "bluelight"] = "plain"  # bluelight: SUMO's device, may pass red
     # LC2013 lcSpeedGain of the EMS vehicle. With SUMO's default 1 it seldom takes the gap a
-    # holding CAV opens (SUMO 1.28); 10 does more often (see README and scenarios/*.yaml).
+    # holding CAV opens (SUMO 1.28); 10 does more often (see docs/lab-notes/results.md and scenarios/*.yaml).
     ems_lc_speed_gain: float = field(default=10.0, metadata=_rng(0.0, 1000.0))
 
 
