@@ -33,9 +33,17 @@ def check_frozen(frozen: dict[str, str], source: str = "frozen") -> dict[str, st
         if name.startswith("rl:"):
             if not Path(name[3:]).exists():
                 raise ConfigError(f"{source}.{kind}: no policy bundle at {name[3:]}")
+        elif name.startswith("py:") and kind == "cav":
+            from marl_ems.controllers import load_controller_class
+
+            try:
+                load_controller_class(name)
+            except ValueError as e:
+                raise ConfigError(f"{source}.{kind}: {e}") from None
         elif name not in known[kind]:
             raise ConfigError(f"{source}.{kind}: unknown controller '{name}'; for {kind}: "
-                              f"{', '.join(known[kind])}, rl:PATH")  # fmt: skip
+                              f"{', '.join(known[kind])}, rl:PATH"
+                              + (", py:MODULE:CLASS" if kind == "cav" else ""))  # fmt: skip
     return dict(frozen)
 
 

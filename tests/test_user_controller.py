@@ -91,3 +91,13 @@ def test_rollout_cli_takes_it_and_a_bad_one_is_one_line(user_file):
         f"marl-ems: error: controller 'py:{user_file}:Nope': {user_file} has no Controller "
         "subclass Nope"
     ]
+
+
+def test_a_frozen_kind_takes_it(user_file):
+    from marl_ems.config import ConfigError
+    from marl_ems.frozen import check_frozen, make_frozen_controller
+
+    assert check_frozen({"cav": f"py:{user_file}:Hold"}) == {"cav": f"py:{user_file}:Hold"}
+    assert type(make_frozen_controller("cav", f"py:{user_file}:Hold")).__name__ == "Hold"
+    with pytest.raises(ConfigError, match="frozen.cav: controller .* has no Controller subclass"):
+        check_frozen({"cav": f"py:{user_file}:Nope"})
