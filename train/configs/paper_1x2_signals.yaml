@@ -15,7 +15,7 @@ scenario_overrides:
   reward.nu1: 1.0
   reward.nu2: 0.3
   reward.nu3: 0.5
-total_steps: 600000          # agent steps: the CAV's every step, each signal's decision steps
+total_steps: 600000          # agent steps: the CAV's every step; a signal's every step (SB3 path) or decision steps (rllib)
 workers: 2
 seed: 0
 torch_threads: 1
@@ -27,8 +27,8 @@ selection_ems_tolerance: 0.01
 eval_seeds: 3
 # The held-out settings plus six where the EMS vehicle arrives after the green (d 53.5-61 m,
 # the report's late grid): on the held-out ones alone preemption never fires and no signal can
-# change the EMS time, so selection rewarded cross-street delay only (the shipped policies were
-# selected before this line: see train/policies/paper_1x2_signals_*.notes.md).
+# change the EMS time, so selection rewarded cross-street delay only (the policies shipped
+# before were: see train/policies/paper_1x2_signals_*.notes.md).
 eval_grid: "held_out;1,61;16,61;40,61;-179.8,61;1,53.5;40,53.5"
 eval_workers: 2
 ppo:
