@@ -102,7 +102,7 @@ def _episode(chash: str, shared: list, task: Task) -> tuple[dict[str, Any], dict
             _CACHE.pop("env").close()
         _CACHE.clear()
         # (a terminal's Ctrl-C does not reach this process: Ray starts each worker in a
-        # process group of its own; the driver cancels the tasks)
+        # process group of its own; the driver stops submitting and shuts its Ray down)
         cfg = ray.get(cfg_ref)
         _CACHE.update(key=chash, cfg=cfg, env=eval_env(cfg))
     if _CACHE.get("policies_ref") != pol_ref.hex():  # a new sweep: its own bundles
@@ -141,7 +141,7 @@ def run_ray(
 ) -> Iterator[tuple[dict[str, Any], dict | None]]:
     """(row, trajectories or None) of every task as Ray tasks finish (one CPU each); ``info``
     gets the cluster (address, resources, nodes with the tasks each ran). Closing the
-    generator (Ctrl-C, an error) cancels the tasks not finished."""
+    generator (Ctrl-C, an error) submits no more tasks; those in flight finish unread."""
     import ray
     from ray.exceptions import RayTaskError
 
@@ -153,7 +153,7 @@ def run_ray(
         chash = config_hash(cfg)
         todo = iter(tasks)
         # A window of tasks in flight (every CPU busy and one more queued each) rather than
-        # thousands submitted at once: cheap waits, and a Ctrl-C has little to cancel.
+        # thousands submitted at once: cheap waits, and a Ctrl-C leaves little running.
         pending: dict[Any, Task] = {}
 
         def submit(n: int) -> None:
@@ -179,5 +179,10 @@ def run_ray(
                     submit(2 * cpus)
                     yield row, traj
         finally:
-            for ref in pending:  # Ctrl-C or an error: nothing more runs
-                ray.cancel(ref, force=True)
+            # Ctrl-C or an error: nothing more is submitted. The tasks in flight are not
+            # ray.cancel()ed: in Ray 2.61 a cancel that races with a task finishing aborts the
+            # driver on a RAY_CHECK (task_manager.cc "Tried to complete task that was not
+            # pending", ray-project/ray#54846), seen here once in five Ctrl-Cs. At most two
+            # per CPU are in flight, each one episode: they end within a second, their rows
+            # dropped, and a local Ray's shutdown (ray_session) stops its workers anyway.
+            pending.clear()

@@ -9,6 +9,15 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def sigint_default() -> None:
+    """Popen's preexec_fn for a child the test Ctrl-Cs: Ctrl-C restored. A shell ignores
+    SIGINT in what it starts in the background (`pytest &`), the ignore is inherited, and
+    Python then installs no KeyboardInterrupt handler: the child would never see the Ctrl-C."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def run_python(code: str, timeout: float = 300) -> str:
     """Run code in a fresh interpreter (libsumo allows one simulation per process)."""
     proc = subprocess.run(

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import ROOT
+from conftest import ROOT, sigint_default
 from sweeps import assert_interrupted_sweep
 
 if os.environ.get("CI"):
@@ -120,7 +120,7 @@ def test_resume_runs_only_missing_rows(local_ray, tmp_path):
     assert local.read_text() == text
 
 
-def test_ctrl_c_keeps_the_rows_and_cancels_the_tasks(tmp_path):
+def test_ctrl_c_keeps_the_rows_and_ends_the_tasks(tmp_path):
     """A terminal's Ctrl-C (SIGINT to the group) on a Ray sweep: rows kept, exit 130, no
     traceback, no Ray process left."""
     log = tmp_path / "err"
@@ -128,7 +128,7 @@ def test_ctrl_c_keeps_the_rows_and_cancels_the_tasks(tmp_path):
         [sys.executable, "-m", "marl_ems.cli", "evaluate", "--scenario", "paper_1x1",
          "--controllers", "idle", "--seeds", "40", "--out", str(tmp_path), "--backend", "ray"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=open(log, "w"), text=True,  # noqa: SIM115
-        start_new_session=True,
+        start_new_session=True, preexec_fn=sigint_default,
     )  # fmt: skip
     csv_path = tmp_path / "paper_1x1" / "episodes.csv"
     end = time.monotonic() + 120

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import ROOT
+from conftest import ROOT, sigint_default
 from proctable import alive, descendants
 from sweeps import assert_interrupted_sweep
 
@@ -31,6 +31,7 @@ def start_cli(*args: str, log: Path) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "marl_ems.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
         stderr=open(log, "w"), text=True, start_new_session=True,  # noqa: SIM115
+        preexec_fn=sigint_default,
     )  # fmt: skip
 
 

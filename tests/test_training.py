@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT
+from conftest import ROOT, sigint_default
 from proctable import in_group
 
 from marl_ems.policy import BundleError, LearnedController, export_bundle, load_bundle
@@ -115,7 +115,7 @@ def test_ctrl_c_saves_then_resume_finishes(tmp_path):
            "--total-steps", "200000", "--workers", "2", "--out", str(run),
            "--set", "eval_every=0", "--set", "checkpoint_every=100000", "--set", "ppo.n_steps=512"]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            start_new_session=True, text=True)  # fmt: skip
+                            start_new_session=True, text=True, preexec_fn=sigint_default)  # fmt: skip
     deadline = time.time() + 120
     while not (run / "progress.csv").exists() and time.time() < deadline:
         time.sleep(0.2)
