@@ -896,7 +896,7 @@ def train_iteration(r: _RllibRun) -> None:
     dt = time.perf_counter() - t
     r.iteration += 1
     before = r.steps
-    # agent steps, summed over agents: the SB3 path's count of CAV-row steps
+    # agent steps, summed over agents (the SB3 path counts every learning agent every step)
     per_agent = _get(result, "env_runners", "num_agent_steps_sampled_lifetime", default={})
     r.steps = int(sum(per_agent.values())) if isinstance(per_agent, dict) else r.steps
     for pid in r.policies:
