@@ -109,9 +109,8 @@ class TrainConfig:
     scenario: str = "paper_1x2"
     # Scenario overrides for training, e.g. start.x_a / start.d ranges sampled per episode.
     scenario_overrides: dict[str, Any] = field(default_factory=dict)
-    total_steps: int = field(
-        default=200_000, metadata=_rng(1, 10**10)
-    )  # agent steps, every learning kind
+    # agent steps of every learning kind (CAV rows; with signal agents, theirs too)
+    total_steps: int = field(default=200_000, metadata=_rng(1, 10**10))
     workers: int = field(default=2, metadata=_rng(1, 256))  # processes, one SUMO each
     seed: int = field(default=0, metadata=_rng(0, 2**31 - 1))
     torch_threads: int = field(default=1, metadata=_rng(1, 64))
