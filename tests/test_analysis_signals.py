@@ -280,3 +280,21 @@ def test_card_says_whether_the_selection_saw_the_late_settings():
         "the training selected on 2 of these 6 settings, with its first 3 seeds: not "
         "independent of the selection"
     )
+
+
+def test_selection_notes_name_the_settings_a_policy_was_selected_on(tmp_path):
+    from marl_ems.analysis.signals import selection_notes
+
+    def bundle(name: str, grid: str) -> str:
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / "policy.json").write_text(json.dumps(
+            {"training": {"train_config": {"eval_grid": grid, "eval_seeds": 3}}}))  # fmt: skip
+        return f"rl:{folder}"
+
+    grids = {"held_out": "held_out", "late": [(1.0, 61.0), (40.0, 53.5), (16.0, 61.0)]}
+    notes = selection_notes([bundle("a", "held_out;1,61;40,53.5"), bundle("b", "1,16")], grids)
+    assert notes == [
+        "DRL (a) was selected during training on 10 of 10 held_out and 2 of 3 late settings "
+        "(its first 3 seeds): its rows there are not independent of its selection."
+    ]

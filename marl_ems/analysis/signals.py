@@ -374,8 +374,33 @@ def run_signal_study(results: str | os.PathLike, quick: bool = False, workers: i
         csvs[name] = evaluate(SCENARIO, cavs, grid=grid, seeds=seeds, workers=workers,
                               out=sub / name, backend=backend, address=address,
                               signal_controllers=signals)  # fmt: skip
+    notes += selection_notes([c for c in [*cavs, *signals] if c.startswith("rl:")], grids)
     return {"csv": csvs, "cavs": cavs, "signals": signals, "grids": grids, "seeds": seeds,
             "notes": notes}  # fmt: skip
+
+
+def selection_notes(bundles: list[str], grids: dict[str, list[tuple[float, float]]]) -> list[str]:
+    """A note per learned policy whose training selected (``eval_grid``) on settings of the
+    study's grids: its rows there are not independent of its selection."""
+    from marl_ems.config import load_scenario
+    from marl_ems.evaluate import parse_grid
+
+    cfg = load_scenario(SCENARIO)
+    study = {name: {tuple(map(float, p)) for p in parse_grid(cfg, g)} for name, g in grids.items()}
+    out = []
+    for name in bundles:
+        tc = json.loads((Path(name[3:]) / "policy.json").read_text())["training"].get(
+            "train_config", {})  # fmt: skip
+        try:
+            seen = {tuple(map(float, p)) for p in parse_grid(cfg, tc.get("eval_grid", "held_out"))}
+        except ValueError:
+            continue
+        parts = [f"{len(seen & pts)} of {len(pts)} {g}" for g, pts in study.items() if seen & pts]
+        if parts:
+            out.append(f"{label(name)} was selected during training on {' and '.join(parts)} "
+                       f"settings (its first {tc.get('eval_seeds', '?')} seeds): its rows there "
+                       "are not independent of its selection.")  # fmt: skip
+    return out
 
 
 def study_rows(csv_path: Path, cavs: list[str], signals: list[str]) -> list[dict[str, Any]]:
