@@ -353,7 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--strict", action="store_true", help=STRICT_HELP)
     _add_backend(e)
     e.add_argument("--signal-controllers", default=None,
-                   help="scenarios with signal agents: fixed,preempt,max_pressure,rl:PATH "
+                   help="scenarios with signal agents: fixed,preempt,max_pressure,rl:PATH,py:MODULE:CLASS "
                    "(default fixed); every controller runs with each")  # fmt: skip
     e.set_defaults(func=cmd_evaluate)
 

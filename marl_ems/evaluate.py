@@ -103,9 +103,13 @@ def validate_signal_controllers(cfg: ScenarioConfig, names: Sequence[str] | None
         if n.startswith("rl:"):
             if not Path(n[3:]).exists():
                 raise ValueError(f"signal controller '{n}': no policy bundle at {n[3:]}")
+        elif n.startswith("py:"):
+            from marl_ems.controllers import load_controller_class
+
+            load_controller_class(n)  # fails here, before any simulation, if it cannot load
         elif n not in SIGNAL_CONTROLLERS:
             raise ValueError(f"unknown signal controller '{n}'; known: "
-                             f"{', '.join(SIGNAL_CONTROLLERS)}, rl:PATH")  # fmt: skip
+                             f"{', '.join(SIGNAL_CONTROLLERS)}, rl:PATH, py:MODULE:CLASS")  # fmt: skip
     if len(set(names)) != len(names):
         raise ValueError(f"signal controllers listed twice: {names}")
     return names
@@ -341,7 +345,7 @@ def cached_controller(cache: dict[Any, Any], name: str, policies: dict[str, tupl
         if signal:
             from marl_ems.controllers.signals import JointController, make_signal_controller
 
-            tls = make_controller(signal, policies) if signal.startswith("rl:") else (
+            tls = make_controller(signal, policies) if signal.startswith(("rl:", "py:")) else (
                 make_signal_controller(signal))  # fmt: skip
             ctl = JointController(ctl, tls)
         cache[key] = ctl

@@ -33,7 +33,7 @@ def check_frozen(frozen: dict[str, str], source: str = "frozen") -> dict[str, st
         if name.startswith("rl:"):
             if not Path(name[3:]).exists():
                 raise ConfigError(f"{source}.{kind}: no policy bundle at {name[3:]}")
-        elif name.startswith("py:") and kind == "cav":
+        elif name.startswith("py:"):
             from marl_ems.controllers import load_controller_class
 
             try:
@@ -42,14 +42,13 @@ def check_frozen(frozen: dict[str, str], source: str = "frozen") -> dict[str, st
                 raise ConfigError(f"{source}.{kind}: {e}") from None
         elif name not in known[kind]:
             raise ConfigError(f"{source}.{kind}: unknown controller '{name}'; for {kind}: "
-                              f"{', '.join(known[kind])}, rl:PATH"
-                              + (", py:MODULE:CLASS" if kind == "cav" else ""))  # fmt: skip
+                              f"{', '.join(known[kind])}, rl:PATH, py:MODULE:CLASS")  # fmt: skip
     return dict(frozen)
 
 
 def make_frozen_controller(kind: str, name: str):
     """The controller that drives a frozen kind's agents."""
-    if kind == "tls" and not name.startswith("rl:"):
+    if kind == "tls" and not name.startswith(("rl:", "py:")):
         from marl_ems.controllers.signals import make_signal_controller
 
         return make_signal_controller(name)

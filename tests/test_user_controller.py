@@ -15,6 +15,7 @@ from marl_ems.evaluate import evaluate, read_rows, validate_controllers
 HOLD = '''
 import numpy as np
 from marl_ems.controllers import Controller, ShockwaveController
+from marl_ems.controllers.signals import FixedSignalController
 
 
 class Copy(ShockwaveController):
@@ -31,6 +32,10 @@ class Hold(Controller):
 
 class NotAController:
     pass
+
+
+class KeepPlan(FixedSignalController):
+    """The plan under another name: its rows must be fixed's."""
 '''
 
 
@@ -101,3 +106,20 @@ def test_a_frozen_kind_takes_it(user_file):
     assert type(make_frozen_controller("cav", f"py:{user_file}:Hold")).__name__ == "Hold"
     with pytest.raises(ConfigError, match="frozen.cav: controller .* has no Controller subclass"):
         check_frozen({"cav": f"py:{user_file}:Nope"})
+
+
+def test_a_file_signal_controller_sweeps_like_the_built_in(user_file, tmp_path):
+    mine = f"py:{user_file}:KeepPlan"
+    path = evaluate("paper_1x2_signals", ["idle"], grid="1,61", seeds=2, workers=2,
+                    out=tmp_path / "ev", progress=False, signal_controllers=["fixed", mine],
+                    overrides={"evaluation.episode_steps": 120})  # fmt: skip
+    rows = read_rows(path)
+    by = {s: [r for r in rows if r["signal_controller"] == s] for s in ("fixed", mine)}
+    key = ("setting", "seed", "T_ev_c", "T_cav_c", "cross_delay")
+    assert len(by[mine]) == 2
+    assert [tuple(r[k] for k in key) for r in by[mine]] == [
+        tuple(r[k] for k in key) for r in by["fixed"]
+    ]
+    from marl_ems.frozen import check_frozen
+
+    assert check_frozen({"tls": mine}) == {"tls": mine}
