@@ -104,9 +104,9 @@ def validate_signal_controllers(cfg: ScenarioConfig, names: Sequence[str] | None
             if not Path(n[3:]).exists():
                 raise ValueError(f"signal controller '{n}': no policy bundle at {n[3:]}")
         elif n.startswith("py:"):
-            from marl_ems.controllers import load_controller_class
+            from marl_ems.controllers import make_controller
 
-            load_controller_class(n)  # fails here, before any simulation, if it cannot load
+            make_controller(n)  # fails here, before any simulation, if it cannot load or build
         elif n not in SIGNAL_CONTROLLERS:
             raise ValueError(f"unknown signal controller '{n}'; known: "
                              f"{', '.join(SIGNAL_CONTROLLERS)}, rl:PATH, py:MODULE:CLASS")  # fmt: skip
@@ -137,9 +137,9 @@ def validate_controllers(names: Sequence[str]) -> list[str]:
                 raise ValueError(f"controller '{n}': no policy bundle at {path}")
             out.append(n)
         elif n.startswith("py:"):
-            from marl_ems.controllers import load_controller_class
+            from marl_ems.controllers import make_controller
 
-            load_controller_class(n)  # fails here, before any simulation, if it cannot load
+            make_controller(n)  # fails here, before any simulation, if it cannot load or build
             out.append(n)
         else:
             raise ValueError(

@@ -34,10 +34,10 @@ def check_frozen(frozen: dict[str, str], source: str = "frozen") -> dict[str, st
             if not Path(name[3:]).exists():
                 raise ConfigError(f"{source}.{kind}: no policy bundle at {name[3:]}")
         elif name.startswith("py:"):
-            from marl_ems.controllers import load_controller_class
+            from marl_ems.controllers import make_controller
 
             try:
-                load_controller_class(name)
+                make_controller(name)
             except ValueError as e:
                 raise ConfigError(f"{source}.{kind}: {e}") from None
         elif name not in known[kind]:

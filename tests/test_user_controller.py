@@ -34,6 +34,14 @@ class NotAController:
     pass
 
 
+class NeedsArgs(Controller):
+    def __init__(self, gain):
+        self.gain = gain
+
+    def act(self, observations):
+        return {}
+
+
 class KeepPlan(FixedSignalController):
     """The plan under another name: its rows must be fixed's."""
 '''
@@ -75,6 +83,7 @@ def test_a_module_controller_is_imported_by_name(user_file, monkeypatch):
     ("py:{file}:Nope", "has no Controller subclass Nope"),
     ("py:{file}:NotAController", "has no Controller subclass NotAController"),
     ("py:no_such_module_here:Hold", "importing no_such_module_here failed: ModuleNotFoundError"),
+    ("py:{file}:NeedsArgs", r"NeedsArgs\(\) failed: TypeError"),
 ])  # fmt: skip
 def test_bad_specs_are_one_line_errors(user_file, spec, says):
     spec = spec.format(dir=user_file.parent, file=user_file)

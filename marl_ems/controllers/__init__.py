@@ -68,7 +68,12 @@ def make_controller(name: str, policies: dict[str, tuple] | None = None) -> Cont
     bundle; ``policies`` may hold it already read by ``load_bundle``, keyed by name) or
     ``py:MODULE:CLASS`` / ``py:FILE.py:CLASS`` (your own Controller subclass)."""
     if name.startswith("py:"):
-        return load_controller_class(name)()
+        cls = load_controller_class(name)
+        try:
+            return cls()
+        except Exception as e:  # noqa: BLE001 - the user's class: any error of it is theirs
+            raise ValueError(f"controller '{name}': {cls.__name__}() failed: "
+                             f"{type(e).__name__}: {e}") from None  # fmt: skip
     if name == "idle":
         return IdleController()
     if name == "shockwave":
