@@ -161,7 +161,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         try:
             bundle = train(None, args.resume, resume=True)
         except RunComplete as e:
-            print(f"marl-ems: {e}; its policy bundle: {e.run / 'policy'}")
+            print(f"marl-ems: {e}")
+            _print_bundles(min(e.run.glob("policy*/SHA256SUMS")).parent)
             return 0
         _print_bundles(bundle)
         return 0

@@ -55,6 +55,7 @@ from marl_ems.training import (
     _sigint_deferred,
     drive,
     held_out_pair,
+    kind_folder,
     load_train_config_from_dict,
     non_finite_tensors,
     score_evaluation,
@@ -945,7 +946,7 @@ def export_policies(r: _RllibRun, folder: Path, facts: dict[str, Any] | None = N
     meta["training"].update(backend="rllib", **(facts or {}))
     out: Path | None = None
     for pid in r.policies:
-        target = folder if pid == "cav" else folder.with_name(f"{folder.name}_{pid}")
+        target = kind_folder(folder, pid)
         state = sb3_state_dict(r.module_state(pid))
         kind, observation, action = _policy_kind(r.scfg, pid, r.meta["policy_mapping"])
         export_bundle(state, target, {**meta, "policy_id": pid, "kind": kind}, r.scfg,
@@ -974,8 +975,7 @@ def evaluate_held_out(r: _RllibRun, on_eval: Callable[[dict[str, Any]], None] | 
     r.next_eval += r.tcfg.eval_every
     export_policies(r, r.path / "evals" / "current_policy")
     folder = r.path / "evals" / "current_policy"
-    bundles = {kind: f"rl:{folder if kind == 'cav' else folder.with_name(f'{folder.name}_{kind}')}"
-               for kind in r.policies}  # fmt: skip
+    bundles = {kind: f"rl:{kind_folder(folder, kind)}" for kind in r.policies}
     name, signals = held_out_pair(r.tcfg, r.scfg, bundles)
     path = evaluate(r.scfg, [name], grid=r.tcfg.eval_grid, seeds=r.tcfg.eval_seeds,
                     workers=r.tcfg.eval_workers, out=r.path / "evals" / f"step_{r.steps:012d}",

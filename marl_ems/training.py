@@ -1080,7 +1080,7 @@ def train(
     run = Path(out)
     if resume and (run / "run.json").exists():
         meta = json.loads((run / "run.json").read_text())
-        if meta.get("status") == "complete" and (run / "policy" / "SHA256SUMS").exists():
+        if meta.get("status") == "complete" and any(run.glob("policy*/SHA256SUMS")):
             raise RunComplete(run)
     r = set_up(tcfg, run, resume, progress)
     sb3 = Backend(lambda r: r.steps(), collect_and_update, evaluate_held_out,

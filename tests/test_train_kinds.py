@@ -14,7 +14,7 @@ import torch
 
 from marl_ems.config import load_scenario
 from marl_ems.policy import load_bundle
-from marl_ems.training import load_train_config, train
+from marl_ems.training import RunComplete, load_train_config, train
 
 HORIZON = {"sim.horizon": 200}
 SHORT = {
@@ -100,8 +100,7 @@ def test_signal_samples_count_at_decision_steps_only_and_match_sb3s_policy():
         assert cav.normalize_advantage and not tls.normalize_advantage
         workers.start(all_params(workers, cav, {"tls": (tls, None)}), 256)
         with pytest.raises(RuntimeError, match="use finish_kinds"):
-            workers.finish()
-        workers._in_flight = True  # the check above took nothing: collect it now
+            workers.finish()  # takes nothing: the rollout is still there to collect
         (rolls,) = workers.finish_kinds()
     finally:
         workers.close()
@@ -131,6 +130,8 @@ def test_signals_alone_learn_with_the_cavs_frozen(tmp_path):
     params, meta = load_bundle(bundle)
     assert meta["kind"] == "tls" and params["action_net.weight"].shape == (2, 32)
     assert json.loads((run / "run.json").read_text())["steps"] == 1024  # 256 x 2 signals x 2
+    with pytest.raises(RunComplete):  # complete with its policy_tls/: nothing to resume
+        train(None, run, resume=True, progress=False)
 
 
 def test_a_joint_run_resumes_both_kinds(joint, tmp_path):

@@ -189,22 +189,18 @@ def partner_bundle(policy: Path, kind: str) -> Path | None:
 
 def _late_selection(meta: dict[str, Any], scen: str) -> str:
     """Whether the training's selection (its ``eval_grid``) saw the late settings."""
-    from marl_ems.analysis.signals import LATE_GRID
-    from marl_ems.config import load_scenario
-    from marl_ems.evaluate import parse_grid
+    from marl_ems.analysis.signals import LATE_GRID, selection_settings
 
-    grid = meta["training"].get("train_config", {}).get("eval_grid", "held_out")
-    try:
-        seen = {tuple(map(float, p)) for p in parse_grid(load_scenario(scen), grid)}
-    except ValueError:
-        return f"the training selected on `{grid}`"
+    tc = meta["training"].get("train_config", {})
+    seen = selection_settings(tc)
+    if seen is None:
+        return f"the training selected on `{tc.get('eval_grid')}`"
     n = len(seen & {tuple(map(float, p)) for p in LATE_GRID})
     if not n:
         return "outside the training's selection settings"
     return (
         f"the training selected on {n} of these {len(LATE_GRID)} settings, with its first "
-        f"{meta['training'].get('train_config', {}).get('eval_seeds', '?')} seeds: not "
-        "independent of the selection"
+        f"{tc.get('eval_seeds', '?')} seeds: not independent of the selection"
     )
 
 

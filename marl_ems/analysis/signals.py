@@ -379,6 +379,19 @@ def run_signal_study(results: str | os.PathLike, quick: bool = False, workers: i
             "notes": notes}  # fmt: skip
 
 
+def selection_settings(train_config: dict[str, Any]) -> set[tuple[float, float]] | None:
+    """The (x_a, d) settings a training's held-out selection evaluated (its ``eval_grid`` on
+    this scenario); None when that grid does not parse here."""
+    from marl_ems.config import load_scenario
+    from marl_ems.evaluate import parse_grid
+
+    try:
+        grid = parse_grid(load_scenario(SCENARIO), train_config.get("eval_grid", "held_out"))
+    except ValueError:
+        return None
+    return {tuple(map(float, p)) for p in grid}
+
+
 def selection_notes(bundles: list[str], grids: dict[str, list[tuple[float, float]]]) -> list[str]:
     """A note per learned policy whose training selected (``eval_grid``) on settings of the
     study's grids: its rows there are not independent of its selection."""
@@ -391,10 +404,7 @@ def selection_notes(bundles: list[str], grids: dict[str, list[tuple[float, float
     for name in bundles:
         tc = json.loads((Path(name[3:]) / "policy.json").read_text())["training"].get(
             "train_config", {})  # fmt: skip
-        try:
-            seen = {tuple(map(float, p)) for p in parse_grid(cfg, tc.get("eval_grid", "held_out"))}
-        except ValueError:
-            continue
+        seen = selection_settings(tc) or set()
         parts = [f"{len(seen & pts)} of {len(pts)} {g}" for g, pts in study.items() if seen & pts]
         if parts:
             out.append(f"{label(name)} was selected during training on {' and '.join(parts)} "
