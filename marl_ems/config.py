@@ -153,6 +153,9 @@ class AgentConfig:
     # SPaT to CAVs (V2I; the paper's future work): the observation gains the state of the
     # CAV's next signal for the corridor and the time to its next switch (off: the paper's).
     spat: bool = field(default=False, metadata=_new())
+    # The time since t0 in the observation (t_elapsed, after SPaT, before the slot one-hot):
+    # not the paper's; what a hold-for-T-seconds policy needs to be Markov (marl-ems audit).
+    elapsed: bool = field(default=False, metadata=_new())
 
 
 NO_EMS_RANGE = 1e6  # m: reward.ems_range that cuts nothing
@@ -175,6 +178,17 @@ class RewardConfig:
     # paper's, every CAV shares v_ev. With several CAVs a short range credits the EMS
     # vehicle's speed to the CAVs that can affect it.
     ems_range: float = field(default=NO_EMS_RANGE, metadata=_rng(0.0, NO_EMS_RANGE, lo_open=True))
+    # Which reward (marl_ems.rewards): "paper" (Eq. 7 with nu1..nu4, above), "fork" (the
+    # authors' code reward: fork_ev v_ev / v_max - fork_cav v_cav / v_max while the CAV is
+    # ahead of the EMS vehicle, the EMS vehicle in its start lane and both have stood still
+    # once, else v_cav / v_max) or "travel_time" (-w_ev per s the EMS vehicle is in the
+    # corridor, -w_cav per s for the CAV, -w_humans per human vehicle-second in the corridor).
+    kind: Literal["paper", "fork", "travel_time"] = field(default="paper", metadata=_new())
+    fork_ev: float = field(default=0.1, metadata=_new(**_rng(-10.0, 10.0)))
+    fork_cav: float = field(default=0.9, metadata=_new(**_rng(-10.0, 10.0)))
+    w_ev: float = field(default=10.0, metadata=_new(**_rng(0.0, 1000.0)))  # per s of T_ev
+    w_cav: float = field(default=1.0, metadata=_new(**_rng(0.0, 1000.0)))  # per s of T_cav
+    w_humans: float = field(default=0.0, metadata=_new(**_rng(0.0, 1000.0)))  # per human veh s
 
 
 # A start coordinate is a fixed value (m) or a [low, high] range sampled uniformly per episode.

@@ -189,9 +189,10 @@ from marl_ems.observations import (
     make_observer,
     observation_bounds,
     observation_features,
+    elapsed_feature,
     spat_features,
 )
-from marl_ems.rewards import cav_reward
+from marl_ems.rewards import STOOD_SPEED, cav_reward, fork_reward, travel_time_reward
 from marl_ems.sim import Snapshot, SumoSimulation
 from marl_ems.start_state import EMS_ID, StartPlan, cav_id, plan_start
 
@@ -301,6 +302,7 @@ class EmsCorridorEnv(ParallelEnv):
             # one-hot slot features after the paper's ten (zero, like the rest, while inactive)
             eye = np.eye(n, dtype=np.float32)
             self._onehot = {a: eye[i] for i, a in enumerate(self.cav_agents)}
+        if len(low) != len(ZERO_OBS):  # SPaT, t_elapsed or one-hot features: zero them too
             self._zero_obs = np.zeros(len(low), dtype=np.float32)
             self._zero_obs.flags.writeable = False
         # Constants the per-step path reads, bound once.
@@ -315,6 +317,9 @@ class EmsCorridorEnv(ParallelEnv):
         self.observation_spaces = dict.fromkeys(self.cav_agents, self._obs_space)
         self.action_spaces = dict.fromkeys(self.cav_agents, self._act_space)
         self._spat = self.cfg.agents.spat
+        self._elapsed = self.cfg.agents.elapsed
+        self._reward_kind = self.cfg.reward.kind
+        self._dt = self.cfg.sim.step_length
         self._tls_set = frozenset(self.tls_agents)
         self._tls_obs_space = self._signals.observation_space
         self._tls_act_space = self._signals.action_space
@@ -401,6 +406,7 @@ class EmsCorridorEnv(ParallelEnv):
                 extra_args=self._sumo_args,
             )
         self._sim.record_corridor = self.record_corridor
+        self._sim.count_humans = self._reward_kind == "travel_time" and self.cfg.reward.w_humans > 0
         self._sim.read_events = self.record or self._penetration
         self.agents = self.possible_agents[:]
         self._steps = 0
@@ -437,6 +443,10 @@ class EmsCorridorEnv(ParallelEnv):
         # not yet past the last intersection
         self._pending = [EMS_ID, *(v for _, v in self._assigned)]
         self._log_signals: list[tuple[str, ...]] = [self._snapshot.signals]
+        # reward.kind fork: the vehicles that have stood still once, and the EMS start lane
+        first = self._snapshot.vehicles
+        self._stood = {v for v, st in first.items() if st.speed < STOOD_SPEED}
+        self._ev_start_lane = first[EMS_ID].lane if EMS_ID in first else 0
         self._log_crossings: list[tuple[int, int, str, float]] = []
         if self._n_tls:
             self._signals.reset(self.files.geometry, self._sim.tls_start, self._snapshot,
@@ -452,13 +462,16 @@ class EmsCorridorEnv(ParallelEnv):
         if spat:
             stop_lines = tuple(it.stop_line_x for it in self.files.geometry.intersections)
             switch_at = self._signals.switch_times(snap.time) if self._n_tls else snap.signal_switch
+        elapsed = (elapsed_feature(snap.time),) if self._elapsed else ()
         for a, vid in self._assigned:
             if vid in vehicles:
                 o = observe(snap, vid)
                 if spat:
                     extra = spat_features(vehicles[vid].x, stop_lines, snap.signals, switch_at,
                                           snap.time)  # fmt: skip
-                    o = np.concatenate((o, np.array(extra, dtype=np.float32)))
+                    o = np.concatenate((o, np.array(extra + elapsed, dtype=np.float32)))
+                elif elapsed:
+                    o = np.concatenate((o, np.array(elapsed, dtype=np.float32)))
                 obs[a] = o if onehot is None else np.concatenate((o, onehot[a]))
         if self._n_tls:
             obs.update(self._signals.obs)
@@ -549,6 +562,7 @@ class EmsCorridorEnv(ParallelEnv):
             self._watch_green = False
         if self._penetration and snap.departed:
             self._assign_inflow_cavs(snap)
+        pending_before = self._pending[:] if self._reward_kind == "travel_time" else None
         if self._pending:
             vehicles, exit_x = snap.vehicles, self._exit_x
             # gone from the network (only possible past the last signal) or on its exit road
@@ -568,9 +582,18 @@ class EmsCorridorEnv(ParallelEnv):
             snap.vehicles,
             self._zero_after_exit,
         )
-        for a, vid in self._assigned:
-            if not (skip_absent and vid not in vehicles):
-                rewards[a] = cav_reward(snap, vid, nu, v_free)
+        if self._reward_kind == "paper":
+            for a, vid in self._assigned:
+                if not (skip_absent and vid not in vehicles):
+                    rewards[a] = cav_reward(snap, vid, nu, v_free)
+        elif self._reward_kind == "fork":
+            self._fork_rewards(snap, rewards)
+        else:
+            ems_in = EMS_ID in pending_before
+            humans = snap.corridor_humans
+            for a, vid in self._assigned:
+                rewards[a] = travel_time_reward(ems_in, vid in pending_before, humans,
+                                                self._dt, nu)  # fmt: skip
         cleared = self._end_on_clear and not self._pending
         truncated = self._steps >= self._horizon and not cleared
         terminations = dict.fromkeys(agents, cleared)
@@ -584,6 +607,22 @@ class EmsCorridorEnv(ParallelEnv):
             for k, a in enumerate(self.tls_agents):
                 infos[a].update(self._signals.sums(k))
         return obs, rewards, terminations, truncations, infos
+
+    def _fork_rewards(self, snap: Snapshot, rewards: dict[str, float]) -> None:
+        """reward.kind fork: the authors' code reward per CAV (marl_ems.rewards.fork_reward)."""
+        vehicles, stood = snap.vehicles, self._stood
+        for vid, st in vehicles.items():  # tracked vehicles only: EMS and CAVs
+            if vid not in stood and st.speed < STOOD_SPEED:
+                stood.add(vid)
+        ems = vehicles.get(EMS_ID)
+        for a, vid in self._assigned:
+            me = vehicles.get(vid)
+            if me is None or ems is None:
+                rewards[a] = 0.0
+                continue
+            rewards[a] = fork_reward(me.speed, me.x, ems.speed, ems.x, ems.lane,
+                                     self._ev_start_lane, EMS_ID in stood and vid in stood,
+                                     self._nu, self._v_free)  # fmt: skip
 
     def episode_summary(self) -> dict[str, float]:
         """Facts of the episode so far: T_ev and T_cav (s since t0, step resolution; nan if

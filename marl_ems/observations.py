@@ -45,6 +45,16 @@ SPAT_FEATURES = ("sig_next", "t_switch")
 SPAT_SCALE_S = 60.0  # s: t_switch is the time to the next change / this, clipped to [0, 1]
 _SIG_VALUE = {"G": 1.0, "y": 0.5, "r": 0.0}
 
+# agents.elapsed: the time since t0 / this, clipped to [0, 1], after SPaT (not the paper's).
+ELAPSED_FEATURES = ("t_elapsed",)
+ELAPSED_SCALE_S = 120.0  # s: the evaluation window
+
+
+def elapsed_feature(now: float) -> float:
+    """t_elapsed: s since t0 / ELAPSED_SCALE_S, clipped to [0, 1]."""
+    t = now / ELAPSED_SCALE_S
+    return 1.0 if t > 1.0 else (t if t >= 0.0 else 0.0)
+
 
 def spat_features(x: float, stop_lines: tuple[float, ...], signals: tuple[str, ...],
                   switch_at: tuple[float, ...], now: float) -> tuple[float, float]:  # fmt: skip
@@ -66,12 +76,13 @@ ZERO_OBS.flags.writeable = False
 
 def observation_features(cfg: ScenarioConfig) -> tuple[str, ...]:
     """The env's CAV observation features in order: the ten above, with ``agents.spat`` the
-    two SPaT features, then with ``agents.slot_indicator`` a one-hot of the agent slot
+    two SPaT features, with ``agents.elapsed`` t_elapsed, then with ``agents.slot_indicator`` a one-hot of the agent slot
     (``slot_0 .. slot_{n-1}``)."""
     n = cfg.agents.num_cavs
     return (
         OBS_FEATURES
         + (SPAT_FEATURES if cfg.agents.spat else ())
+        + (ELAPSED_FEATURES if cfg.agents.elapsed else ())
         + (tuple(f"slot_{i}" for i in range(n)) if cfg.agents.slot_indicator else ())
     )
 

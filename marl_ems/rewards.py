@@ -65,3 +65,118 @@ def cav_reward(snapshot: Snapshot, agent: str, nu: RewardConfig, free_speed: flo
     if ems is None:
         return paper_reward(me.speed, me.x, me.lane, None, None, None, nu)
     return paper_reward(me.speed, me.x, me.lane, ems.speed, ems.x, ems.lane, nu)
+
+
+# --- the other reward kinds (reward.kind) ---------------------------------------------------
+#
+# Each kind is linear in its weights for a given trajectory: r = sum_i weight_i * component_i.
+# ``reward_components`` gives the components of one step and ``reward_weights`` the weights, so
+# that ``marl-ems audit`` can record an episode's discounted components once and score any
+# weight vector without training (marl_ems.audit). The env computes the same reward directly.
+
+STOOD_SPEED = 0.1  # m/s: below this a vehicle "has stood still" (the fork reward's gate)
+
+COMPONENTS: dict[str, tuple[str, ...]] = {
+    # Eq. 7: nu1 v_ev [CAV ahead, other lane] + nu2 v_cav [same] + nu3 v_ev [EMS ahead]
+    # + nu4 v_cav [same] + v_cav [otherwise] (after_exit as configured)
+    "paper": ("ev_ahead_other", "cav_ahead_other", "ev_behind", "cav_behind", "cav_else"),
+    # fork_ev v_ev / v_max [gates] - fork_cav v_cav / v_max [gates] + v_cav / v_max [otherwise]
+    "fork": ("ev_gated", "cav_gated", "cav_else"),
+    # -w_ev s [EMS in corridor] - w_cav s [CAV in corridor] - w_humans veh s [humans there]
+    "travel_time": ("ems_s", "cav_s", "humans_s"),
+}
+
+
+def reward_weights(nu: RewardConfig, kind: str | None = None) -> tuple[float, ...]:
+    """The weights of ``COMPONENTS[kind]`` (kind: ``nu.kind`` by default)."""
+    kind = kind or nu.kind
+    if kind == "paper":
+        return (nu.nu1, nu.nu2, nu.nu3, nu.nu4, 1.0)
+    if kind == "fork":
+        return (nu.fork_ev, -nu.fork_cav, 1.0)
+    if kind == "travel_time":
+        return (-nu.w_ev, -nu.w_cav, -nu.w_humans)
+    raise ValueError(f"unknown reward kind {kind!r}; known: {', '.join(COMPONENTS)}")
+
+
+def fork_gates(p_cav: float, p_ev: float, lane_ev: int, ev_start_lane: int, stood: bool) -> bool:
+    """The authors' code reward's three gates: the CAV is ahead of the EMS vehicle (p <= 0, as
+    in Eq. 7's first case), the EMS vehicle is still in the lane it started in, and both have
+    stood still once (``stood``)."""
+    return p_cav - p_ev <= 0 and lane_ev == ev_start_lane and stood
+
+
+def fork_reward(
+    v_cav: float | None,
+    p_cav: float,
+    v_ev: float | None,
+    p_ev: float,
+    lane_ev: int,
+    ev_start_lane: int,
+    stood: bool,
+    nu: RewardConfig,
+    v_max: float,
+) -> float:
+    """The reward of the paper's Flow code (github.com/dajiangsuo/EV_mixtedAutonomy,
+    ``flow/envs/rl_forEV_env.py``, its 2021-08-17 ``compute_reward``):
+    fork_ev v_ev / v_max - fork_cav v_cav / v_max while ``fork_gates`` hold, else
+    v_cav / v_max; 0 with either vehicle absent (None). The CAV is paid to be slow while it is
+    ahead of the EMS vehicle, that is, to hold it back for the EMS vehicle."""
+    if v_cav is None or v_ev is None:
+        return 0.0
+    if fork_gates(p_cav, p_ev, lane_ev, ev_start_lane, stood):
+        return (nu.fork_ev * v_ev - nu.fork_cav * v_cav) / v_max
+    return v_cav / v_max
+
+
+def travel_time_reward(
+    ems_in: bool, cav_in: bool, humans: int, dt: float, nu: RewardConfig
+) -> float:
+    """-(w_ev [EMS vehicle in the corridor] + w_cav [this CAV in it] + w_humans humans) dt.
+    "In the corridor": not yet past the last intersection at the step's start, so that an
+    episode's sum is exactly -(w_ev T_ev + w_cav T_cav + w_humans H), T at step resolution
+    (the env's T_ev and T_cav) and H the humans' vehicle-seconds there."""
+    return -(nu.w_ev * ems_in + nu.w_cav * cav_in + nu.w_humans * humans) * dt
+
+
+def fork_components(
+    v_cav: float | None, p_cav: float, v_ev: float | None, p_ev: float, lane_ev: int,
+    ev_start_lane: int, stood: bool, v_max: float,
+) -> tuple[float, float, float]:  # fmt: skip
+    if v_cav is None or v_ev is None:
+        return (0.0, 0.0, 0.0)
+    if fork_gates(p_cav, p_ev, lane_ev, ev_start_lane, stood):
+        return (v_ev / v_max, v_cav / v_max, 0.0)
+    return (0.0, 0.0, v_cav / v_max)
+
+
+def paper_components(snapshot: Snapshot, agent: str, nu: RewardConfig, free_speed: float = 0.0
+                     ) -> tuple[float, float, float, float, float]:  # fmt: skip
+    """``cav_reward``'s terms before weighting: ``reward_weights(nu, "paper")`` dotted with them
+    is ``cav_reward(snapshot, agent, nu, free_speed)``."""
+    me = snapshot.vehicles.get(agent)
+    ems = snapshot.vehicles.get(EMS_ID)
+    if (
+        ems is not None
+        and nu.ems_range < NO_EMS_RANGE
+        and (me is None or abs(me.x - ems.x) >= nu.ems_range)
+    ):
+        ems = None
+    zero = (0.0, 0.0, 0.0, 0.0, 0.0)
+    if me is None:
+        if nu.after_exit == "zero" or (ems is None and nu.after_exit == "ems_only"):
+            return zero
+        if nu.after_exit == "ems_only":
+            return (ems.speed, 0.0, 0.0, 0.0, 0.0)
+        if ems is None:
+            return (0.0, 0.0, 0.0, 0.0, free_speed)
+        v, x, lane = free_speed, -1e9, 1
+    else:
+        v, x, lane = me.speed, me.x, me.lane
+    if ems is None:
+        return (0.0, 0.0, 0.0, 0.0, v)
+    if x - ems.x > 0:
+        return (0.0, 0.0, ems.speed, v, 0.0)
+    if ems.lane != lane:
+        return (ems.speed, v, 0.0, 0.0, 0.0)
+    return (0.0, 0.0, 0.0, 0.0, v)

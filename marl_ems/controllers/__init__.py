@@ -1,6 +1,7 @@
 """Controllers behind one interface: ``reset(context)`` per episode, ``act(observations)``."""
 
 from marl_ems.controllers.base import Actions, Controller, EpisodeContext, IdleController
+from marl_ems.controllers.hold import HoldController, hold_name, parse_hold
 from marl_ems.controllers.platoon_split import PlatoonSplitController
 from marl_ems.controllers.shockwave import ShockwaveController
 from marl_ems.controllers.signals import (
@@ -13,6 +14,7 @@ __all__ = [
     "Actions",
     "Controller",
     "EpisodeContext",
+    "HoldController",
     "IdleController",
     "JointController",
     "PlatoonSplitController",
@@ -21,13 +23,15 @@ __all__ = [
     "load_controller_class",
     "make_controller",
     "make_signal_controller",
+    "hold_name",
+    "parse_hold",
 ]
 
 SIMULATED = (
     "idle",
     "shockwave",
     "platoon_split",
-)  # plus rl:PATH; "oracle" is analytic (marl_ems.oracle)
+)  # plus hold:T, rl:PATH, py:...; "oracle" is analytic (marl_ems.oracle)
 
 
 def load_controller_class(spec: str) -> type[Controller]:
@@ -64,7 +68,8 @@ def load_controller_class(spec: str) -> type[Controller]:
 
 
 def make_controller(name: str, policies: dict[str, tuple] | None = None) -> Controller:
-    """A controller by name: ``idle``, ``shockwave``, ``platoon_split``, ``rl:PATH`` (a policy
+    """A controller by name: ``idle``, ``shockwave``, ``platoon_split``, ``hold:T`` (brake for
+    the EMS vehicle at most T s, ``marl_ems.controllers.hold``), ``rl:PATH`` (a policy
     bundle; ``policies`` may hold it already read by ``load_bundle``, keyed by name) or
     ``py:MODULE:CLASS`` / ``py:FILE.py:CLASS`` (your own Controller subclass)."""
     if name.startswith("py:"):
@@ -80,11 +85,14 @@ def make_controller(name: str, policies: dict[str, tuple] | None = None) -> Cont
         return ShockwaveController()
     if name == "platoon_split":
         return PlatoonSplitController()
+    if name.startswith("hold:"):
+        return HoldController(parse_hold(name))
     if name.startswith("rl:"):
         from marl_ems.policy import LearnedController  # torch only when a policy is used
 
         return LearnedController(name[3:], (policies or {}).get(name))
     raise ValueError(
-        f"unknown controller '{name}'; known: idle, shockwave, platoon_split, oracle, rl:PATH, "
+        f"unknown controller '{name}'; known: idle, shockwave, platoon_split, hold:T, oracle, "
+        "rl:PATH, "
         "py:MODULE:CLASS"
     )

@@ -98,6 +98,9 @@ class Snapshot(NamedTuple):
     # With agents.spat and the fixed-time plan: per intersection, the time (s since t0) at
     # which the corridor movement's state (signals) next changes (else ()).
     signal_switch: tuple[float, ...] = ()
+    # With count_humans: vehicles other than the tracked ones (EMS, CAVs) on the corridor's
+    # lanes before the last intersection's exit road (the travel-time reward's w_humans term).
+    corridor_humans: int = 0
 
 
 # As few variables as the snapshot needs: each one costs in every step's result conversion.
@@ -189,6 +192,8 @@ class SumoSimulation:
         # them (records, penetration; the env sets this at each reset): three getters a step
         # otherwise spent for nothing.
         self.read_events = True
+        # Count the humans on the corridor's lanes each step (Snapshot.corridor_humans).
+        self.count_humans = False
         self.extra_args = tuple(extra_args)  # more SUMO options, e.g. output files
         self._conn: Any = None
         self._label = f"marl_ems_{id(self)}"
@@ -211,6 +216,11 @@ class SumoSimulation:
             lane: (x0, _lane_index(lane)) for lane, x0 in files.geometry.lane_x0.items()
         }
         self._corridor_lanes = tuple(self._lane_info)
+        g = files.geometry
+        exit_x = g.lane_x0[f"{g.last_exit_edge}_0"]
+        self._upstream_lanes = frozenset(
+            ln for ln in self._corridor_lanes if self._lane_info[ln][0] > exit_x + 1e-6
+        )
         # (intersection, ((loop id, lane), ...)): the stop-line loops grouped by intersection
         dets = files.geometry.detectors  # loop id -> (intersection, lane)
         self._loops_at = tuple(
@@ -535,6 +545,7 @@ class SumoSimulation:
         self._get_arrived = c.simulation.getArrivedIDList
         self._get_departed = c.simulation.getDepartedIDList
         self._get_lane_vehicles = c.lane.getLastStepVehicleIDs
+        self._get_lane_number = c.lane.getLastStepVehicleNumber
         self._get_lane_pos = c.vehicle.getLanePosition
         self._get_colliding = c.simulation.getCollidingVehiclesNumber
         self._set_tls_phase = c.trafficlight.setPhase
@@ -676,11 +687,19 @@ class SumoSimulation:
                 self._read_corridor() if self.record_corridor else (),
                 self._read_lane_areas() if self._e2 else (),
                 tuple(self._switch_at) if self._spat else (),
+                self._count_humans(vehicles) if self.count_humans else 0,
             ),
         )
         self._prev_time = sim_time
         self._last = snap
         return snap
+
+    def _count_humans(self, vehicles: Mapping[str, VehicleState]) -> int:
+        """Vehicles on the corridor's lanes (junctions' included) before the last exit road,
+        less the tracked ones there."""
+        lanes = self._upstream_lanes
+        n = sum(map(self._get_lane_number, lanes))
+        return n - sum(1 for st in vehicles.values() if st.lane_id in lanes)
 
     def _read_corridor(self) -> tuple[tuple[str, float, int, float], ...]:
         """Every vehicle on the corridor's lanes (for time-space diagrams; recording only)."""
