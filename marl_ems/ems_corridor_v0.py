@@ -186,10 +186,10 @@ from marl_ems.config import ConfigError, ScenarioConfig, load_scenario
 from marl_ems.network import ScenarioFiles, build_scenario
 from marl_ems.observations import (
     ZERO_OBS,
+    elapsed_feature,
     make_observer,
     observation_bounds,
     observation_features,
-    elapsed_feature,
     spat_features,
 )
 from marl_ems.rewards import STOOD_SPEED, cav_reward, fork_reward, travel_time_reward

@@ -92,7 +92,9 @@ def _episode(make_env, scenario: str, x_a: float, d: float, **overrides):
     return env, total, summary
 
 
-@pytest.mark.parametrize(("scenario", "x_a", "d"), [("paper_1x1", 1.0, 16.0), ("paper_1x2", -191.0, 8.5)])
+@pytest.mark.parametrize(
+    ("scenario", "x_a", "d"), [("paper_1x1", 1.0, 16.0), ("paper_1x2", -191.0, 8.5)]
+)
 def test_travel_time_episode_sum_is_minus_the_weighted_travel_times(make_env, scenario, x_a, d):
     env, total, s = _episode(make_env, scenario, x_a, d, **{
         "reward.kind": "travel_time", "reward.w_ev": 3.0, "reward.w_cav": 2.0})  # fmt: skip
