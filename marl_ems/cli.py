@@ -311,7 +311,13 @@ def _add_backend(parser: argparse.ArgumentParser, help: str = BACKEND_HELP) -> N
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from marl_ems import __version__
+    from marl_ems.versions import SUMO_VERSION
+
     p = argparse.ArgumentParser(prog="marl-ems", description=__doc__)
+    p.add_argument("--version", action="version",
+                   version=f"%(prog)s {__version__} (SUMO {SUMO_VERSION})",
+                   help="print the version of marl-ems (and of the SUMO it pins) and exit")  # fmt: skip
     p.add_argument("--debug", action="store_true",
                    help="show the traceback of an error (also MARL_EMS_DEBUG=1)")  # fmt: skip
     sub = p.add_subparsers(dest="command", required=True)
