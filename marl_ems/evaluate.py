@@ -49,6 +49,11 @@ class ResultsError(ValueError):
     """A results folder that cannot be used as it is (corrupt rows or manifest)."""
 
 
+class SweepError(RuntimeError):
+    """An episode of a sweep could not run: its worker failed, or died twice on it; the
+    message names the worker (pid, how it ended) and the task. The rows done are kept."""
+
+
 class EvaluationInterrupted(KeyboardInterrupt):
     """Ctrl-C during a sweep, after the rows done so far were written; the message says
     how many and how to go on."""
@@ -352,23 +357,39 @@ def cached_controller(cache: dict[Any, Any], name: str, policies: dict[str, tupl
     return cache[key]
 
 
+def task_where(cfg: ScenarioConfig, task: Task) -> str:
+    """The episode of a task, for messages: scenario, setting, seed."""
+    return (
+        f"scenario {cfg.name}, setting {task.setting} (x_a {task.x_a_req:g} m, d "
+        f"{task.d_req:g} m), seed {task.seed} (SUMO --seed {task.sumo_seed})"
+    )
+
+
+def describe_task(cfg: ScenarioConfig, task: Task) -> str:
+    """A task for messages: its controller and its episode."""
+    return f"controller {task.pair}, {task_where(cfg, task)}"
+
+
 def episode_row(
     cfg: ScenarioConfig, env, controller, task: Task
 ) -> tuple[dict[str, Any], dict | None]:
     """One episode in ``env``: its row and, for a recorded task, its corridor trajectories
-    (arrays for the driver to save; raises RuntimeError with SUMO's message on failure)."""
+    (arrays for the driver to save). A controller's failure is a ControllerError, any other
+    (SUMO's) a SweepError naming the task, with the message (libsumo's do not pickle)."""
     from marl_ems.metrics import episode_metrics
     from marl_ems.records import corridor_trajectories
-    from marl_ems.rollout import run_episode
+    from marl_ems.rollout import ControllerError, run_episode
 
     env.record_corridor = task.record  # read at the next reset
     try:
         res = run_episode(
             env, controller, seed=task.sumo_seed, x_a=task.x_a_req, d=task.d_req,
-            sumo_seed=task.sumo_seed,
+            sumo_seed=task.sumo_seed, label=task.pair, where=task_where(cfg, task),
         )  # fmt: skip
+    except ControllerError:
+        raise  # names the controller, the setting and the seed already
     except Exception as e:  # libsumo exceptions do not pickle: send the message
-        raise RuntimeError(f"{task}: {type(e).__name__}: {e}") from None
+        raise SweepError(f"{describe_task(cfg, task)}: {type(e).__name__}: {e}") from None
     rec = res.record
     row: dict[str, Any] = dict(zip(key_columns(cfg), task.key(cfg.name), strict=True))
     row.update(x_a=rec.meta["x_a"][0], d=rec.meta["d"], sumo_seed=task.sumo_seed, steps=res.steps)
@@ -665,6 +686,8 @@ def _evaluate_locked(
     if sim_tasks:
         from tqdm import tqdm
 
+        from marl_ems.rollout import ControllerError
+
         if backend == "ray":
             from marl_ems.evaluate_ray import run_ray
 
@@ -688,6 +711,12 @@ def _evaluate_locked(
                 f"{len(rows)} of {manifest['rows_total']} rows are kept in {csv_path}; run the "
                 "same command again to resume (only the missing rows run)"
             ) from None
+        except (ControllerError, SweepError) as e:
+            # one line (a worker's traceback after it): what failed, then what is kept
+            head, sep, tb = str(e).partition("\nTraceback (most recent call last):")
+            kept = (f"; {len(rows)} of {manifest['rows_total']} rows are kept in {csv_path}: "
+                    "run the same command again to resume (only the missing rows run)")  # fmt: skip
+            raise type(e)(head.rstrip() + kept + sep + tb) from None
         finally:
             bar.close()
             flush("incomplete")
@@ -696,20 +725,162 @@ def _evaluate_locked(
     return csv_path
 
 
+def _pool_worker(conn, cfg: ScenarioConfig, policies: dict[str, tuple[dict, dict]]) -> None:
+    """A sweep worker: tasks in over ``conn``, one message back per task ("ok", result),
+    ("controller", message) or ("error", message); None (or the parent gone) ends it."""
+    import traceback
+
+    from marl_ems.rollout import ControllerError
+    from marl_ems.worker_loop import _die_with_parent
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _die_with_parent()  # a worker never outlives its evaluate, even a SIGKILLed one
+    try:
+        _worker_init(cfg, policies)
+    except BaseException as e:  # noqa: BLE001 - sent to the parent, which raises it
+        with contextlib.suppress(OSError):
+            conn.send(("init", f"{type(e).__name__}: {e}\n{traceback.format_exc()}"))
+        return
+    try:
+        while True:
+            try:
+                task = conn.recv()
+            except (EOFError, OSError):
+                return  # the parent went away
+            if task is None:
+                return
+            try:
+                msg: tuple = ("ok", run_task(task))
+            except ControllerError as e:
+                msg = ("controller", str(e))
+            except BaseException as e:  # noqa: BLE001 - sent to the parent, which raises it
+                msg = ("error", f"{type(e).__name__}: {e}\n{traceback.format_exc()}")
+            conn.send(msg)
+    finally:
+        with contextlib.suppress(Exception):
+            _WORKER["env"].close()
+
+
+def _exit_how(proc: mp.process.BaseProcess) -> str:
+    """How a worker ended: killed by SIGNAME or exited with code N."""
+    proc.join(timeout=5)  # its exit code is known only once it is reaped
+    code = proc.exitcode
+    if code is None:
+        return "closed its pipe but is still running"
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        return f"was killed by {name}" + (" (out of memory?)" if -code == signal.SIGKILL else "")
+    return f"exited with code {code}"
+
+
+@dataclass
+class _Slot:
+    proc: Any
+    conn: Any
+    task: Task | None = None
+
+
 def _run_pool(
     cfg: ScenarioConfig,
     tasks: list[Task],
     workers: int,
     policies: dict[str, tuple[dict, dict]],
 ) -> Iterator[tuple[dict[str, Any], dict | None]]:
-    """(row, trajectories or None) of every task, in the order they finish, from a pool of
-    ``workers`` spawned processes (one SUMO each); closing the generator terminates them."""
+    """(row, trajectories or None) of every task, in the order they finish, from ``workers``
+    spawned processes (one SUMO each), one task at a time each; closing the generator stops
+    them. A worker that dies (a SIGKILL, the out-of-memory killer, ``os._exit`` in a
+    controller) is seen at once (its process's sentinel): its task runs again once, in a
+    fresh worker (with a warning); a task that loses a second worker is a SweepError naming
+    both workers, how they ended, and the task. A controller's error is a ControllerError,
+    any other failure in a worker a SweepError (with the worker's traceback)."""
+    from multiprocessing.connection import wait
+
+    from marl_ems.rollout import ControllerError
+
     ctx = mp.get_context("spawn")
-    with _sigint_ignored():
-        pool = ctx.Pool(min(workers, len(tasks)), initializer=_worker_init,
-                        initargs=(cfg, policies))  # fmt: skip
-    with pool:  # leaving it terminates the workers, on any error too
-        yield from pool.imap_unordered(run_task, tasks, chunksize=1)
+    todo = list(reversed(tasks))  # popped from the end: in the given order
+    lost: dict[Task, str] = {}  # tasks whose worker died once: how that worker ended
+    slots: list[_Slot] = []
+
+    def start() -> _Slot:
+        here, there = ctx.Pipe()
+        with _sigint_ignored():
+            proc = ctx.Process(target=_pool_worker, args=(there, cfg, policies), daemon=True,
+                               name="marl-ems evaluate worker")  # fmt: skip
+            proc.start()
+        there.close()  # the worker's end: a dead worker is EOF here
+        slot = _Slot(proc, here)
+        slots.append(slot)
+        return slot
+
+    def give(slot: _Slot, task: Task) -> None:
+        slot.task = task
+        with contextlib.suppress(OSError):  # a worker dead already: its sentinel says so
+            slot.conn.send(task)
+
+    def died(slot: _Slot) -> None:
+        task = slot.task
+        assert task is not None
+        how = f"evaluate worker (pid {slot.proc.pid}) {_exit_how(slot.proc)}"
+        slot.conn.close()
+        slots.remove(slot)
+        if task in lost:
+            raise SweepError(
+                f"{how} running {describe_task(cfg, task)}, as did {lost[task]} before it: "
+                "the task kills its worker (a controller calling os._exit, memory?)"
+            )
+        lost[task] = how
+        warn(f"{how} running {describe_task(cfg, task)}; running it again in a new worker")
+        give(start(), task)
+
+    try:
+        for _ in range(min(workers, len(tasks))):
+            give(start(), todo.pop())
+        while any(s.task is not None for s in slots):
+            busy = [s for s in slots if s.task is not None]
+            ready = set(wait([s.conn for s in busy] + [s.proc.sentinel for s in busy]))
+            for slot in busy:
+                if slot.conn not in ready and slot.proc.sentinel not in ready:
+                    continue
+                try:
+                    if not slot.conn.poll():  # the sentinel alone: the process has ended
+                        raise EOFError
+                    msg = slot.conn.recv()
+                except (EOFError, OSError):
+                    died(slot)
+                    continue
+                kind, value = msg
+                if kind == "ok":
+                    slot.task = None
+                    if todo:
+                        give(slot, todo.pop())
+                    yield value
+                elif kind == "controller":
+                    raise ControllerError(value)
+                elif kind == "init":
+                    raise SweepError(f"evaluate worker (pid {slot.proc.pid}) could not start "
+                                     f"its simulation: {value}")  # fmt: skip
+                else:
+                    what = describe_task(cfg, slot.task)
+                    raise SweepError(f"evaluate worker (pid {slot.proc.pid}) failed" + (
+                        f": {value}" if value.startswith(what) or what in value.split("\n")[0]
+                        else f" running {what}: {value}"))  # fmt: skip
+    finally:
+        for slot in slots:  # idle workers end on None; busy ones (an error, Ctrl-C) are killed
+            with contextlib.suppress(OSError):
+                if slot.task is None:
+                    slot.conn.send(None)
+                else:
+                    slot.proc.terminate()
+        for slot in slots:
+            slot.proc.join(timeout=10)
+            if slot.proc.exitcode is None:
+                slot.proc.kill()
+                slot.proc.join()
+            slot.conn.close()
 
 
 def evaluate_penetration(
