@@ -1,4 +1,5 @@
-"""The ``marl-ems`` command. Thin: each subcommand calls one library function."""
+"""The marl-ems command line: each verb (rollout, evaluate, train, ...) calls one library
+function; build_parser() is also what the docs' CLI reference is generated from."""
 
 from __future__ import annotations
 
@@ -298,6 +299,58 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 STRICT_HELP = "refuse a policy trained on another scenario (default: warn)"
 
+DESCRIPTION = (
+    "CAVs (and traffic signals) learning to clear a corridor for an emergency vehicle, in "
+    "real SUMO: run one episode, sweep controllers over start settings, train and tune "
+    "policies, write model cards and reproduce the paper's figures."
+)
+
+EPILOG = """examples:
+  marl-ems rollout --scenario paper_1x1 --x-a 1 --d 16 --controller shockwave
+  marl-ems evaluate --scenario paper_1x2 --controllers idle,shockwave,oracle --seeds 5
+  marl-ems train --scenario paper_1x2 --seed 0 --out runs/paper_1x2_s0
+  marl-ems reproduce --quick
+
+'marl-ems COMMAND --help' shows each command's options and examples."""
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Descriptions wrapped, examples (text with line breaks) as written; each option's default
+    after its help, except for flags, options without one and helps that say their own."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        if "\n" in text:
+            return "".join(indent + line for line in text.splitlines(keepends=True))
+        return super()._fill_text(text, width, indent)
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if (
+            action.option_strings
+            and action.nargs != 0
+            and action.default not in (None, "")
+            and action.default is not argparse.SUPPRESS
+            and "(default" not in text
+            and "default:" not in text
+        ):
+            text += " (default: %(default)s)"
+        return text
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse's, with HelpFormatter for the parser and every verb's sub-parser."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
+def _verb(sub, name: str, help: str, description: str, examples: Sequence[str]):
+    """A verb's sub-parser: its line in the command list, its description and examples."""
+    epilog = "\n".join(["example:" if len(examples) == 1 else "examples:",
+                        *(f"  {e}" for e in examples)])  # fmt: skip
+    return sub.add_parser(name, help=help, description=description, epilog=epilog)
+
 
 BACKEND_HELP = ("local: a pool of --workers processes, one SUMO each; ray: a Ray task per "
                 "episode (the [ray] extra)")  # fmt: skip
@@ -314,41 +367,63 @@ def build_parser() -> argparse.ArgumentParser:
     from marl_ems import __version__
     from marl_ems.versions import SUMO_VERSION
 
-    p = argparse.ArgumentParser(prog="marl-ems", description=__doc__)
+    p = ArgumentParser(prog="marl-ems", description=DESCRIPTION, epilog=EPILOG)
     p.add_argument("--version", action="version",
                    version=f"%(prog)s {__version__} (SUMO {SUMO_VERSION})",
                    help="print the version of marl-ems (and of the SUMO it pins) and exit")  # fmt: skip
     p.add_argument("--debug", action="store_true",
                    help="show the traceback of an error (also MARL_EMS_DEBUG=1)")  # fmt: skip
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(title="commands", dest="command", required=True, metavar="COMMAND")
 
-    r = sub.add_parser("rollout", help="run one episode and print a summary")
-    r.add_argument(
-        "--scenario", default="paper_1x2", help="name (paper_1x1, paper_1x2) or YAML path"
-    )
-    r.add_argument(
-        "--x-a", type=finite_float, default=None, help="m from stop line 1 (negative: downstream)"
-    )
-    r.add_argument("--d", type=finite_float, default=None, help="m from stop line 1, EMS vehicle")
+    r = _verb(sub, "rollout", "run one episode and print a summary",
+              "Run one episode in SUMO with one controller and print when each tracked vehicle "
+              "passes each intersection, the steps, collisions and reward.",
+              ["marl-ems rollout --scenario paper_1x1 --x-a 1 --d 16 --controller shockwave",
+               "marl-ems rollout --scenario paper_1x2 --controller rl:train/policies/paper_1x2"])  # fmt: skip
+    r.add_argument("--scenario", default="paper_1x2",
+                   help="name (paper_1x1, paper_1x2, paper_1x2_signals, ...) or YAML path")  # fmt: skip
+    r.add_argument("--x-a", type=finite_float, default=None,
+                   help="CAV start, m upstream of stop line 1 (negative: downstream); "
+                   "default: the scenario's start.x_a")  # fmt: skip
+    r.add_argument("--d", type=finite_float, default=None,
+                   help="EMS vehicle start, m upstream of stop line 1; default: the scenario's "
+                   "start.d")  # fmt: skip
     r.add_argument("--controller", default="idle",
-                   help="idle | shockwave | platoon_split | rl:PATH | py:MODULE:CLASS")  # fmt: skip
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--backend", choices=("libsumo", "traci"), default="libsumo")
-    r.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario key")
+                   help="idle | shockwave | platoon_split | hold:T | rl:PATH | py:MODULE:CLASS "
+                   "(the oracle is analytic: marl-ems evaluate)")  # fmt: skip
+    r.add_argument("--controllers", dest="controller", default=argparse.SUPPRESS,
+                   metavar="CONTROLLER", help="the same as --controller (evaluate's name)")  # fmt: skip
+    r.add_argument("--seed", type=int, default=0,
+                   help="episode seed (SUMO's --seed is derived from it and printed)")  # fmt: skip
+    r.add_argument("--backend", choices=("libsumo", "traci"), default="libsumo",
+                   help="libsumo: SUMO inside this process; traci: SUMO as a subprocess over a "
+                   "socket")  # fmt: skip
+    r.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a scenario key (sim.horizon=600)")  # fmt: skip
     r.add_argument("--strict", action="store_true", help=STRICT_HELP)
     r.set_defaults(func=cmd_rollout)
 
-    e = sub.add_parser("evaluate", help="sweep (x_a, d) settings x controllers x seeds")
+    e = _verb(sub, "evaluate", "sweep (x_a, d) settings x controllers x seeds",
+              "Sweep controllers over a grid of (x_a, d) start settings and seeds (in SUMO; the "
+              "oracle analytically), write one CSV row per episode and a manifest to "
+              "OUT/SCENARIO/, and print a summary per controller.",
+              ["marl-ems evaluate --scenario paper_1x2 --controllers idle,shockwave,oracle --seeds 5",
+               "marl-ems evaluate --scenario paper_1x2 --controllers rl:train/policies/paper_1x2,shockwave "
+               "--grid held_out",
+               "marl-ems evaluate --scenario paper_1x1 --controllers idle --grid '40,60;1,16' --seeds 1"])  # fmt: skip
     e.add_argument("--scenario", default="paper_1x2", help="name(s), comma-separated, or YAML path")
     e.add_argument(
         "--controllers",
         default="idle,shockwave,oracle",
         help="idle,shockwave,platoon_split,oracle,rl:PATH,py:MODULE:CLASS (or py:FILE.py:CLASS)",
     )
-    e.add_argument("--grid", default="default", help="default | held_out | 'x_a,d;x_a,d;...'")
-    e.add_argument("--seeds", type=int, default=5)
+    e.add_argument("--grid", default="default",
+                   help="start settings: default (the scenario's evaluation.grid) | held_out "
+                   "(evaluation.held_out) | 'x_a,d;x_a,d;...'")  # fmt: skip
+    e.add_argument("--seeds", type=int, default=5, help="episodes per setting and controller")
     e.add_argument("--workers", type=int, default=2, help="processes, one SUMO each")
-    e.add_argument("--out", default="results")
+    e.add_argument("--out", default="results",
+                   help="results folder: rows in OUT/SCENARIO/episodes.csv")  # fmt: skip
     e.add_argument(
         "--record", default="none", help="trajectories: none | all | setting indices 0,13"
     )
@@ -364,16 +439,25 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default fixed); every controller runs with each")  # fmt: skip
     e.set_defaults(func=cmd_evaluate)
 
-    t = sub.add_parser("train", help="shared-policy PPO, one policy per agent kind (cav, tls)")
+    t = _verb(sub, "train", "shared-policy PPO, one policy per agent kind (cav, tls)",
+              "Train shared-policy PPO, one policy per agent kind (cav, tls), with checkpoints, "
+              "periodic evaluation and policy bundles in the run folder (policy/, best/).",
+              ["marl-ems train --scenario paper_1x2 --seed 0 --out runs/paper_1x2_s0",
+               "marl-ems train --config train/configs/paper_1x1.yaml --total-steps 4096 --out runs/try",
+               "marl-ems train --resume runs/paper_1x2_s0"])  # fmt: skip
     t.add_argument("--scenario", default=None,
                    help="a scenario name or YAML (default: the config's)")  # fmt: skip
     t.add_argument(
         "--config", default=None, help="training YAML (default train/configs/SCENARIO.yaml)"
     )
-    t.add_argument("--total-steps", type=int, default=None)
-    t.add_argument("--workers", type=int, default=None, help="processes, one SUMO each")
-    t.add_argument("--seed", type=int, default=None)
-    t.add_argument("--out", default=None, help="run folder, e.g. runs/NAME")
+    t.add_argument("--total-steps", type=int, default=None,
+                   help="agent steps of every learning kind (default: the config's total_steps)")  # fmt: skip
+    t.add_argument("--workers", type=int, default=None,
+                   help="processes, one SUMO each (default: the config's workers)")  # fmt: skip
+    t.add_argument("--seed", type=int, default=None,
+                   help="training seed (default: the config's seed)")  # fmt: skip
+    t.add_argument("--out", default=None,
+                   help="run folder, e.g. runs/NAME (required unless --resume)")  # fmt: skip
     t.add_argument(
         "--resume", default=None, metavar="RUN", help="continue runs/NAME from its last checkpoint"
     )
@@ -390,7 +474,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.set_defaults(func=cmd_train)
 
-    tu = sub.add_parser("tune", help="search reward weights and PPO settings on Ray Tune")
+    tu = _verb(sub, "tune", "search reward weights and PPO settings on Ray Tune",
+               "Search reward weights and PPO settings on Ray Tune (the [ray] extra): one training "
+               "per trial; the trials and their scores in the search folder's trials.csv.",
+               ["marl-ems tune --config train/tune/paper_1x2.yaml --out runs/tune/paper_1x2",
+                "marl-ems tune --out runs/tune/paper_1x2 --resume",
+                "marl-ems tune --out runs/tune/paper_1x2 --collect"])  # fmt: skip
     tu.add_argument("--config", default=None,
                     help="search YAML, e.g. train/tune/paper_1x2.yaml (not with --resume)")  # fmt: skip
     tu.add_argument("--out", default=None, help="search folder (default: runs/tune/NAME)")
@@ -406,40 +495,57 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override a search key (trial.total_steps=4000)")  # fmt: skip
     tu.set_defaults(func=cmd_tune)
 
-    rp = sub.add_parser("reproduce", help="sweeps of both paper scenarios, figures and the report")
+    rp = _verb(sub, "reproduce", "sweeps of both paper scenarios, figures and the report",
+               "Run the sweeps of both paper scenarios (baselines, oracle, shipped policies; CAV "
+               "penetration; the signal study), draw the figures and write the report "
+               "(OUT/index.md and OUT/index.html).",
+               ["marl-ems reproduce --quick",
+                "marl-ems reproduce --out report --results results --workers 4"])  # fmt: skip
     rp.add_argument("--quick", action="store_true", help="one seed, a few settings (CI)")
-    rp.add_argument("--out", default="report")
-    rp.add_argument("--results", default="results")
-    rp.add_argument("--workers", type=int, default=2)
+    rp.add_argument("--out", default="report", help="report folder: index.md, index.html, figures")
+    rp.add_argument("--results", default="results", help="folder the sweeps' rows are written to")
+    rp.add_argument("--workers", type=int, default=2, help="processes, one SUMO each")
     _add_backend(rp)
     rp.set_defaults(func=cmd_reproduce)
 
-    cd = sub.add_parser("card", help="evaluate a policy bundle and write its MODEL_CARD.md")
+    cd = _verb(sub, "card", "evaluate a policy bundle and write its MODEL_CARD.md",
+               "Evaluate a policy bundle beside the baselines on its scenario's settings, write "
+               "MODEL_CARD.md into the bundle and print it.",
+               ["marl-ems card --policy train/policies/paper_1x2 --seeds 5"])  # fmt: skip
     cd.add_argument("--policy", required=True, help="bundle folder, e.g. train/policies/paper_1x2")
-    cd.add_argument("--seeds", type=int, default=5)
-    cd.add_argument("--workers", type=int, default=2)
+    cd.add_argument("--seeds", type=int, default=5, help="episodes per setting and controller")
+    cd.add_argument("--workers", type=int, default=2, help="processes, one SUMO each")
     cd.add_argument("--notes", default=None, help="a text file appended as the card's notes")
     cd.add_argument("--search", default=None, help="the marl-ems tune folder that chose the config")
     cd.add_argument("--seed-search", default=None,
                     help="a marl-ems tune folder over seeds of the config: each seed on the grid")  # fmt: skip
     cd.set_defaults(func=cmd_card)
 
-    ts = sub.add_parser(
-        "timespace", help="time-space diagram of one setting, a panel per controller"
-    )
-    ts.add_argument("--scenario", default="paper_1x2")
-    ts.add_argument("--x-a", type=finite_float, required=True)
-    ts.add_argument("--d", type=finite_float, required=True)
-    ts.add_argument("--controllers", default="rl:train/policies/paper_1x2,shockwave,idle")
-    ts.add_argument("--out", default="report/timespace")
+    ts = _verb(sub, "timespace", "time-space diagram of one setting, a panel per controller",
+               "Record one episode (seed 0) of one (x_a, d) setting per controller and draw its "
+               "time-space diagram, one panel per controller; prints the figure files.",
+               ["marl-ems timespace --scenario paper_1x2 --x-a 16 --d 46 --controllers shockwave,idle"])  # fmt: skip
+    ts.add_argument("--scenario", default="paper_1x2", help="name or YAML path")
+    ts.add_argument("--x-a", type=finite_float, required=True,
+                    help="CAV start, m upstream of stop line 1 (negative: downstream)")  # fmt: skip
+    ts.add_argument("--d", type=finite_float, required=True,
+                    help="EMS vehicle start, m upstream of stop line 1")  # fmt: skip
+    ts.add_argument("--controllers", default="rl:train/policies/paper_1x2,shockwave,idle",
+                    help="comma-separated, one panel each (as in evaluate --controllers)")  # fmt: skip
+    ts.add_argument("--out", default="report/timespace",
+                    help="folder of the figures (and of the recorded episodes, OUT/results)")  # fmt: skip
     ts.set_defaults(func=cmd_timespace)
 
-    b = sub.add_parser(
-        "bench",
-        help="env steps/s vs raw libsumo and reset time (a scenario with "
-        "signal agents: with vs without them); or --sweep, --train, --soak",
-    )
-    b.add_argument("--scenario", default="paper_1x2")
+    b = _verb(sub, "bench",
+              "env steps/s vs raw libsumo and reset time (a scenario with "
+              "signal agents: with vs without them); or --sweep, --train, --soak",
+              "Time the env: steps/s against raw libsumo and the reset time (a scenario with "
+              "signal agents: with and without them); or, instead, an evaluation sweep (--sweep), "
+              "training (--train), a CAV penetration rate (--penetration) or a soak (--soak).",
+              ["marl-ems bench --scenario paper_1x2",
+               "marl-ems bench --sweep --seeds 2 --workers 2",
+               "marl-ems bench --train --scenario paper_1x2 --steps 40000"])  # fmt: skip
+    b.add_argument("--scenario", default="paper_1x2", help="name or YAML path")
     b.add_argument(
         "--episodes", type=int, default=10, help="rounds (raw, idle env, commanded env each)"
     )
@@ -447,14 +553,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--train", action="store_true", help="time training instead (vs raw libsumo, SB3+SuperSuit)"
     )
-    b.add_argument("--steps", type=int, default=40_000, help="with --train")
+    b.add_argument("--steps", type=int, default=40_000, help="with --train: steps to time")
     b.add_argument(
         "--penetration", type=finite_float, default=None, help="time steps at this CAV rate vs 0"
     )
     b.add_argument("--soak", type=int, nargs="?", const=1000, default=None, metavar="N",
                    help="N episodes (default 1000) through one env and the evaluate pool: "
                    "memory at start/middle/end, SUMO processes before/after, episodes/s")  # fmt: skip
-    b.add_argument("--seeds", type=int, default=5, help="with --sweep")
+    b.add_argument("--seeds", type=int, default=5, help="with --sweep: episodes per setting")
     b.add_argument("--workers", type=int, default=2, help="with --sweep, --train or --soak")
     b.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="with --train: override a training key (ppo.overlap_update=true)")  # fmt: skip
