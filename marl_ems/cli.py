@@ -35,12 +35,38 @@ def finite_float(text: str) -> float:
     return value
 
 
+ROLLOUT_CONTROLLERS = "idle, shockwave, platoon_split, hold:T, rl:PATH, py:MODULE:CLASS"
+
+
+def _placement_note(args: argparse.Namespace, cfg) -> str:
+    """Where rollout's start came from: the flags, or the scenario's start.x_a / start.d."""
+    unset = [k for k in ("x_a", "d") if getattr(args, k) is None]
+    if not unset:
+        return "placed as asked"
+
+    def value(k: str) -> str:
+        v = getattr(cfg.start, k)
+        if isinstance(v, tuple | list):  # a [low, high] range: each episode draws one
+            return f"start.{k} drawn from [{v[0]:g}, {v[1]:g}]"
+        return f"start.{k} = {v:g}"
+
+    flags = " and ".join(f"--{k.replace('_', '-')}" for k in unset)
+    return f"the scenario's defaults: {', '.join(map(value, unset))}; choose with {flags}"
+
+
 def cmd_rollout(args: argparse.Namespace) -> int:
     from marl_ems.controllers import make_controller
     from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+    from marl_ems.evaluate import ANALYTIC
     from marl_ems.metrics import passage_times
     from marl_ems.rollout import run_episode
 
+    if args.controller in ANALYTIC:
+        raise ValueError(
+            f"rollout runs one controller in SUMO: {ROLLOUT_CONTROLLERS}; '{args.controller}' is "
+            "analytic (travel times from the shockwave model, no simulation): get its rows with "
+            f"marl-ems evaluate --controllers {args.controller},idle,shockwave"
+        )
     cfg = load_scenario(args.scenario, _overrides(args.set))
     policies = None
     if args.controller.startswith("rl:"):  # checked against this scenario before SUMO starts
@@ -59,7 +85,8 @@ def cmd_rollout(args: argparse.Namespace) -> int:
         f"scenario {cfg.name}  controller {controller.name}  seed {args.seed}  "
         f"SUMO --seed {rec.meta['sumo_seed']}"
     )
-    print(f"x_a = {rec.meta['x_a'][0]:g} m   d = {rec.meta['d']:g} m   (placed as asked)")
+    print(f"x_a = {rec.meta['x_a'][0]:g} m   d = {rec.meta['d']:g} m   "
+          f"({_placement_note(args, cfg)})")  # fmt: skip
     for vid in rec.tracks:
         times = passage_times(rec, vid)
         cols = "   ".join(f"int {k + 1}: {_fmt(t)}" for k, t in enumerate(times))
