@@ -622,19 +622,62 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 _default_showwarning = warnings.showwarning
 
 
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE: what a shell reports for a Unix tool stopped so
+
+
+def _reader_gone() -> bool:
+    """After a BrokenPipeError: whether the reader of stdout (or stderr) has gone away, as in
+    ``marl-ems ... | head -3``, rather than a pipe of our own (a worker's). Those streams are
+    then pointed at os.devnull, so that nothing else written to them fails, the interpreter's
+    flush at exit included (Python's documented recipe for SIGPIPE)."""
+    try:
+        import select
+
+        poll = select.poll()
+        fds = {sys.stdout.fileno(), sys.stderr.fileno()}
+        for fd in fds:
+            poll.register(fd, select.POLLOUT)
+        gone = {fd for fd, ev in poll.poll(0) if ev & (select.POLLERR | select.POLLHUP)}
+    except (AttributeError, OSError, ValueError):  # no poll (Windows), or no real descriptors
+        return True
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    for fd in gone:
+        os.dup2(devnull, fd)
+    os.close(devnull)
+    return bool(gone)
+
+
+def _flush_stdout() -> None:
+    """Flush stdout now, so that a reader that went away is seen here, not at exit."""
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        if not _reader_gone():
+            raise
+        raise SystemExit(EXIT_BROKEN_PIPE) from None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit:  # --help, --version, a usage error: printed already
+        _flush_stdout()
+        raise
     debug = args.debug or os.environ.get("MARL_EMS_DEBUG", "") not in ("", "0")
     warnings.showwarning = _show_warning
     try:
-        return args.func(args)
+        rc = args.func(args)
+        _flush_stdout()
+        return rc
     except KeyboardInterrupt as e:  # evaluate's says how many rows were kept
         if debug:
             traceback.print_exc()
         print(f"marl-ems: interrupted{f': {e}' if str(e) else ''}", file=sys.stderr)
         return 130
     except Exception as e:
+        if isinstance(e, BrokenPipeError) and _reader_gone():
+            return EXIT_BROKEN_PIPE  # stop quietly, as Unix tools do
         if not is_user_error(e):
             raise
         if debug:
