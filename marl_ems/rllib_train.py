@@ -90,6 +90,7 @@ def ppo_settings(tcfg: TrainConfig, num_agents: int) -> dict[str, Any]:
         ("ppo.mask_inactive", p.mask_inactive, False),
         ("ppo.overlap_update", p.overlap_update, False),
         ("ppo.target_kl", p.target_kl, 0.0),
+        ("ppo.init_action_mean", p.init_action_mean, 0.0),
     ):
         if value != default:
             raise ConfigError(

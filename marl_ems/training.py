@@ -65,6 +65,10 @@ class PPOConfig:
     vf_coef: float = field(default=0.5, metadata=_rng(0.0, 10.0))
     max_grad_norm: float = field(default=0.5, metadata=_rng(0.0, 100.0, lo_open=True))
     log_std_init: float = field(default=0.0, metadata=_rng(-5.0, 2.0))
+    # The CAV policy's initial action mean (the bias of SB3's action layer, whose weights start
+    # near 0): 0, SB3's, starts near "keep the speed"; -1 starts every CAV braking, in the
+    # hold basin, from where PPO shortens the holds (a labelled variant, not the paper's).
+    init_action_mean: float = field(default=0.0, metadata=_rng(-1.0, 1.0))
     net_arch: tuple[int, ...] = (32, 32, 32)  # paper: MLP 3 x 32
     normalize_reward: bool = True  # scale rewards by a running std of the discounted return
     # Several CAVs: samples of a slot without a vehicle in it (not yet taken, or its CAV has
@@ -304,6 +308,9 @@ def make_model(tcfg: TrainConfig, workers, kind: str = "cav"):
         verbose=0,
         seed=None,  # PPO(seed=...) would seed the env through a path SuperSuit lacks: seeded below
     )
+    if kind == "cav" and p.init_action_mean:
+        with torch.no_grad():
+            model.policy.action_net.bias.fill_(p.init_action_mean)
     return model
 
 
