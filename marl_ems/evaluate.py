@@ -136,6 +136,10 @@ def validate_controllers(names: Sequence[str]) -> list[str]:
             continue
         if n in SIMULATED or n in ANALYTIC:
             out.append(n)
+        elif n.startswith("hold:"):
+            from marl_ems.controllers import hold_name, parse_hold
+
+            out.append(hold_name(parse_hold(n)))  # canonical: hold:10.0 and hold:10 are one
         elif n.startswith("rl:"):
             path = Path(n[3:])
             if not path.exists():
@@ -148,8 +152,8 @@ def validate_controllers(names: Sequence[str]) -> list[str]:
             out.append(n)
         else:
             raise ValueError(
-                f"unknown controller '{n}'; known: {', '.join(SIMULATED + ANALYTIC)}, rl:PATH, "
-                "py:MODULE:CLASS"
+                f"unknown controller '{n}'; known: {', '.join(SIMULATED + ANALYTIC)}, hold:T, "
+                "rl:PATH, py:MODULE:CLASS"
             )
     if not out:
         raise ValueError("no controllers given")
