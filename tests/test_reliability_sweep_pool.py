@@ -244,3 +244,16 @@ def test_a_failing_controller_in_rollout_is_one_line(user, cls, says):
     line = error_line(r.stderr)
     assert says in line, line
     assert "scenario paper_1x1, x_a 40 m, d 60 m, seed 3 (SUMO --seed " in line, line
+
+
+def test_a_failing_controller_on_ray_is_the_same_one_line(user, tmp_path):
+    pytest.importorskip("ray")
+    quits = f"py:{user}:Quits"
+    r = cli("evaluate", "--scenario", "paper_1x1", "--controllers", f"idle,{quits}",
+            "--grid", "40,60", "--seeds", "1", "--workers", "1", "--backend", "ray",
+            "--out", str(tmp_path / "E"))  # fmt: skip
+    assert r.returncode == 2, r.stderr
+    line = error_line(r.stderr)
+    assert f"controller {quits}: act() called sys.exit(4) at step 0 of the episode " in line
+    assert "(scenario paper_1x1, setting 0 (x_a 40 m, d 60 m), seed 0 (SUMO --seed " in line
+    assert "rows are kept in" in line, line
