@@ -141,6 +141,84 @@ def _stderr_to(path: Path):
         os.close(saved)
 
 
+class _ErrorLog:
+    """SUMO's ``--error-log`` of one simulation, named in the temp folder only while SUMO opens
+    it. SUMO (re)creates the file at each start or load; once a start has succeeded, a read
+    descriptor of it is kept and its name unlinked, so its messages stay readable (SUMO writes
+    on into the same file) and nothing is left in the temp folder, not even by a process that
+    is killed (a sweep's pool worker). Where an open file cannot be unlinked (Windows) the name
+    stays until release(). release(), garbage collection and interpreter exit remove what is
+    left, the fast-reset state file beside it included."""
+
+    def __init__(self) -> None:
+        fd, name = tempfile.mkstemp(prefix="marl_ems_sumo_", suffix=".log")
+        os.close(fd)
+        self.path = Path(name)
+        self.path.unlink()  # the name is reserved; a simulation never started leaves nothing
+        self._fds: list[int] = []  # the descriptor held (at most one), shared with the finalizer
+        self._since = 0  # where this episode's messages start in it
+        weakref.finalize(self, _ErrorLog._release, self.path, self._fds)
+
+    @staticmethod
+    def _close_all(fds: list[int]) -> None:
+        while fds:
+            with contextlib.suppress(OSError):
+                os.close(fds.pop())
+
+    @staticmethod
+    def _release(path: Path, fds: list[int]) -> None:
+        _ErrorLog._close_all(fds)
+        for p in (path, path.with_suffix(".state.xml")):
+            with contextlib.suppress(OSError):
+                p.unlink(missing_ok=True)
+
+    def release(self) -> None:
+        """Close and remove it (the simulation has closed; a later start makes a new one)."""
+        self._release(self.path, self._fds)
+
+    def adopt(self) -> None:
+        """After a successful start or load: hold the log SUMO opened, unlink its name."""
+        try:
+            fd = os.open(self.path, os.O_RDONLY)
+        except OSError:
+            return  # no new file: SUMO writes on into the one held
+        self._close_all(self._fds)
+        self._fds.append(fd)
+        self._since = 0
+        with contextlib.suppress(OSError):
+            self.path.unlink()
+
+    def discard(self) -> None:
+        """After a failed start, its messages read: the name goes."""
+        with contextlib.suppress(OSError):
+            self.path.unlink(missing_ok=True)
+
+    def mark(self) -> None:
+        """A new episode begins: error reports hold only its messages."""
+        with contextlib.suppress(OSError):
+            if self.path.exists():  # a name that could not be unlinked
+                if self.path.stat().st_size:
+                    self.path.write_text("")
+            elif self._fds:
+                self._since = os.fstat(self._fds[0]).st_size
+
+    def read(self) -> str:
+        """This episode's messages ("" if none or unreadable)."""
+        try:
+            if self.path.exists():  # a start that failed (or a name kept)
+                return self.path.read_text(errors="replace")
+            if not self._fds:
+                return ""
+            fd = self._fds[0]
+            os.lseek(fd, self._since, os.SEEK_SET)
+            chunks = []
+            while chunk := os.read(fd, 1 << 16):
+                chunks.append(chunk)
+            return b"".join(chunks).decode(errors="replace")
+        except OSError:
+            return ""
+
+
 def _detector_layout(lane_ids: tuple[str, ...], detected: tuple[bool, ...]):
     """(ids of the lanes with a detector, getter that maps their values plus a trailing 0 onto
     every lane in order, the 0 where there is no detector)."""
@@ -208,9 +286,8 @@ class SumoSimulation:
         self.last_reset_seeded = False  # whether the last reset restarted SUMO with its seed
         # Benchmarks: set to 0.0 and step() adds SUMO's own step time to it (s); None: off.
         self.sumo_seconds: float | None = None
-        fd, log = tempfile.mkstemp(prefix="marl_ems_sumo_", suffix=".log")
-        os.close(fd)
-        self._log = Path(log)
+        self._errlog = _ErrorLog()  # SUMO's --error-log; no file left in the temp folder
+        self._log = self._errlog.path
         # Corridor lane id -> (x of lane position 0, lane index); others added when first seen.
         self._lane_info: dict[str, tuple[float, int]] = {
             lane: (x0, _lane_index(lane)) for lane, x0 in files.geometry.lane_x0.items()
@@ -297,7 +374,10 @@ class SumoSimulation:
                         libsumo.simulation.load(args[1:])
             except self._exc_types as e:
                 self._conn = None
-                raise SimulationError(self._explain("SUMO failed to start", e)) from None
+                msg = self._explain("SUMO failed to start", e)
+                self._errlog.discard()
+                raise SimulationError(msg) from None
+            self._errlog.adopt()
             self._conn = libsumo
             # libsumo.simulationStep also manages traci-style step listeners; skip that layer.
             self._advance = libsumo.simulation.step
@@ -318,15 +398,15 @@ class SumoSimulation:
             try:
                 traci.start(args, label=self._label)
             except self._exc_types + (OSError,) as e:
-                raise SimulationError(self._explain("SUMO failed to start", e)) from None
+                msg = self._explain("SUMO failed to start", e)
+                self._errlog.discard()
+                raise SimulationError(msg) from None
+            self._errlog.adopt()
             self._conn = traci.getConnection(self._label)
             self._advance = self._conn.simulationStep
 
     def _explain(self, what: str, e: BaseException) -> str:
-        try:
-            log = self._log.read_text(errors="replace").strip()
-        except OSError:
-            log = ""
+        log = self._errlog.read().strip()
         return f"{what}: {log or e}"
 
     def reset(
@@ -337,11 +417,7 @@ class SumoSimulation:
         (``seed`` unused) unless ``restart``.
         ``subscribe=False`` (benchmarks of raw stepping only) leaves out the subscriptions, so
         SUMO's step does nothing for the env; snapshots then see no tracked vehicles."""
-        # This episode's SUMO messages only (for error reports); most resets find it empty and
-        # a stat is cheaper than rewriting the file at every reset.
-        with contextlib.suppress(FileNotFoundError):
-            if self._log.stat().st_size:
-                self._log.write_text("")
+        self._errlog.mark()  # this episode's SUMO messages only (for error reports)
         if self._needs_restart:
             self._close_conn()
             self._needs_restart = False
@@ -728,7 +804,7 @@ class SumoSimulation:
 
     def close(self) -> None:
         self._close_conn()
-        self._log.unlink(missing_ok=True)
+        self._errlog.release()
         if self._state is not None:
             self._state.unlink(missing_ok=True)
             self._state = None
