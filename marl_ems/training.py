@@ -551,6 +551,7 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     if not isinstance(state, dict) or missing or state.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"checkpoint {path} is not a marl-ems checkpoint (missing {missing})")
     bad = non_finite_tensors({"policy": state["policy"], "optimizer": state["optimizer"],
+                              "reward_norm": state.get("reward_norm"),
                               "kinds": state.get("kinds", {})})  # fmt: skip
     if bad:
         raise CheckpointError(f"checkpoint {path} holds non-finite values in {', '.join(bad[:4])}"
@@ -1163,8 +1164,9 @@ class RunComplete(Exception):
 
 
 def non_finite_tensors(tensors: dict[str, Any]) -> list[str]:
-    """Names of the tensors (torch or numpy; nested dicts, e.g. an optimizer state) holding a
-    NaN or an infinity."""
+    """Names of the tensors (torch or numpy; nested dicts, e.g. an optimizer state) and the
+    floats (a reward normalization's running mean, variance, count, returns) holding a NaN or
+    an infinity."""
     import torch
 
     bad: list[str] = []
@@ -1175,6 +1177,9 @@ def non_finite_tensors(tensors: dict[str, Any]) -> list[str]:
                 bad.append(name)
         elif isinstance(obj, np.ndarray):
             if obj.dtype.kind == "f" and not np.isfinite(obj).all():
+                bad.append(name)
+        elif isinstance(obj, float):
+            if not np.isfinite(obj):
                 bad.append(name)
         elif isinstance(obj, dict):
             for k, v in obj.items():

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 import signal
@@ -118,11 +119,35 @@ def test_a_checkpoint_with_a_nan_weight_is_refused_even_with_a_valid_checksum(do
         train(None, run, resume=True, progress=False)
 
 
+@pytest.mark.parametrize("key, value", [("var", float("nan")), ("mean", float("inf")),
+                                        ("ret", [0.0, float("nan")])])  # fmt: skip
+def test_a_checkpoint_with_a_nan_in_its_reward_normalization_is_refused_at_load(
+    done_run, tmp_path, key, value
+):
+    """Not at the first update after the resume, with advice to resume again (issue 22)."""
+    run = _interrupted_copy(done_run, tmp_path)
+    last = sorted((run / "checkpoints").glob("ckpt_*.pt"))[-1]
+    state = torch.load(last, weights_only=True)
+    assert isinstance(state["reward_norm"], dict)  # the config normalizes rewards
+    if key == "ret":
+        value = [float("nan")] * len(state["reward_norm"]["ret"])
+    state["reward_norm"][key] = value
+    torch.save(state, last)
+    sha = hashlib.sha256(last.read_bytes()).hexdigest()
+    (last.parent / (last.name + ".sha256")).write_text(f"{sha}  {last.name}\n")
+    with pytest.raises(
+        CheckpointError, match=f"checkpoint {last}.* holds non-finite values in reward_norm.{key}"
+    ):
+        train(None, run, resume=True, progress=False)
+
+
 def test_non_finite_tensors_names_every_bad_one():
     good, bad = torch.zeros(2), torch.tensor([1.0, float("inf")])
     state = {"a": good, "b": {"c": bad, "d": [np.array([np.nan]), np.arange(3)]}}
     assert non_finite_tensors(state) == ["b.c", "b.d[0]"]
     assert non_finite_tensors({"w": torch.ones(3, 3), "n": torch.tensor(5)}) == []
+    assert non_finite_tensors({"norm": {"var": math.nan, "count": 3.0, "ret": [1.0, math.inf]}}) == [
+        "norm.var", "norm.ret[1]"]  # fmt: skip
 
 
 def test_resuming_a_complete_run_changes_nothing(done_run):
