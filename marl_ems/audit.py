@@ -50,6 +50,8 @@ BASE_CONTROLLERS = ("idle", "shockwave")
 KEY = ("controller", "x_a_req", "d_req", "seed")
 METRICS = ("T_ev", "T_cav", "q", "collisions")
 REFERENCE = "shockwave"
+CLAIM_TOLERANCE = 0.01  # the claim: EMS mean within 1 % of shockwave's
+CLAIM_CAV_GAIN = 0.09  # and the CAV mean at least 9 % lower
 
 
 class AuditError(ValueError):
@@ -431,6 +433,8 @@ class AuditResult:
     rows: list[dict[str, Any]]
     summaries: list[dict[str, Any]]  # the config's reward at each gamma
     weights: list[dict[str, Any]]  # search_weights' rows (empty without a search)
+    tolerance: float = CLAIM_TOLERANCE
+    cav_gain: float = CLAIM_CAV_GAIN
 
 
 def config_reward(cfg: ScenarioConfig) -> tuple[str, tuple[float, ...]]:
@@ -450,7 +454,7 @@ def audit(
     search: bool = False,
     search_kind: str | None = None,
     tolerance: float | None = None,
-    cav_gain: float = 0.09,
+    cav_gain: float = CLAIM_CAV_GAIN,
     overrides: dict[str, Any] | None = None,
     progress: bool = True,
 ) -> AuditResult:
@@ -467,8 +471,10 @@ def audit(
         raise AuditError(f"gammas must be in (0, 1], got {list(gammas)}")
     if seeds < 1:
         raise AuditError(f"seeds must be >= 1, got {seeds}")
-    tol = tcfg.selection_ems_tolerance if tolerance is None else tolerance
-    tol = 0.01 if tol is None or tol <= 0 else tol
+    # the claim's tolerance (EMS within 1 % of shockwave), not the config's selection one
+    tol = CLAIM_TOLERANCE if tolerance is None else tolerance
+    if not 0 <= tol < 1:
+        raise AuditError(f"tolerance must be in [0, 1), got {tol}")
     names = audit_controllers(holds, controllers)
     pairs = audit_settings(cfg, settings)
     out_dir = Path(out)
@@ -482,7 +488,7 @@ def audit(
     summaries = [summarize(tab, kind, weights, g, tol) for g in gammas]
     found = search_weights(tab, search_kind or kind, gammas, tol, cav_gain) if search else []
     write_outputs(out_dir, tab, summaries, found, tol, cav_gain, str(config))
-    return AuditResult(out_dir, rows, summaries, found)
+    return AuditResult(out_dir, rows, summaries, found, tol, cav_gain)
 
 
 def write_outputs(out_dir: Path, tab: Table, summaries: list[dict[str, Any]],
@@ -502,8 +508,9 @@ def write_outputs(out_dir: Path, tab: Table, summaries: list[dict[str, Any]],
     audit_figure(out_dir / "audit.png", summaries[0], title)
 
 
-def summary_lines(res: AuditResult, tolerance: float = 0.01, cav_gain: float = 0.09) -> list[str]:
+def summary_lines(res: AuditResult) -> list[str]:
     """What the verb prints: per gamma, agreement and the two points; the search's best."""
+    tolerance, cav_gain = res.tolerance, res.cav_gain
 
     def fmt(p: dict[str, float]) -> str:
         return (f"EMS {100 * p['T_ev']:+.1f} %, CAV {100 * p['T_cav']:+.1f} %, "

@@ -263,7 +263,7 @@ def cmd_audit(args: argparse.Namespace) -> int:
         workers=args.workers, search=args.search_weights, search_kind=args.kind,
         tolerance=args.tolerance, overrides=_overrides(args.set),
     )  # fmt: skip
-    print("\n".join(summary_lines(res, args.tolerance or 0.01)))
+    print("\n".join(summary_lines(res)))
     return 0
 
 
@@ -295,8 +295,8 @@ def _add_audit(sub) -> None:
     a.add_argument("--kind", choices=("paper", "fork", "travel_time"), default=None,
                    help="reward kind of --search-weights (default: the config's)")  # fmt: skip
     a.add_argument("--tolerance", type=float, default=None,
-                   help="EMS tolerance of the criterion (default: the config's "
-                   "selection_ems_tolerance, else 0.01)")  # fmt: skip
+                   help="EMS tolerance of the criterion, a fraction of shockwave's time "
+                   "(default: the claim's 0.01)")  # fmt: skip
     a.add_argument("--workers", type=int, default=2, help="processes, one SUMO each")
     a.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a training key (scenario_overrides.reward.nu2=0.3)")  # fmt: skip

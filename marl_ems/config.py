@@ -215,6 +215,9 @@ class ShockwaveConfig:
 class EvaluationConfig:
     grid: tuple[Setting, ...] = ()  # the default (x_a, d) settings of sweeps
     held_out: tuple[Setting, ...] = ()  # settings for periodic evaluation during training
+    # Settings no selection sees (neither training's held-out evaluations nor a search's), off
+    # the grid and the held-out ones: the test set of a shipped policy (--grid test).
+    test: tuple[Setting, ...] = field(default=(), metadata=_new())
     episode_steps: int = field(default=240, metadata=_rng(1, 100000))  # every eval episode runs all
     base_seed: int = field(default=20240, metadata=_rng(0, 2**31 - 1))
 
@@ -666,10 +669,16 @@ def validate(cfg: ScenarioConfig, source: str = "<config>") -> None:
             )
     _check_start_value(cfg, source, "start.x_a", cfg.start.x_a)
     _check_start_value(cfg, source, "start.d", cfg.start.d)
-    for key in ("grid", "held_out"):
-        for i, (x_a, d) in enumerate(getattr(cfg.evaluation, key)):
+    ev = cfg.evaluation
+    for key in ("grid", "held_out", "test"):
+        for i, (x_a, d) in enumerate(getattr(ev, key)):
             _check_start_value(cfg, source, f"evaluation.{key}[{i}] x_a", x_a)
             _check_start_value(cfg, source, f"evaluation.{key}[{i}] d", d)
+    seen = {tuple(p) for p in (*ev.grid, *ev.held_out)}
+    for i, p in enumerate(ev.test):
+        if tuple(p) in seen:
+            raise ConfigError(f"{source}: 'evaluation.test[{i}]' {list(p)} is also in the grid "
+                              "or the held-out settings: a test setting is one no selection sees")  # fmt: skip
     ag = cfg.agents
     if ag.placement == "placed":
         if not ag.placed or len(ag.placed) > ag.num_cavs:

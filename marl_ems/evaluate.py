@@ -165,10 +165,12 @@ def validate_controllers(names: Sequence[str]) -> list[str]:
 def parse_grid(
     cfg: ScenarioConfig, grid: str | Sequence[tuple[float, float]]
 ) -> list[tuple[float, float]]:
-    """``"default"`` (the scenario's evaluation.grid), ``"held_out"``, or 'x_a,d;x_a,d;...',
-    whose items may also be ``default`` or ``held_out`` ('held_out;1,61': those and one more)."""
+    """``"default"`` (the scenario's evaluation.grid), ``"held_out"``, ``"test"`` (settings
+    no selection sees), or 'x_a,d;x_a,d;...', whose items may also be ``default``,
+    ``held_out`` or ``test`` ('held_out;1,61': those and one more)."""
     if isinstance(grid, str):
-        named = {"default": cfg.evaluation.grid, "held_out": cfg.evaluation.held_out}
+        named = {"default": cfg.evaluation.grid, "held_out": cfg.evaluation.held_out,
+                 "test": cfg.evaluation.test}  # fmt: skip
         pairs = []
         try:
             for item in (i.strip() for i in grid.split(";")):
@@ -178,8 +180,8 @@ def parse_grid(
                     pairs.append(tuple(float(v) for v in item.split(",")))
         except ValueError:
             raise ValueError(
-                f"grid '{grid}': write default, held_out or 'x_a,d;x_a,d' (items may be "
-                "default or held_out)"
+                f"grid '{grid}': write default, held_out, test or 'x_a,d;x_a,d' (items may "
+                "be default, held_out or test)"
             ) from None
     else:
         pairs = [tuple(map(float, p)) for p in grid]
@@ -191,12 +193,17 @@ def parse_grid(
     # Every setting must be placeable in this scenario: the config's own check names the bad one.
     from marl_ems.config import apply_overrides
 
-    apply_overrides(cfg, {"evaluation.grid": [list(p) for p in pairs]}, source=f"grid '{grid}'")
+    apply_overrides(cfg, {"evaluation.grid": [list(p) for p in pairs], "evaluation.test": []},
+                    source=f"grid '{grid}'")  # fmt: skip
     return [(float(a), float(b)) for a, b in pairs]
 
 
 def config_hash(cfg: ScenarioConfig) -> str:
-    return hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+    """The scenario's identity for results: every key but evaluation.test (a list of settings
+    to sweep, which changes no episode), so that adding a test set keeps older results."""
+    d = cfg.to_dict()
+    d.get("evaluation", {}).pop("test", None)
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
 # --- atomic files ------------------------------------------------------------------------

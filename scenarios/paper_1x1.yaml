@@ -92,5 +92,18 @@ evaluation:
     - [8.5, 53.5]
     - [31, 61]
     - [23.5, 23.5]     # x_a = d, beside the EMS vehicle
+  # Test (--grid test): settings no selection sees, off the queue slots (the start state places
+  # them exactly), in the grid's regions: the CAV ahead of x_L (hold), between x_L and d (slow),
+  # and beside the EMS vehicle. A shipped policy's independent numbers come from these with
+  # fresh seeds.
+  test:
+    - [4, 12]          # green, hold (x_L 9.7)
+    - [5, 20]          # green, hold (x_L 16.2)
+    - [12, 27]         # green, hold (x_L 21.9)
+    - [20, 35]         # green, hold (x_L 28.4)
+    - [30, 36]         # green, slow (x_L 29.2 < x_a < d)
+    - [10, 45]         # green, hold (x_L 36.5)
+    - [25, 50]         # green, hold (x_L 40.6)
+    - [50, 50]         # green, x_a = d: beside the EMS vehicle
   episode_steps: 240      # 120 s: every controller is measured on the same window
   base_seed: 20240        # SUMO seeds of sweeps derive from this, the setting and the seed index

@@ -102,5 +102,19 @@ evaluation:
     - [-172.3, 1]      # yellow
     - [-194.8, 23.5]   # purple, s 1 <= 0.771 d: Eq. 8 holds
     - [-187.3, 16]     # purple
+  # Test (--grid test): settings no selection sees, off the queue slots (the start state places
+  # them exactly), in the grid's regions (5 green, 3 yellow, 2 purple), d <= 38.5. A shipped
+  # policy's independent numbers come from these with fresh seeds.
+  test:
+    - [4, 12]          # green, hold (x_L 9.7)
+    - [5, 20]          # green, hold (x_L 16.2)
+    - [12, 27]         # green, hold (x_L 21.9)
+    - [20, 35]         # green, hold (x_L 28.4)
+    - [30, 36]         # green, slow (x_L 29.2 < x_a < d)
+    - [-183.8, 4]      # yellow, s 12 > 0.771 d: Eq. 8 fails
+    - [-175.8, 12]     # yellow, s 20
+    - [-168.8, 20]     # yellow, s 27
+    - [-192.8, 12]     # purple, s 3 <= 0.771 d: Eq. 8 holds
+    - [-185.8, 20]     # purple, s 10
   episode_steps: 240      # 120 s: every controller is measured on the same window
   base_seed: 20240        # SUMO seeds of sweeps derive from this, the setting and the seed index
