@@ -12,6 +12,9 @@ Convention (what a page's author writes, what this test executes):
   shown for reference). A file the reader should see is written by a bash block with a
   heredoc (``cat > my.yaml <<'EOF'``), so the file shown is the file that runs. Any other
   fence language fails the test (a ```sh block would otherwise silently stop running).
+- A block that runs Ray, RLlib or Tune (``--backend ray``/``rllib``, ``marl-ems tune``, ``ray
+  start``, ``import ray``; comments aside) needs the ``[ray]`` extra: where ``ray`` cannot be
+  imported, the page skips there with the reason (the blocks before it have run and passed).
 - The environment: this venv's bin first on PATH (``marl-ems``, ``ray``), ``MARL_EMS_REPO``
   set to the checkout (pages refer to shipped files as ``$MARL_EMS_REPO/train/...``),
   ``MPLBACKEND=Agg``. The package is the checkout (editable install).
@@ -22,6 +25,7 @@ seeds, so that every page runs in well under two minutes on two cores.
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 import subprocess
@@ -86,6 +90,29 @@ def executed_blocks(markdown: str) -> list[Block]:
 
 PAGES = sorted(p.stem for p in TUTORIALS.glob("*.md"))
 
+# A block needs the [ray] extra when it runs Ray, RLlib or Tune.
+_NEEDS_RAY = re.compile(
+    r"--backend[ =](ray|rllib)\b|\bmarl-ems\s+tune\b|^\s*ray\s+(start|stop|status)\b"
+    r"|^\s*(import|from)\s+ray\b|\bmarl_ems\.(tune|rllib_train|evaluate_ray|bench_rllib)\b",
+    re.M,
+)
+_COMMENT = re.compile(r"(^|\s)#.*$", re.M)
+
+
+def needs_ray(block: Block) -> bool:
+    """Whether the block runs Ray, RLlib or Tune (words in comments do not count)."""
+    return bool(_NEEDS_RAY.search(_COMMENT.sub("", block.code)))
+
+
+@functools.cache
+def ray_missing() -> str | None:
+    """Why the [ray] extra cannot be used in this install (None: it can)."""
+    try:
+        import ray  # noqa: F401
+    except ImportError as e:
+        return f"{type(e).__name__}: {e}"
+    return None
+
 
 # --- the parser (pure) ------------------------------------------------------------------
 
@@ -124,6 +151,23 @@ def test_fenced_blocks_are_read_in_order_with_their_language_and_line():
 def test_an_unclosed_fence_is_an_error():
     with pytest.raises(ValueError, match="line 2"):
         fenced_blocks("intro\n```bash\necho never closed\n")
+
+
+def _first_ray_block(page: str) -> Block | None:
+    blocks = executed_blocks((TUTORIALS / f"{page}.md").read_text())
+    return next((b for b in blocks if needs_ray(b)), None)
+
+
+def test_the_blocks_that_need_ray_are_found():
+    # evaluate --backend ray and a two-node cluster; RLlib training; a Tune search
+    for page in ("ray-cluster", "signals", "tune"):
+        assert _first_ray_block(page) is not None, page
+    for page in ("reproduce", "train", "scenario"):  # "marl-ems tune" in a YAML comment
+        assert _first_ray_block(page) is None, page
+    block = Block("bash", "marl-ems train --config c.yaml  # or marl-ems tune\n", 1)
+    assert not needs_ray(block)  # a comment's words do not count
+    assert needs_ray(Block("bash", "marl-ems evaluate --backend ray --workers 2\n", 1))
+    assert needs_ray(Block("python", "import ray\nray.init()\n", 1))
 
 
 # --- the pages ----------------------------------------------------------------------------
@@ -171,6 +215,10 @@ def test_tutorial_runs(page: str, tmp_path: Path):
     scripts.mkdir()
     env = _env()
     for n, block in enumerate(executed_blocks((TUTORIALS / f"{page}.md").read_text())):
+        if needs_ray(block) and (why := ray_missing()):
+            pytest.skip(f"docs/tutorials/{page}.md, the {block.lang} block at line {block.line} "
+                        f"needs the [ray] extra ({why}); it and the page's later blocks did not "
+                        "run")  # fmt: skip
         t = time.perf_counter()
         proc = run_block(block, n, work, scripts, env)
         print(f"{page}.md block {n} (line {block.line}, {block.lang}): "
@@ -180,3 +228,22 @@ def test_tutorial_runs(page: str, tmp_path: Path):
             f"{proc.returncode}:\n{block.code}\n--- stdout (tail) ---\n{proc.stdout[-4000:]}"
             f"\n--- stderr (tail) ---\n{proc.stderr[-4000:]}"
         )
+
+
+def test_pages_that_need_ray_skip_with_the_reason_where_ray_is_missing(tmp_path: Path):
+    """An install without the [ray] extra (here `import ray` fails, as it does there): the pages
+    that need it skip at their first such block, naming it and why, instead of failing."""
+    hide = tmp_path / "no_ray"
+    hide.mkdir()
+    (hide / "ray.py").write_text("raise ImportError(\"No module named 'ray' (hidden)\")\n")
+    env = {**os.environ, "COLUMNS": "400",
+           "PYTHONPATH": os.pathsep.join(filter(None, [str(hide), os.environ.get("PYTHONPATH")]))}  # fmt: skip
+    tests = [f"{Path(__file__)}::test_tutorial_runs[{page}]" for page in ("ray-cluster", "tune")]
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider",
+                        *tests], cwd=REPO, env=env, capture_output=True, text=True,
+                       timeout=BLOCK_TIMEOUT_S)  # fmt: skip
+    assert r.returncode == 0 and "2 skipped" in r.stdout, r.stdout[-3000:] + r.stderr[-3000:]
+    for page in ("ray-cluster", "tune"):
+        b = _first_ray_block(page)
+        assert (f"docs/tutorials/{page}.md, the {b.lang} block at line {b.line} needs the [ray] extra "
+                "(ImportError: No module named 'ray' (hidden))") in r.stdout, r.stdout[-3000:]  # fmt: skip
