@@ -11,6 +11,7 @@ state dict alone, in numpy (rollout workers) or torch (evaluation).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -22,13 +23,15 @@ from typing import Any
 import numpy as np
 
 from marl_ems.config import ScenarioConfig
-from marl_ems.controllers.base import Actions, Controller
+from marl_ems.controllers.base import Actions, Controller, EpisodeContext
 from marl_ems.evaluate import umask_mode
 from marl_ems.observations import (
+    ELAPSED_FEATURES,
     OBS_FEATURES,
     OBS_HIGH,
     OBS_LOW,
     POSITION_SCALE_M,
+    elapsed_feature,
     observation_bounds,
     observation_features,
 )
@@ -40,6 +43,22 @@ VF = "mlp_extractor.value_net"
 
 class BundleError(ValueError):
     """A policy bundle that is missing, altered or not a bundle."""
+
+
+def observation_scaling(cfg: ScenarioConfig, kind: str = "cav") -> dict[str, float]:
+    """The scenario values a kind's observation is scaled by (what the env divides by):
+    recorded in a bundle, so that a scenario scaling the same features otherwise (another
+    ``vehicles.ems_speed``, ``agents.sensor_range``, ...) is refused, not fed numbers that
+    mean something else."""
+    if kind == "tls":
+        return {"signals.max_green": float(cfg.signals.max_green),
+                "signals.v2i_range": float(cfg.signals.v2i_range),
+                "network.lanes": float(cfg.network.lanes)}  # fmt: skip
+    return {"vehicles.ems_speed": float(cfg.vehicles.ems_speed),
+            "agents.sensor_range": float(cfg.agents.sensor_range),
+            "agents.v2v_range": float(cfg.agents.v2v_range),
+            "network.lanes": float(cfg.network.lanes),
+            "position_scale_m": float(POSITION_SCALE_M)}  # fmt: skip
 
 
 def _layers(params: dict[str, np.ndarray], prefix: str) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -114,6 +133,7 @@ def export_bundle(
     )
     if observation is not None:
         features, low, high = observation[0], np.asarray(observation[1]), np.asarray(observation[2])
+    kind = str(meta.get("kind", "cav"))
     folder = Path(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
@@ -138,11 +158,19 @@ def export_bundle(
             "features": list(features),
             "low": low.tolist(),
             "high": high.tolist(),
-            "scaling": f"speeds / vehicles.ems_speed, gaps / agents.sensor_range, x / {POSITION_SCALE_M} m",
+            "scaling": (
+                "t_phase / signals.max_green, queues / lane capacity, occupancy / 100 %, "
+                "ems_dist / signals.v2i_range, ems_lane / (network.lanes - 1)"
+                if kind == "tls"
+                else f"speeds / vehicles.ems_speed, gaps / agents.sensor_range, x / "
+                f"{POSITION_SCALE_M} m"
+            ),
             "normalization": "none beyond the env's fixed scaling",
         },
         **meta,
     }
+    if cfg is not None:  # the values behind "scaling" (check_bundle_fits compares them)
+        info["observation"]["scale"] = observation_scaling(cfg, kind)
     (tmp / "policy.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
     sums = "".join(f"{file_sha256(tmp / n)}  {n}\n" for n in ("policy.pt", "policy.json"))
     (tmp / "SHA256SUMS").write_text(sums)
@@ -220,30 +248,74 @@ def check_bundle_fits(
     meta: dict[str, Any], cfg: ScenarioConfig, folder: str | os.PathLike, strict: bool = False
 ) -> None:
     """A bundle's observation must be the env's, feature for feature (its weights' shape alone
-    does not say so): BundleError otherwise. A bundle trained on another scenario is warned
-    about with both names, or refused with ``strict``."""
+    does not say so), with the same bounds and, where the bundle records them, the same
+    scaling values (observation_scaling): BundleError otherwise. A bundle trained on another
+    scenario is warned about with both names, or refused with ``strict``."""
     from marl_ems.errors import warn
 
+    kind = "tls" if meta.get("kind") == "tls" else "cav"
+    if kind == "cav" and brings_clock(meta, cfg):  # it adds t_elapsed itself (LearnedController)
+        cfg = dataclasses.replace(cfg, agents=dataclasses.replace(cfg.agents, elapsed=True))
     features = observation_features(cfg)
-    if meta.get("kind") == "tls":  # a signal policy takes the signal agents' observation
+    low, high = observation_bounds(cfg)
+    if kind == "tls":  # a signal policy takes the signal agents' observation
         from marl_ems.ems_corridor_v0 import EmsCorridorEnv
 
         if not cfg.signals.agents:
             raise BundleError(f"{folder} is a signal policy; scenario '{cfg.name}' has no "
                               "signal agents (signals.agents: false)")  # fmt: skip
-        features = tuple(EmsCorridorEnv(cfg).signal_observation_features)
-    theirs = meta.get("observation", {}).get("features")
+        env = EmsCorridorEnv(cfg)
+        features = tuple(env.signal_observation_features)
+        space = env.observation_space(env.tls_agents[0])
+        low, high = space.low, space.high
+    where = Path(folder) / "policy.json"
+    obs = meta.get("observation", {})
+    obs = obs if isinstance(obs, dict) else {}
+    theirs = obs.get("features")
     if theirs != list(features):
         raise BundleError(
-            f"{Path(folder) / 'policy.json'}: the policy takes the observation features "
+            f"{where}: the policy takes the observation features "
             f"{theirs}, scenario '{cfg.name}' gives {list(features)}"
         )
+    for side, ours in (("low", low), ("high", high)):
+        try:
+            got = np.asarray(obs.get(side), dtype=np.float64)
+        except (TypeError, ValueError):
+            got = np.array(np.nan)
+        if got.shape != np.shape(ours):
+            raise BundleError(f"{where}: the policy's observation bounds ({side}) are "
+                              f"{obs.get(side)!r:.60}, not {len(ours)} numbers")  # fmt: skip
+        odd = [f"{f} {a:g} (scenario: {b:g})" for f, a, b in zip(features, got, ours, strict=True)
+               if not np.isclose(a, b, rtol=0, atol=1e-6)]  # fmt: skip
+        if odd:
+            raise BundleError(
+                f"{where}: the policy's observation bounds ({side}) are not scenario "
+                f"'{cfg.name}''s: {', '.join(odd[:4])}{' ...' if len(odd) > 4 else ''}"
+            )
+    scale = obs.get("scale")
+    if isinstance(scale, dict):  # bundles written before it was recorded: names and bounds
+        ours_scale = observation_scaling(cfg, kind)
+        off = [f"{k} {scale[k]:g} (scenario: {v:g})" for k, v in ours_scale.items()
+               if k in scale and not np.isclose(float(scale[k]), v, rtol=1e-9, atol=0)]  # fmt: skip
+        if off:
+            raise BundleError(
+                f"{where}: the policy's observation was scaled by {', '.join(off)}: scenario "
+                f"'{cfg.name}' scales its features otherwise (evaluate it with the values it "
+                "was trained with)"
+            )
     trained_on = meta.get("scenario", {}).get("name")
     if trained_on != cfg.name:
         msg = f"policy {folder} was trained on scenario '{trained_on}', not '{cfg.name}'"
         if strict:
             raise BundleError(f"{msg} (refused with --strict)")
         warn(f"{msg}; its results there may mean little")
+
+
+def brings_clock(meta: dict[str, Any], cfg: ScenarioConfig) -> bool:
+    """Whether a CAV bundle takes t_elapsed (agents.elapsed) that the scenario's env does not
+    give: its controller then counts the time since t0 itself, exactly as the env would."""
+    feats = (meta.get("observation") or {}).get("features") or []
+    return ELAPSED_FEATURES[0] in feats and not cfg.agents.elapsed
 
 
 class LearnedController(Controller):
@@ -261,12 +333,27 @@ class LearnedController(Controller):
         self.net = NumpyActorCritic(params)
         self.name = f"rl:{Path(folder).name}"
         self._in_dim = int(self.net.pi[0][0].shape[1])
+        # t_elapsed, for an env without agents.elapsed: its index, the step and the time
+        feats = (self.meta.get("observation") or {}).get("features") or []
+        self._clock_at = feats.index(ELAPSED_FEATURES[0]) if ELAPSED_FEATURES[0] in feats else -1
+        self._dt, self._t = 0.5, 0.0
+
+    def reset(self, context: EpisodeContext) -> None:
+        self._dt, self._t = context.cfg.sim.step_length, 0.0
+
+    def _with_clock(self, x: np.ndarray, t: float) -> np.ndarray:
+        """Insert t_elapsed where the bundle has it (the env's value: s since t0 / scale)."""
+        col = np.full((x.shape[0], 1), elapsed_feature(t), dtype=x.dtype)
+        return np.concatenate((x[:, : self._clock_at], col, x[:, self._clock_at :]), axis=1)
 
     def act(self, observations: dict[str, np.ndarray]) -> Actions:
         agents = list(observations)
         if not agents:
             return {}
         x = np.array([observations[a] for a in agents])  # (np.stack costs 4x as much)
+        t, self._t = self._t, self._t + self._dt
+        if self._clock_at >= 0 and x.shape[1] == self._in_dim - 1:
+            x = self._with_clock(x, t)
         if x.shape[1] != self._in_dim:
             feats = self.meta.get("observation", {}).get("features", [])
             raise ValueError(

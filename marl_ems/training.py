@@ -144,6 +144,11 @@ class TrainConfig:
     # signals (signal agents learning): EMS travel time, cross-street delay no worse than
     # under deployed preemption (references: shockwave CAVs with the plan and with preempt)
     selection: Literal["paper", "penetration", "signals"] = "paper"
+    # selection "paper" as the claim reads it, lexicographic: any evaluation whose EMS time is
+    # within selection_ems_tolerance of shockwave's (no collision) ranks above every one that is
+    # not, and among them the least CAV time wins. Off: EMS time beyond the tolerance costs
+    # 10 s of CAV time per s (eval_score), which can rank an idle-like policy first.
+    selection_strict: bool = False
     rllib: RllibConfig = field(default_factory=RllibConfig)
     # Agent kinds held fixed, each driven by a controller (marl_ems.frozen), e.g.
     # {tls: preempt} trains the CAVs under signal preemption; the other kinds learn.
@@ -626,6 +631,20 @@ def eval_score(rl: dict[str, float], sw: dict[str, float], ems_tolerance: float 
     return rl["T_cav"] + 10.0 * excess + 100.0 * (rl["collisions"] + rl["ems_failed"])
 
 
+STRICT_MISS = 1000.0  # added to the score of an evaluation outside the EMS tolerance
+
+
+def strict_score(rl: dict[str, float], sw: dict[str, float], ems_tolerance: float) -> float:
+    """Lower is better, lexicographic: CAV travel time if the EMS travel time is within
+    ``ems_tolerance`` of shockwave's and nothing collided or failed, else STRICT_MISS plus the
+    EMS excess (s) and the CAV time, so that every evaluation within ranks first."""
+    excess = max(0.0, rl["T_ev"] - sw["T_ev"] * (1 + ems_tolerance))
+    bad = rl["collisions"] + rl["ems_failed"]
+    if excess <= 0 and bad == 0:
+        return rl["T_cav"]
+    return STRICT_MISS + 10.0 * excess + rl["T_cav"] + 100.0 * bad
+
+
 def selection_score(
     tcfg: TrainConfig, rl: dict[str, float], refs: dict[str, dict[str, float]]
 ) -> float:
@@ -633,6 +652,8 @@ def selection_score(
     shockwave controller. ``penetration`` (several CAVs): EMS travel time, with mean human travel
     time beyond the shockwave controller's weighted heavily (CAVs may help the EMS vehicle only
     at no more cost to the other traffic than the shockwave controller's)."""
+    if tcfg.selection == "paper" and tcfg.selection_strict:
+        return strict_score(rl, refs["shockwave"], tcfg.selection_ems_tolerance)
     if tcfg.selection == "paper":
         return eval_score(rl, refs["shockwave"], tcfg.selection_ems_tolerance)
     if tcfg.selection == "signals":

@@ -21,8 +21,9 @@ seed: 0
 torch_threads: 1
 checkpoint_every: 50000
 keep_checkpoints: 2
-eval_every: 50000            # held-out settings (scenario evaluation.held_out) vs shockwave
+eval_every: 25000            # held-out settings (scenario evaluation.held_out) vs shockwave
 selection_ems_tolerance: 0.01  # best/: EMS within 1 % of shockwave, then CAV time (the paper's)
+selection_strict: true       # lexicographic: any evaluation within the EMS tolerance ranks first
 eval_seeds: 3
 eval_workers: 2
 ppo:
@@ -37,5 +38,8 @@ ppo:
   vf_coef: 0.5
   max_grad_norm: 0.5
   log_std_init: 0.0
+  # Start every CAV braking (the hold basin): from the SB3 default (keep the speed) PPO ends
+  # at idle's point; from here it shortens the holds (not the paper's initialisation).
+  init_action_mean: -1.0
   net_arch: [32, 32, 32]     # paper: MLP 3 x 32
   normalize_reward: true
