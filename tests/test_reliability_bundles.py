@@ -158,3 +158,49 @@ def test_exported_bundles_get_the_umasks_modes(tmp_path):
     for n in ("policy.pt", "policy.json", "SHA256SUMS"):
         assert stat.S_IMODE((folder / n).stat().st_mode) == 0o644, n
     load_bundle(folder)
+
+
+def test_bounds_other_than_the_envs_are_refused(tmp_path):
+    """The same feature names with other bounds: refused too (issue 22)."""
+    b = copy_bundle(tmp_path)
+
+    def narrow(meta):  # p_ev and p_cav clipped to +-1 instead of +-3: another scaling
+        for side in ("low", "high"):
+            meta["observation"][side][6] /= 3
+            meta["observation"][side][8] /= 3
+
+    edit_json(b, narrow)
+    _, meta = load_bundle(b)
+    with pytest.raises(BundleError, match=r"policy\.json: the policy's observation bounds "
+                       r"\(low\) are not scenario 'paper_1x2''s: p_ev -1 \(scenario: -3\), "
+                       r"p_cav -1 \(scenario: -3\)"):  # fmt: skip
+        check_bundle_fits(meta, load_scenario("paper_1x2"), b)
+    b = copy_bundle(tmp_path, "short")
+    edit_json(b, lambda m: m["observation"].update(high=[1.0] * 9))
+    with pytest.raises(BundleError, match=r"bounds \(high\) are \[1\.0, .*not 10 numbers"):
+        check_bundle_fits(load_bundle(b)[1], load_scenario("paper_1x2"), b)
+
+
+def test_a_bundle_records_its_scaling_and_another_scenario_scaling_is_refused(tmp_path):
+    import torch
+
+    params, meta = load_bundle(SHIPPED)
+    state = {k: torch.from_numpy(v) for k, v in params.items()}
+    keep = {k: meta[k] for k in ("scenario", "training") if k in meta}
+    cfg = load_scenario("paper_1x2")
+    b = export_bundle(state, tmp_path / "new", keep, cfg)
+    _, new = load_bundle(b)
+    assert new["observation"]["scale"] == {
+        "vehicles.ems_speed": cfg.vehicles.ems_speed, "agents.sensor_range": 100.0,
+        "agents.v2v_range": 300.0, "network.lanes": 2.0, "position_scale_m": 200.0}  # fmt: skip
+    check_bundle_fits(new, cfg, b)  # its own scenario: fits
+    for key, value, says in (
+        ("vehicles.ems_speed", 20.0, r"vehicles\.ems_speed 35 \(scenario: 20\)"),
+        ("agents.sensor_range", 50.0, r"agents\.sensor_range 100 \(scenario: 50\)"),
+    ):
+        other = load_scenario("paper_1x2", {key: value})
+        with pytest.raises(BundleError, match=rf"policy\.json: the policy's observation was "
+                           rf"scaled by {says}: scenario 'paper_1x2' scales"):  # fmt: skip
+            check_bundle_fits(new, other, b)
+    # the shipped bundles, written before the scale was recorded: names and bounds suffice
+    check_bundle_fits(meta, load_scenario("paper_1x2", {"vehicles.ems_speed": 20.0}), SHIPPED)
