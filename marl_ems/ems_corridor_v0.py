@@ -61,6 +61,11 @@ With ``agents.slot_indicator`` a one-hot of the agent slot follows (``slot_0 .. 
 {0, 1}; ``env.observation_features`` names them all), zero like the rest while a slot is
 inactive. Off by default (the paper's observation).
 
+With ``agents.elapsed`` (off by default; not the paper's) ``t_elapsed`` follows the ten (after
+SPaT's two, before the slot one-hot): the time since t0 / 120 s, clipped to [0, 1]. A policy
+that holds for the EMS vehicle for a time that depends on the setting needs it to be Markov.
+A bundle trained with it also runs in an env without it: its controller counts the time.
+
 With ``agents.spat`` (SPaT to CAVs, off by default) two features follow the ten (before the
 slot one-hot): ``sig_next``, the corridor state of the CAV's next signal (the first stop line
 ahead of it: 1 green, 0.5 yellow, 0 red; 0 past the last), and ``t_switch``, the time until
@@ -70,12 +75,29 @@ yellow or all-red, and of the phases that keep the state, greens at their minimu
 
 ## Rewards
 
-The paper's Eq. 7 with p = p_cav - p_ev (m) and speeds in m/s (``marl_ems.rewards``):
+``reward.kind`` chooses one of three (``marl_ems.rewards``; each is linear in its weights for
+a given trajectory, which is what ``marl-ems audit`` uses to score weights without training).
+
+**``paper``** (the default): the paper's Eq. 7 with p = p_cav - p_ev (m) and speeds in m/s:
 ``nu3 v_ev + nu4 v_cav`` if p > 0 (EMS vehicle ahead); ``nu1 v_ev + nu2 v_cav`` if p <= 0 and
 the lanes differ; ``v_cav`` if p <= 0 in the same lane or the EMS vehicle has left the network.
 nu comes from the scenario (1x1: 0.1, 0.9, 0, 1; 1x2: 1, 0.6, 1, 1). A CAV that has left the
 network gets 0 (``reward.after_exit: zero``, the default), or with ``free_flow`` the reward of
 driving on ahead at the speed limit (used for training: see train/configs).
+
+**``fork``**: the reward of the authors' Flow code (github.com/dajiangsuo/EV_mixtedAutonomy,
+``flow/envs/rl_forEV_env.py``, 2021-08-17), which is not Eq. 7:
+``(fork_ev v_ev - fork_cav v_cav) / v_max`` (0.1, 0.9; v_max the speed limit) while the CAV is
+ahead of the EMS vehicle (p <= 0), the EMS vehicle is still in the lane it started in, and both
+have stood still (below 0.1 m/s) once in the episode; otherwise ``v_cav / v_max``; 0 once
+either vehicle has left the network. It pays the CAV for being slow while it is ahead.
+
+**``travel_time``**: ``-(w_ev [EMS vehicle in the corridor] + w_cav [this CAV in it] +
+w_humans H) dt`` per step (defaults 10, 1, 0), where "in the corridor" is not yet past the last
+intersection at the step's start and H counts the other vehicles on the corridor's lanes
+(junctions included) before the last exit road. A fixed-horizon episode sums to exactly
+``-(w_ev T_ev + w_cav T_cav + w_humans x human vehicle-seconds)``, T at step resolution (a
+vehicle that never passes counts the whole episode).
 
 ## Signal agents (``signals.agents: true``)
 
@@ -169,7 +191,8 @@ summary's throughput can use them, so ``snapshot.crossings`` is partial);
 ## Version history
 
 * v0: initial release; signal agents (``signals.agents``) and SPaT (``agents.spat``) added,
-  both off by default (every earlier scenario steps exactly as before).
+  both off by default (every earlier scenario steps exactly as before); reward kinds
+  ``fork`` and ``travel_time`` and ``agents.elapsed`` added, off by default (likewise).
 """
 
 from __future__ import annotations
