@@ -533,7 +533,11 @@ def test_signal_actions_are_checked_only_when_read(make_env):
     env.step({"tls_0": np.array([1])})  # read at 1 s into the green: refused (min green)
     _, _, _, _, infos = env.step({"tls_0": np.int64(1), "cav_0": None})  # 1.5 s: not read
     assert infos["tls_0"]["refused_advances"] == 1 and infos["tls_0"]["decides"]
-    _, _, _, _, infos = env.step({"tls_0": True})  # bools are integers too
+    # a bool is not an advance (issue 22): True, np.True_ and a bool array are refused
+    for bad in (True, False, np.bool_(True), np.array([True])):
+        with pytest.raises(ActionError, match=r"tls_0: .* is not 0 \(keep\) or 1 \(advance\)"):
+            env.step({"tls_0": bad})
+    _, _, _, _, infos = env.step({"tls_0": 1})  # 2 s: read, and refused (min green)
     assert infos["tls_0"]["refused_advances"] == 2 and infos["tls_0"]["advances"] == 0
 
 

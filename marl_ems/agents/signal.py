@@ -293,15 +293,17 @@ SUMS = ("cross_delay", "cross_queue", "queue")  # per signal at the episode's en
 
 
 def parse_action(agent: str, act: Any, error: type[Exception]) -> int:
-    """A signal's action as 0 (keep) or 1 (advance); ``error`` naming the agent otherwise."""
-    if type(act) is int or isinstance(act, np.integer):
+    """A signal's action as 0 (keep) or 1 (advance); ``error`` naming the agent otherwise. A
+    bool is not an action (``True`` is an int in Python, but no policy or controller means
+    "advance" by it: a comparison's result passed on by mistake is refused)."""
+    if type(act) is int or (isinstance(act, np.integer) and not isinstance(act, np.bool_)):
         value = int(act)
     else:
         try:
             arr = np.asarray(act)
         except Exception as e:  # noqa: BLE001 - e.g. ragged lists
             raise error(f"action for {agent}: {act!r} is not 0 or 1 ({e})") from None
-        if arr.dtype.kind not in "iub" or arr.shape not in ((), (1,)):
+        if arr.dtype.kind not in "iu" or arr.shape not in ((), (1,)):
             raise error(
                 f"action for {agent}: {act!r} is not 0 (keep) or 1 (advance); the action "
                 "space is Discrete(2)"
