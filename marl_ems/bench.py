@@ -96,6 +96,14 @@ def _raw_parallel_rate(cfg, processes: int, episodes: int) -> float:
     return sum(rates)
 
 
+def check_rounds(episodes: int, flag: str = "--episodes") -> None:
+    """A benchmark's rounds: at least one (its figures are medians over them), checked before
+    any SUMO starts."""
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"{flag} must be at least 1 (the benchmark reports medians over its "
+                         f"rounds), got {episodes!r}")  # fmt: skip
+
+
 def bench_env(
     scenario: str = "paper_1x2", episodes: int = 10, steps: int = 600
 ) -> dict[str, float]:
@@ -107,6 +115,7 @@ def bench_env(
     commanding a = +1 m/s^2 (adds setSpeed, on slightly different traffic). Interleaving and
     per-round ratios cancel the slow drifts of a shared machine's speed.
     """
+    check_rounds(episodes)
     # Run the full horizon whatever happens, so both sides step the same 600 steps.
     cfg = load_scenario(scenario, {"sim.end_on_clear": False, "sim.horizon": steps})
     env = EmsCorridorEnv(cfg)
@@ -452,6 +461,7 @@ def bench_penetration(scenario: str = "paper_1x2", episodes: int = 5, steps: int
     CAV commanded (a = +1 m/s^2). SUMO's own step time is measured apart, so the per-step
     ratio splits into what SUMO itself needs for the extra CAVs (their commands, leader and
     follower subscriptions, different traffic) and what the env adds."""
+    check_rounds(episodes)
     clock = time.perf_counter
     per: dict[float, dict[str, list[float]]] = {
         p: {"rates": [], "sumo_us": [], "cavs": []} for p in (0.0, rate)
