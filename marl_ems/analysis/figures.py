@@ -35,8 +35,8 @@ def _plt():
 def save(fig, path_stem: Path) -> list[Path]:
     path_stem.parent.mkdir(parents=True, exist_ok=True)
     out = []
-    for ext in ("png", "svg"):
-        p = path_stem.with_suffix(f".{ext}")
+    for ext in ("png", "svg"):  # appended: a stem like x_16.5_46 keeps its ".5_46"
+        p = path_stem.with_name(f"{path_stem.name}.{ext}")
         fig.savefig(p, dpi=130, bbox_inches="tight")
         out.append(p)
     _plt().close(fig)

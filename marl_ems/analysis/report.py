@@ -380,12 +380,24 @@ def _html(md: str, out: Path) -> str:
     return "\n".join(parts) + "\n"
 
 
+FIGURE_SUFFIXES = (".png", ".svg", ".pdf", ".jpg", ".jpeg", ".eps")
+
+
 def timespace(scenario: str, x_a: float, d: float, controllers: list[str], out: str | os.PathLike,
               workers: int = 2) -> list[Path]:  # fmt: skip
     """Time-space diagram of one setting (seed 0), one panel per controller: records the
-    episodes with the sweep evaluator (files under ``out``), then draws from those files."""
-    cfg = load_scenario(scenario)
+    episodes with the sweep evaluator (files under ``out``), then draws from those files.
+    ``out`` is a folder: a name like ``x.png`` (or an existing file) is refused before anything
+    runs, rather than made a folder of that name."""
     out = Path(out)
+    a_file = out.exists() and not out.is_dir()
+    if a_file or (not out.exists() and out.suffix.lower() in FIGURE_SUFFIXES):
+        raise ValueError(
+            f"--out {out}: timespace writes a folder (the figure as NAME.png and NAME.svg, the "
+            f"recorded episodes under OUT/results), not one file; give a folder, e.g. --out "
+            f"{out.with_suffix('') if out.suffix else 'report/timespace'}"
+        )
+    cfg = load_scenario(scenario)
     csv_path = evaluate(scenario, controllers, grid=[(x_a, d)], seeds=1, workers=workers,
                         out=out / "results", record=[0])  # fmt: skip
     stop_x = [0.0] + ([-cfg.stop_line_gap] if cfg.network.intersections == 2 else [])
