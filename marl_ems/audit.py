@@ -141,8 +141,8 @@ def audit_controllers(holds: Iterable[float], extra: Iterable[str] = ()) -> list
 
 
 def audit_settings(cfg: ScenarioConfig, settings: str) -> list[tuple[float, float]]:
-    """``grid`` (evaluation.grid), ``held_out``, ``train`` (every queue-slot pair in the
-    config's start ranges), or the evaluate verb's 'x_a,d;x_a,d' form."""
+    """``default`` (evaluation.grid; ``grid`` too), ``held_out``, ``test``, ``train`` (every
+    queue-slot pair in the config's start ranges), or the evaluate verb's 'x_a,d;x_a,d'."""
     from marl_ems.evaluate import parse_grid
 
     if settings == "train":
@@ -446,7 +446,7 @@ def audit(
     config: str | Path,
     controllers: Sequence[str] = (),
     holds: Sequence[float] = HOLD_TS,
-    settings: str = "grid",
+    settings: str = "default",
     seeds: int = 5,
     gammas: Sequence[float] | None = None,
     out: str | Path = "audit",

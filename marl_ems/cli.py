@@ -258,7 +258,7 @@ def cmd_audit(args: argparse.Namespace) -> int:
 
     res = audit(
         args.config, controllers=[c for c in (args.controllers or "").split(",") if c.strip()],
-        holds=floats(args.holds, "--holds"), settings=args.settings, seeds=args.seeds,
+        holds=floats(args.holds, "--holds"), settings=args.grid, seeds=args.seeds,
         gammas=floats(args.gammas, "--gammas") if args.gammas else None, out=args.out,
         workers=args.workers, search=args.search_weights, search_kind=args.kind,
         tolerance=args.tolerance, overrides=_overrides(args.set),
@@ -277,18 +277,18 @@ def _add_audit(sub) -> None:
               "reward's per-setting optimum lands; --search-weights scores a grid of weights.",
               ["marl-ems audit --config train/configs/paper_1x2.yaml --out runs/audit/1x2",
                "marl-ems audit --config train/configs/paper_1x1.yaml --search-weights "
-               "--gammas 0.99,0.999 --out runs/audit/1x1"])  # fmt: skip
+               "--gammas 0.99,0.999 --grid held_out --out runs/audit/1x1"])  # fmt: skip
     a.add_argument("--config", required=True, help="training YAML whose reward is audited")
     a.add_argument("--out", default="runs/audit", help="audit folder (resumed if it exists)")
     a.add_argument("--holds", default="4,6,8,10,12,14,17,20,30",
                    help="T values (s) of the hold:T family")  # fmt: skip
-    a.add_argument("--controllers", default="",
+    a.add_argument("--controllers", default=None,
                    help="more controllers, comma-separated (rl:PATH, py:MODULE:CLASS, ...)")  # fmt: skip
-    a.add_argument("--settings", default="grid",
-                   help="grid (the scenario's default grid), held_out, train (every queue-slot "
+    a.add_argument("--grid", default="default",
+                   help="default (the scenario's grid), held_out, test, train (every queue-slot "
                    "pair of the config's start ranges) or 'x_a,d;x_a,d'")  # fmt: skip
     a.add_argument("--seeds", type=int, default=5, help="seeds per setting and controller")
-    a.add_argument("--gammas", default="",
+    a.add_argument("--gammas", default=None,
                    help="discounts to score, comma-separated (default: the config's ppo.gamma)")  # fmt: skip
     a.add_argument("--search-weights", action="store_true",
                    help="score every weight vector of the kind's grid at every gamma")  # fmt: skip

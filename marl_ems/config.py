@@ -184,8 +184,8 @@ class RewardConfig:
     # once, else v_cav / v_max) or "travel_time" (-w_ev per s the EMS vehicle is in the
     # corridor, -w_cav per s for the CAV, -w_humans per human vehicle-second in the corridor).
     kind: Literal["paper", "fork", "travel_time"] = field(default="paper", metadata=_new())
-    fork_ev: float = field(default=0.1, metadata=_new(**_rng(-10.0, 10.0)))
-    fork_cav: float = field(default=0.9, metadata=_new(**_rng(-10.0, 10.0)))
+    fork_ev: float = field(default=0.1, metadata=_new(**_rng(-10.0, 10.0)))  # fork: v_ev weight
+    fork_cav: float = field(default=0.9, metadata=_new(**_rng(-10.0, 10.0)))  # fork: -v_cav weight
     w_ev: float = field(default=10.0, metadata=_new(**_rng(0.0, 1000.0)))  # per s of T_ev
     w_cav: float = field(default=1.0, metadata=_new(**_rng(0.0, 1000.0)))  # per s of T_cav
     w_humans: float = field(default=0.0, metadata=_new(**_rng(0.0, 1000.0)))  # per human veh s

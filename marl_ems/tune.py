@@ -82,6 +82,12 @@ class SearchConfig:
     points: dict[str, Any] = field(default_factory=dict)
     trial: TrialSettings = field(default_factory=TrialSettings)
     scheduler: SchedulerSettings = field(default_factory=SchedulerSettings)
+    # marl-ems audit as a first stage: the space's reward weights and ppo.gamma (grid or
+    # choice) are scored on the held-out settings before any training, and only the vectors
+    # whose audited optimum meets the claim (EMS within ems_tolerance of shockwave, CAV at
+    # least 9 % faster, throughput higher) are trained, as one joint key "audited".
+    audit_prefilter: bool = False
+    audit_seeds: int = field(default=3, metadata=_rng(1, 100))
 
 
 # --- the search YAML ------------------------------------------------------------------------
@@ -175,7 +181,10 @@ def trial_overrides(cfg: SearchConfig, params: dict[str, Any], seed: int) -> dic
     }
     if cfg.held_out:
         over["scenario_overrides.evaluation.held_out"] = [list(p) for p in cfg.held_out]
-    over.update({train_key(k): v for k, v in params.items()})
+    for k, v in params.items():  # the audited joint key carries several weights
+        over.update(
+            {train_key(kk): vv for kk, vv in v.items()} if k == AUDITED else {train_key(k): v}
+        )
     return over
 
 
@@ -283,10 +292,67 @@ def set_up(config: str | os.PathLike | None, out: str | os.PathLike | None, resu
         out_dir = (Path(out) if out else Path("runs") / "tune" / cfg.name).resolve()
         if (out_dir / "search.json").exists():
             raise ConfigError(f"{out_dir} already holds a search: pass --resume or another --out")
+        if cfg.audit_prefilter:
+            cfg, meta_audit = audit_prefilter(cfg, out_dir)
         meta = {"command": command_line(), "search": asdict(cfg), **provenance()}
+        if cfg.audit_prefilter:
+            meta["audit"] = meta_audit
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out_dir / "search.json", json.dumps(meta, indent=1, sort_keys=True) + "\n")
     return cfg, out_dir
+
+
+AUDITED = "audited"  # the joint space key of the weight vectors an audit kept
+
+
+def audit_prefilter(cfg: SearchConfig, out: Path) -> tuple[SearchConfig, dict[str, Any]]:
+    """The search with its reward-weight keys (and ppo.gamma) replaced by one joint key whose
+    values are the weight vectors the audit keeps; what was kept and dropped, for search.json.
+    The audit's episodes go to ``out/audit`` (marl_ems.audit)."""
+    from itertools import product
+
+    from marl_ems.audit import CLAIM_CAV_GAIN, audit, meets, point, table
+    from marl_ems.audit import returns as audit_returns
+    from marl_ems.rewards import reward_weights
+
+    base = trial_train_config(cfg, {}, 0)
+    scfg = load_scenario(base.scenario, base.scenario_overrides or None)
+    weight_keys = [k for k in cfg.space if k.startswith("reward.") or k == "ppo.gamma"]
+    if "reward.kind" in weight_keys:
+        raise ConfigError("audit_prefilter: the space may not search reward.kind")
+    if not weight_keys:
+        raise ConfigError("audit_prefilter: the space has no reward.* or ppo.gamma key to audit")
+    for k in weight_keys:
+        if next(iter(cfg.space[k])) not in ("grid", "choice"):
+            raise ConfigError(f"audit_prefilter: 'space.{k}' must be a grid or a choice")
+    values = {k: next(iter(cfg.space[k].values())) for k in weight_keys}
+    gammas = sorted({float(g) for g in values.get("ppo.gamma", [base.ppo.gamma])})
+    held = ";".join(f"{x:g},{d:g}" for x, d in cfg.held_out)
+    res = audit(cfg.train_config, settings=held, seeds=cfg.audit_seeds, gammas=gammas,
+                out=out / "audit", workers=cfg.trial.workers, progress=False,
+                tolerance=cfg.ems_tolerance, overrides=trial_overrides(cfg, {}, 0))  # fmt: skip
+    tab = table(res.rows, scfg.sim.horizon * scfg.sim.step_length)
+    kept, dropped = [], []
+    for combo in product(*values.values()):
+        vec = dict(zip(weight_keys, combo, strict=True))
+        nu = dataclasses.replace(scfg.reward, **{k.split(".", 1)[1]: v for k, v in vec.items()
+                                                 if k.startswith("reward.")})  # fmt: skip
+        gamma = float(vec.get("ppo.gamma", base.ppo.gamma))
+        p = point(tab, audit_returns(tab, nu.kind, reward_weights(nu), gamma).argmax(axis=1))
+        (kept if meets(p, cfg.ems_tolerance, CLAIM_CAV_GAIN) else dropped).append({**vec, **p})
+    if not kept:
+        raise ConfigError(f"audit_prefilter: no weight vector of the space puts the audited "
+                          f"optimum where the claim is ({len(dropped)} tried; {out / 'audit'})")  # fmt: skip
+    kind = "grid" if any(next(iter(cfg.space[k])) == "grid" for k in weight_keys) else "choice"
+    space = {k: v for k, v in cfg.space.items() if k not in weight_keys}
+    space[AUDITED] = {kind: [{k: r[k] for k in weight_keys} for r in kept]}
+    points = {n: {**{k: v for k, v in pt.items() if k not in weight_keys},
+                  AUDITED: {k: pt[k] for k in weight_keys}} for n, pt in cfg.points.items()}  # fmt: skip
+    return dataclasses.replace(cfg, space=space, points=points), {
+        "folder": str(out / "audit"),
+        "kept": kept,
+        "dropped": len(dropped),
+    }
 
 
 def references(cfg: SearchConfig, out: Path) -> Path:

@@ -122,7 +122,7 @@ def test_recorded_components_give_the_env_s_own_rewards(make_env, kind):
 def test_a_small_real_audit_writes_its_files_and_resumes(tmp_path):
     out = tmp_path / "aud"
     cmd = [sys.executable, "-m", "marl_ems.cli", "audit", "--config",
-           "train/configs/paper_1x1.yaml", "--settings", "1,16;31,46", "--holds", "10",
+           "train/configs/paper_1x1.yaml", "--grid", "1,16;31,46", "--holds", "10",
            "--seeds", "1", "--gammas", "0.99,0.999", "--out", str(out), "--search-weights"]  # fmt: skip
     first = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert first.returncode == 0, first.stderr
