@@ -125,5 +125,24 @@ evaluation:
     - [-172.3, 1]      # yellow
     - [-194.8, 23.5]   # purple, s 1 <= 0.771 d: Eq. 8 holds
     - [-187.3, 16]     # purple
+  # Test (--grid test; the signal study's "test" part): settings and seeds no selection saw,
+  # neither training's (held_out and the late arrivals of train/configs/paper_1x2_signals.yaml's
+  # eval_grid) nor a search's: off the queue slots (placed exactly), in the paper's regime
+  # (5 green, 3 yellow, 2 purple) and four late arrivals (d 55-58 m).
+  test:
+    - [4, 12]          # green
+    - [5, 20]          # green
+    - [12, 27]         # green
+    - [20, 35]         # green
+    - [30, 36]         # green, slow
+    - [-183.8, 4]      # yellow
+    - [-175.8, 12]     # yellow
+    - [-168.8, 20]     # yellow
+    - [-192.8, 12]     # purple
+    - [-185.8, 20]     # purple
+    - [5, 58]          # late
+    - [30, 57]         # late
+    - [-175.8, 58]     # late
+    - [12, 55]         # late
   episode_steps: 240      # 120 s: every controller is measured on the same window
   base_seed: 20240        # SUMO seeds of sweeps derive from this, the setting and the seed index

@@ -39,6 +39,7 @@ LATE_GRID: tuple[tuple[float, float], ...] = (
 GRID_TITLES = {
     "held_out": "the scenario's held-out settings (the paper's regime, d <= 38.5 m)",
     "late": "arrivals after the green (d 53.5-61 m, outside the paper's grid)",
+    "test": "the test set: settings and seeds no selection saw (evaluation.test, both regimes)",
 }
 # The table's columns: (row key, header, format)
 TABLE_METRICS = (
@@ -342,13 +343,18 @@ def _shown(path: Path) -> str:
 
 
 def study_grids(quick: bool) -> dict[str, list[tuple[float, float]]]:
-    """The settings of each part: the held-out grid (quick: its first and last) and the late
-    arrivals (quick: the first)."""
+    """The settings of each part: the held-out grid (quick: its first and last), the late
+    arrivals (quick: the first) and the test set, which no selection saw (quick: its first
+    and last)."""
     from marl_ems.config import load_scenario
 
-    held = [tuple(map(float, p)) for p in load_scenario(SCENARIO).evaluation.held_out]
+    ev = load_scenario(SCENARIO).evaluation
+    held = [tuple(map(float, p)) for p in ev.held_out]
+    test = [tuple(map(float, p)) for p in ev.test]
     late = list(LATE_GRID)
-    return {"held_out": [held[0], held[-1]] if quick else held, "late": late[:1] if quick else late}
+    return {"held_out": [held[0], held[-1]] if quick else held,
+            "late": late[:1] if quick else late,
+            "test": [test[0], test[-1]] if quick else test}  # fmt: skip
 
 
 def run_signal_study(results: str | os.PathLike, quick: bool = False, workers: int = 2,
