@@ -580,6 +580,53 @@ def _sigint_ignored():
         signal.signal(signal.SIGINT, old)
 
 
+def _grid_text(pairs: Iterable[Sequence[float]]) -> str:
+    return ";".join(f"{a:g},{d:g}" for a, d in pairs)
+
+
+def merged_grid(
+    out_dir: Path,
+    old: dict[str, Any],
+    rows: Iterable[dict[str, Any]],
+    pairs: list[tuple[float, float]],
+) -> list[list[float]]:
+    """The settings of a results folder by index, once this run's ``pairs`` join them.
+
+    A row's key and SUMO seed hold its setting's index in the grid (so that every controller
+    meets the same traffic at a setting), so a second run into a folder must give each index
+    the setting it had: a grid that extends the folder's (or is a start of it) adds its rows;
+    one that puts a setting at another index, or another setting at an index, is a
+    ResultsError naming both grids (its rows would not pair with the folder's)."""
+    known: dict[int, tuple[float, float]] = {}
+    for r in rows:  # the rows say which setting each index held when they were run
+        i, p = int(r["setting"]), (float(r["x_a_req"]), float(r["d_req"]))
+        if known.setdefault(i, p) != p:
+            raise ResultsError(
+                f"{out_dir} holds rows of two grids (setting {i} is {_grid_text([known[i]])} "
+                f"and {_grid_text([p])}): their rows do not pair; start it over or choose "
+                "another --out"
+            )
+    for i, p in enumerate(old.get("grid") or []):
+        known.setdefault(i, (float(p[0]), float(p[1])))
+    at = {p: i for i, p in known.items()}
+    clash = [(i, p) for i, p in enumerate(pairs)
+             if known.get(i, p) != p or at.get(p, i) != i]  # fmt: skip
+    if clash:
+        i, p = clash[0]
+        theirs = [known[k] for k in sorted(known)]
+        why = (f"{_grid_text([p])} is setting {at[p]} there, {i} here" if at.get(p, i) != i
+               else f"setting {i} is {_grid_text([known[i]])} there, {_grid_text([p])} here")  # fmt: skip
+        raise ResultsError(
+            f"{out_dir} holds rows of the grid '{_grid_text(theirs)}'; --grid "
+            f"'{_grid_text(pairs)}' numbers its settings otherwise ({why}), and rows and SUMO "
+            "seeds are keyed by a setting's index, so the controllers would not meet the same "
+            "traffic: choose another --out, or a grid that starts with the folder's"
+        )
+    n = max([len(pairs), *(i + 1 for i in known)])
+    return [list(pairs[i]) if i < len(pairs) else list(known[i]) for i in range(n) if
+            i < len(pairs) or i in known]  # fmt: skip
+
+
 def _evaluate_locked(
     cfg: ScenarioConfig,
     names: list[str],
@@ -617,6 +664,7 @@ def _evaluate_locked(
             )
         for r in read_rows(csv_path):
             done[tuple(r[k] for k in keys)] = r
+    grid = merged_grid(out_dir, old, done.values(), pairs)
 
     tasks = [
         Task(
@@ -659,7 +707,7 @@ def _evaluate_locked(
         "config": cfg.to_dict(),
         "controllers": earlier + names,  # those of earlier runs into this folder first
         "signal_controllers": signal_names,
-        "grid": [list(p) for p in pairs],
+        "grid": grid,  # this run's settings and those of earlier runs, by index
         "seeds": seeds,
         "sumo_seeds": "SeedSequence([evaluation.base_seed, setting, seed]) per row (column sumo_seed)",
         "workers": workers,

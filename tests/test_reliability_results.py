@@ -137,3 +137,49 @@ def test_a_killed_evaluate_leaves_no_worker_or_sumo(tmp_path):
     os.kill(p.pid, signal.SIGKILL)
     p.wait(timeout=10)
     wait_for(lambda: not any(alive(c) for c in left), 10, f"processes {left} to end")
+
+
+def test_a_second_grid_into_a_folder_must_number_its_settings_as_the_folder_does(tmp_path):
+    """Rows and SUMO seeds are keyed by a setting's index: another grid into the same folder
+    is refused where it would renumber settings (issue 22, point 5); an extension adds rows."""
+    kw = dict(controllers=["idle", "oracle"], seeds=1, workers=1, progress=False, out=tmp_path)
+    path = evaluate("paper_1x1", grid="1,16;16,46", **kw)
+    before = path.read_text()
+    for grid, why in (
+        ("16,46", r"16,46 is setting 1 there, 0 here"),
+        ("16,46;1,16", r"16,46 is setting 1 there, 0 here"),
+        ("40,60", r"setting 0 is 1,16 there, 40,60 here"),
+    ):
+        with pytest.raises(ResultsError, match=rf"holds rows of the grid '1,16;16,46'; --grid "
+                           rf"'{grid}' numbers its settings otherwise \({why}\)"):  # fmt: skip
+            evaluate("paper_1x1", grid=grid, **kw)
+        assert path.read_text() == before  # nothing run, nothing written
+    # a grid that starts with the folder's adds its settings; the shared rows are not rerun
+    evaluate("paper_1x1", grid="1,16;16,46;40,60", **kw)
+    m = json.loads((path.parent / "manifest.json").read_text())
+    assert m["rows_run"] == 2 and m["grid"] == [[1.0, 16.0], [16.0, 46.0], [40.0, 60.0]]
+    rows = read_rows(path)
+    old = {(r["controller"], r["setting"]): r["sumo_seed"] for r in read_rows_text(before)}
+    assert {
+        (r["controller"], r["setting"]): r["sumo_seed"] for r in rows if r["setting"] < 2
+    } == old
+    # a start of it: nothing to run, and the manifest still lists every setting of the folder
+    evaluate("paper_1x1", grid="1,16", **kw)
+    m = json.loads((path.parent / "manifest.json").read_text())
+    assert m["rows_run"] == 0 and len(m["grid"]) == 3 and m["rows_done"] == 6
+    # on the command line: one line naming both grids, exit 2
+    r = subprocess.run([sys.executable, "-m", "marl_ems.cli", "evaluate", "--scenario",
+                        "paper_1x1", "--controllers", "oracle", "--grid", "40,60", "--seeds", "1",
+                        "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                       timeout=120)  # fmt: skip
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "grid '1,16;16,46;40,60'; --grid '40,60' numbers its settings otherwise" in r.stderr
+
+
+def read_rows_text(text: str) -> list[dict]:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "episodes.csv"
+        p.write_text(text)
+        return read_rows(p)
