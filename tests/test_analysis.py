@@ -115,7 +115,7 @@ def test_timespace_for_a_chosen_setting(tmp_path):
 
     paths = timespace("paper_1x1", 16.0, 46.0, ["shockwave", "idle"], tmp_path, workers=1)
     assert [p.suffix for p in paths] == [".png", ".svg"]
-    npz = tmp_path / "results" / "paper_1x1" / "trajectories" / "shockwave_set0_seed0.npz"
+    npz = tmp_path / "results" / "16_46" / "paper_1x1" / "trajectories" / "shockwave_set0_seed0.npz"
     data = time_space_data(npz, [0.0])
     assert "ems" in data.tracks and "cav_0" in data.tracks
     t, dist, lane = data.tracks["cav_0"]

@@ -56,3 +56,18 @@ def test_a_figure_stem_with_a_decimal_point_keeps_its_whole_name(tmp_path):
     assert [p.name for p in paths] == ["paper_1x1_timespace_16.5_46.png",
                                        "paper_1x1_timespace_16.5_46.svg"]  # fmt: skip
     assert all(p.is_file() for p in paths)  # before: paper_1x1_timespace_16.png and .svg
+
+
+def test_two_timespace_settings_into_one_out_keep_their_own_episodes(tmp_path):
+    """Rows are keyed by a setting's index (0 for each timespace): each setting gets its own
+    results folder, so the second is neither refused nor drawn from the first's episode."""
+    import numpy as np
+
+    from marl_ems.analysis.report import timespace
+
+    for x_a, d in ((16.0, 46.0), (40.0, 60.0)):
+        paths = timespace("paper_1x1", x_a, d, ["idle"], tmp_path, workers=1)
+        assert paths[0].name == f"paper_1x1_timespace_{x_a:g}_{d:g}.png"
+        npz = tmp_path / "results" / f"{x_a:g}_{d:g}" / "paper_1x1" / "trajectories"
+        with np.load(npz / "idle_set0_seed0.npz") as f:
+            assert (float(f["x_a"]), float(f["d"])) == (x_a, d)

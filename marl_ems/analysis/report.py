@@ -394,12 +394,13 @@ def timespace(scenario: str, x_a: float, d: float, controllers: list[str], out: 
     if a_file or (not out.exists() and out.suffix.lower() in FIGURE_SUFFIXES):
         raise ValueError(
             f"--out {out}: timespace writes a folder (the figure as NAME.png and NAME.svg, the "
-            f"recorded episodes under OUT/results), not one file; give a folder, e.g. --out "
+            f"recorded episodes under OUT/results/X_A_D), not one file; give a folder, e.g. --out "
             f"{out.with_suffix('') if out.suffix else 'report/timespace'}"
         )
     cfg = load_scenario(scenario)
+    # a results folder per setting: rows are keyed by the setting's index (0 in each)
     csv_path = evaluate(scenario, controllers, grid=[(x_a, d)], seeds=1, workers=workers,
-                        out=out / "results", record=[0])  # fmt: skip
+                        out=out / "results" / f"{x_a:g}_{d:g}", record=[0])  # fmt: skip
     stop_x = [0.0] + ([-cfg.stop_line_gap] if cfg.network.intersections == 2 else [])
     panels = [time_space_data(trajectory_path(csv_path.parent, c, 0, 0), stop_x, cfg.network.approach_length,
                               requested=(x_a, d))
