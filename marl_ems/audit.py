@@ -48,7 +48,8 @@ from marl_ems.start_state import EMS_ID
 HOLD_TS = (4.0, 6.0, 8.0, 10.0, 12.0, 14.0, 17.0, 20.0, 30.0)  # s, the issue's family
 BASE_CONTROLLERS = ("idle", "shockwave")
 KEY = ("controller", "x_a_req", "d_req", "seed")
-METRICS = ("T_ev", "T_cav", "q", "collisions")
+METRICS = ("T_ev", "T_cav", "q", "human_tt", "collisions")
+CRITERIA = ("paper", "penetration")
 REFERENCE = "shockwave"
 CLAIM_TOLERANCE = 0.01  # the claim: EMS mean within 1 % of shockwave's
 CLAIM_CAV_GAIN = 0.09  # and the CAV mean at least 9 % lower
@@ -329,11 +330,17 @@ def returns(tab: Table, kind: str, weights: Sequence[float], gamma: float) -> np
     return sum(w * c for w, c in zip(weights, comps, strict=True))
 
 
-def criterion_choice(tab: Table, tolerance: float) -> np.ndarray:
-    """Per setting, the controller index the selection criterion picks: EMS mean time within
-    ``tolerance`` of shockwave's there, then the least CAV time (then the least EMS time)."""
+def criterion_choice(tab: Table, tolerance: float, criterion: str = "paper") -> np.ndarray:
+    """Per setting, the controller index the selection criterion picks. ``paper``: EMS mean
+    time within ``tolerance`` of shockwave's there, then the least CAV time (then the least
+    EMS time). ``penetration`` (several CAVs): the humans' mean travel time no higher than
+    under shockwave, then the least EMS time."""
     ref = tab.controllers.index(REFERENCE)
     t_ev, t_cav = tab.metrics["T_ev"], tab.metrics["T_cav"]
+    if criterion == "penetration":
+        hum = tab.metrics["human_tt"]
+        score = np.where(hum <= hum[:, [ref]] + 1e-9, t_ev + 1e-6 * hum, np.inf)
+        return np.argmin(score, axis=1)
     ok = t_ev <= t_ev[:, [ref]] * (1 + tolerance) + 1e-9
     score = np.where(ok, t_cav + 1e-6 * t_ev, np.inf)
     return np.argmin(score, axis=1)
@@ -346,9 +353,12 @@ def point(tab: Table, choice: np.ndarray) -> dict[str, float]:
     ref = tab.controllers.index(REFERENCE)
     rows = np.arange(len(tab.settings))
     out: dict[str, float] = {}
-    for k in ("T_ev", "T_cav", "q"):
+    for k in ("T_ev", "T_cav", "q", "human_tt"):
         got, base = tab.metrics[k][rows, choice], tab.metrics[k][:, ref]
         out[k] = float(got.mean() / base.mean() - 1)
+    if "idle" in tab.controllers:  # the penetration study's EMS reference
+        idle = tab.metrics["T_ev"][:, tab.controllers.index("idle")]
+        out["T_ev_vs_idle"] = float(tab.metrics["T_ev"][rows, choice].mean() / idle.mean() - 1)
     t_cav, q = tab.metrics["T_cav"], tab.metrics["q"]
     out["cav25"] = int((t_cav[rows, choice] <= 0.75 * t_cav[:, ref]).sum())
     out["q_higher"] = int((q[rows, choice] > q[:, ref] + 1e-9).sum())
@@ -356,8 +366,11 @@ def point(tab: Table, choice: np.ndarray) -> dict[str, float]:
     return out
 
 
-def meets(p: dict[str, float], tolerance: float, cav_gain: float) -> bool:
-    """The claim: EMS within tolerance of shockwave, CAV at least cav_gain faster, q higher."""
+def meets(p: dict[str, float], tolerance: float, cav_gain: float, criterion: str = "paper") -> bool:
+    """``paper``, the claim: EMS within tolerance of shockwave, CAV at least cav_gain faster,
+    q higher. ``penetration``: EMS faster than idle, humans no slower than under shockwave."""
+    if criterion == "penetration":
+        return p.get("T_ev_vs_idle", 0.0) < 0 and p["human_tt"] <= 1e-12
     return p["T_ev"] <= tolerance and p["T_cav"] <= -cav_gain and p["q"] > 0
 
 
@@ -367,11 +380,11 @@ def _same_outcome(tab: Table, i: int, a: int, b: int) -> bool:
 
 
 def summarize(tab: Table, kind: str, weights: Sequence[float], gamma: float,
-              tolerance: float) -> dict[str, Any]:  # fmt: skip
+              tolerance: float, criterion: str = "paper") -> dict[str, Any]:  # fmt: skip
     """The reward's and the criterion's choice per setting, agreement, and both points."""
     ret = returns(tab, kind, weights, gamma)
     reward_pick = np.argmax(ret, axis=1)
-    crit_pick = criterion_choice(tab, tolerance)
+    crit_pick = criterion_choice(tab, tolerance, criterion)
     agree = sum(
         _same_outcome(tab, i, a, b)
         for i, (a, b) in enumerate(zip(reward_pick, crit_pick, strict=True))
@@ -383,6 +396,7 @@ def summarize(tab: Table, kind: str, weights: Sequence[float], gamma: float,
     ]  # fmt: skip
     return {
         "kind": kind, "weights": [float(w) for w in weights], "gamma": gamma,
+        "criterion": criterion,
         "agree": int(agree), "settings": len(tab.settings),
         "optimum": point(tab, reward_pick), "envelope": point(tab, crit_pick),
         "controllers": {c: point(tab, np.full(len(tab.settings), j))
@@ -409,8 +423,8 @@ def kind_weights(kind: str, values: Sequence[float]) -> tuple[float, ...]:
 
 
 def search_weights(tab: Table, kind: str, gammas: Sequence[float], tolerance: float,
-                   cav_gain: float, levels: Sequence[Sequence[float]] | None = None
-                   ) -> list[dict[str, Any]]:  # fmt: skip
+                   cav_gain: float, levels: Sequence[Sequence[float]] | None = None,
+                   criterion: str = "paper") -> list[dict[str, Any]]:  # fmt: skip
     """Every weight vector of the grid at every gamma: where its optimum over the audited
     controllers lands (``point``) and whether it meets the claim; best (meets, then CAV) first."""
     out = []
@@ -419,8 +433,11 @@ def search_weights(tab: Table, kind: str, gammas: Sequence[float], tolerance: fl
             pick = np.argmax(returns(tab, kind, kind_weights(kind, values), gamma), axis=1)
             p = point(tab, pick)
             out.append({**dict(zip(WEIGHT_NAMES[kind], values, strict=True)), "gamma": gamma,
-                        **p, "meets": meets(p, tolerance, cav_gain)})  # fmt: skip
-    out.sort(key=lambda r: (not r["meets"], r["T_ev"] > tolerance, r["T_cav"]))
+                        **p, "meets": meets(p, tolerance, cav_gain, criterion)})  # fmt: skip
+    if criterion == "penetration":
+        out.sort(key=lambda r: (not r["meets"], r.get("T_ev_vs_idle", 0.0)))
+    else:
+        out.sort(key=lambda r: (not r["meets"], r["T_ev"] > tolerance, r["T_cav"]))
     return out
 
 
@@ -435,6 +452,7 @@ class AuditResult:
     weights: list[dict[str, Any]]  # search_weights' rows (empty without a search)
     tolerance: float = CLAIM_TOLERANCE
     cav_gain: float = CLAIM_CAV_GAIN
+    criterion: str = "paper"
 
 
 def config_reward(cfg: ScenarioConfig) -> tuple[str, tuple[float, ...]]:
@@ -457,6 +475,7 @@ def audit(
     cav_gain: float = CLAIM_CAV_GAIN,
     overrides: dict[str, Any] | None = None,
     progress: bool = True,
+    criterion: str | None = None,
 ) -> AuditResult:
     """Audit the reward of the training config at ``config``: run (or resume) the family's
     episodes into ``out``, score the config's reward at each gamma (default: its ppo.gamma),
@@ -475,6 +494,10 @@ def audit(
     tol = CLAIM_TOLERANCE if tolerance is None else tolerance
     if not 0 <= tol < 1:
         raise AuditError(f"tolerance must be in [0, 1), got {tol}")
+    # the criterion of the config's selection: penetration for several CAVs, else the claim's
+    criterion = criterion or ("penetration" if tcfg.selection == "penetration" else "paper")
+    if criterion not in CRITERIA:
+        raise AuditError(f"criterion must be one of {', '.join(CRITERIA)}, got {criterion!r}")
     names = audit_controllers(holds, controllers)
     pairs = audit_settings(cfg, settings)
     out_dir = Path(out)
@@ -485,10 +508,11 @@ def audit(
     rows = [r for r in rows if (r["controller"], float(r["x_a_req"]), float(r["d_req"])) in want]
     tab = table(rows, cfg.sim.horizon * cfg.sim.step_length)
     kind, weights = config_reward(cfg)
-    summaries = [summarize(tab, kind, weights, g, tol) for g in gammas]
-    found = search_weights(tab, search_kind or kind, gammas, tol, cav_gain) if search else []
+    summaries = [summarize(tab, kind, weights, g, tol, criterion) for g in gammas]
+    found = (search_weights(tab, search_kind or kind, gammas, tol, cav_gain, criterion=criterion)
+             if search else [])  # fmt: skip
     write_outputs(out_dir, tab, summaries, found, tol, cav_gain, str(config))
-    return AuditResult(out_dir, rows, summaries, found, tol, cav_gain)
+    return AuditResult(out_dir, rows, summaries, found, tol, cav_gain, criterion)
 
 
 def write_outputs(out_dir: Path, tab: Table, summaries: list[dict[str, Any]],
@@ -512,7 +536,12 @@ def summary_lines(res: AuditResult) -> list[str]:
     """What the verb prints: per gamma, agreement and the two points; the search's best."""
     tolerance, cav_gain = res.tolerance, res.cav_gain
 
+    pen = res.criterion == "penetration"
+
     def fmt(p: dict[str, float]) -> str:
+        if pen:
+            return (f"EMS {100 * p.get('T_ev_vs_idle', math.nan):+.1f} % vs idle, humans "
+                    f"{100 * p['human_tt']:+.1f} % vs shockwave")  # fmt: skip
         return (f"EMS {100 * p['T_ev']:+.1f} %, CAV {100 * p['T_cav']:+.1f} %, "
                 f"q {100 * p['q']:+.1f} % vs shockwave")  # fmt: skip
 
@@ -528,7 +557,7 @@ def summary_lines(res: AuditResult) -> list[str]:
     if res.weights:
         n = sum(r["meets"] for r in res.weights)
         lines.append(f"weight search: {n} of {len(res.weights)} vectors x gammas put the optimum "
-                     f"where the claim is (weights.csv)")  # fmt: skip
+                     f"where the {res.criterion} criterion is met (weights.csv)")  # fmt: skip
         for r in res.weights[:3]:
             w = {k: v for k, v in r.items() if k in sum(WEIGHT_NAMES.values(), ())}
             lines.append(f"  {w} gamma {r['gamma']:g}: {fmt(r)}")
@@ -537,8 +566,9 @@ def summary_lines(res: AuditResult) -> list[str]:
 
 
 def audit_figure(path: Path, summary: dict[str, Any], title: str) -> None:
-    """EMS against CAV time of each audited controller relative to shockwave, with the
-    reward's per-setting optimum and the criterion's envelope."""
+    """EMS against CAV time of each audited controller relative to shockwave (penetration:
+    EMS against idle's, humans against shockwave's), with the reward's per-setting optimum and
+    the criterion's envelope."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -546,25 +576,26 @@ def audit_figure(path: Path, summary: dict[str, Any], title: str) -> None:
 
     from marl_ems.evaluate import umask_mode
 
+    pen = summary.get("criterion") == "penetration"
+    xk, yk = ("human_tt", "T_ev_vs_idle") if pen else ("T_cav", "T_ev")
     fig, ax = plt.subplots(figsize=(6.4, 4.6))
     for name, p in summary["controllers"].items():
-        ax.scatter(
-            100 * p["T_cav"],
-            100 * p["T_ev"],
-            s=22,
-            color="0.45" if name.startswith("hold") else "C0",
-        )
-        ax.annotate(name, (100 * p["T_cav"], 100 * p["T_ev"]), fontsize=7,
-                    xytext=(3, 3), textcoords="offset points")  # fmt: skip
+        x, y = 100 * p[xk], 100 * p.get(yk, math.nan)
+        ax.scatter(x, y, s=22, color="0.45" if name.startswith("hold") else "C0")
+        ax.annotate(name, (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
     o, e = summary["optimum"], summary["envelope"]
-    ax.scatter(100 * o["T_cav"], 100 * o["T_ev"], marker="*", s=160, color="C3",
+    ax.scatter(100 * o[xk], 100 * o.get(yk, math.nan), marker="*", s=160, color="C3",
                label="reward's per-setting optimum", zorder=3)  # fmt: skip
-    ax.scatter(100 * e["T_cav"], 100 * e["T_ev"], marker="D", s=60, color="C2",
+    ax.scatter(100 * e[xk], 100 * e.get(yk, math.nan), marker="D", s=60, color="C2",
                label="criterion's envelope (per-setting best)", zorder=3)  # fmt: skip
+    if pen:
+        ax.set_xlabel("humans' mean travel time vs shockwave (%)")
+        ax.set_ylabel("EMS mean travel time vs idle (%)")
+    else:
+        ax.set_xlabel("CAV mean travel time vs shockwave (%)")
+        ax.set_ylabel("EMS mean travel time vs shockwave (%)")
     ax.axhline(0, color="0.8", lw=0.8)
     ax.axvline(0, color="0.8", lw=0.8)
-    ax.set_xlabel("CAV mean travel time vs shockwave (%)")
-    ax.set_ylabel("EMS mean travel time vs shockwave (%)")
     ax.set_title(f"audit of {Path(title).name}: reward {summary['kind']}, gamma {summary['gamma']:g}",
                  fontsize=9)  # fmt: skip
     ax.legend(fontsize=7, loc="best")

@@ -25,9 +25,10 @@ from marl_ems.rewards import COMPONENTS, reward_weights
 G = 1.0
 
 
-def _row(ctrl: str, x_a: float, d: float, t_ev: float, t_cav: float, q: float, **comp) -> dict:
+def _row(ctrl: str, x_a: float, d: float, t_ev: float, t_cav: float, q: float,
+         human_tt: float = 60.0, **comp) -> dict:  # fmt: skip
     row = {"controller": ctrl, "x_a_req": x_a, "d_req": d, "seed": 0, "T_ev": t_ev,
-           "T_cav": t_cav, "q": q, "collisions": 0}  # fmt: skip
+           "T_cav": t_cav, "q": q, "human_tt": human_tt, "collisions": 0}  # fmt: skip
     for kind, names in COMPONENTS.items():
         for n in names:
             row[component_column(kind, n, G)] = 0.0
@@ -68,6 +69,28 @@ def test_criterion_picks_the_least_cav_time_within_the_ems_tolerance():
     assert p["T_cav"] == pytest.approx(-0.22)
     assert p["q"] == pytest.approx(0.05)
     assert p["cav25"] == 1 and p["q_higher"] == 1
+
+
+def test_penetration_criterion_keeps_the_humans_no_slower_than_under_shockwave():
+    rows = [
+        _row("shockwave", 1, 16, 10.0, 20.0, 1000, human_tt=60.0),
+        _row("idle", 1, 16, 11.0, 10.0, 1200, human_tt=55.0),
+        _row("hold:5", 1, 16, 9.0, 14.0, 1100, human_tt=61.0),  # fastest EMS, humans slower
+        _row("shockwave", 31, 46, 20.0, 30.0, 1000, human_tt=70.0),
+        _row("idle", 31, 46, 20.0, 25.0, 1000, human_tt=66.0),
+        _row("hold:5", 31, 46, 19.0, 29.0, 1050, human_tt=69.0),
+    ]
+    tab = table(rows, window_s=120.0)
+    picks = [tab.controllers[i] for i in criterion_choice(tab, 0.01, "penetration")]
+    # (1, 16): hold:5's humans 61 > 60: out; shockwave's EMS 10 < idle's 11. (31, 46): hold:5
+    assert picks == ["shockwave", "hold:5"]
+    p = point(tab, criterion_choice(tab, 0.01, "penetration"))
+    # EMS (10 + 19) / (11 + 20) - 1 vs idle; humans (60 + 69) / (60 + 70) - 1 vs shockwave
+    assert p["T_ev_vs_idle"] == pytest.approx(29 / 31 - 1)
+    assert p["human_tt"] == pytest.approx(129 / 130 - 1)
+    from marl_ems.audit import meets
+
+    assert meets(p, 0.01, 0.09, "penetration")
 
 
 def test_summarize_finds_the_reward_s_choice_and_the_agreement():
