@@ -10,7 +10,14 @@ the first wrote and adds its own.
 
 The SUMO seed of a row depends only on the scenario's ``evaluation.base_seed``, the setting's
 index and the seed index, so every controller meets the same traffic (paired comparisons) and
-results do not depend on the number of workers.
+results do not depend on the number of workers. A later run into the same folder must give each
+setting index the setting it had there (its grid extends the folder's, or starts it); another
+numbering is refused (``merged_grid``), as its rows would not pair with the folder's.
+
+A local pool worker that dies (SIGKILL, out of memory, ``os._exit``) is seen at once: its task
+runs again once in a fresh worker; a task that loses two workers, a failing controller
+(``ControllerError``) or a failing simulation (``SweepError``) ends the sweep with one message
+naming it, the rows done kept, and the same command resumes.
 """
 
 from __future__ import annotations
