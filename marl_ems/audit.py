@@ -26,6 +26,7 @@ import json
 import math
 import multiprocessing as mp
 import signal
+import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from itertools import product
@@ -256,6 +257,7 @@ def run_audit(
         rows.sort(key=_key)
         atomic_write_text(csv_path, rows_to_csv(rows, cols))
 
+    tty = sys.stdout.isatty()
     if todo:
         policies = _read_policies(controllers)
         ctx = mp.get_context("forkserver")
@@ -265,14 +267,15 @@ def run_audit(
             try:
                 for i, row in enumerate(pool.imap_unordered(_run_task, todo), 1):
                     rows.append(row)
-                    if progress:
-                        print(f"\raudit: {i}/{len(todo)} episodes", end="", flush=True)
+                    if progress and (i == len(todo) or i % 25 == 0 or tty):
+                        print(f"\raudit: {i}/{len(todo)} episodes", end="" if tty else "\n",
+                              flush=True)  # fmt: skip
                     if i % 50 == 0:
                         flush()
             except KeyboardInterrupt:
                 flush()
                 raise
-        if progress:
+        if progress and tty:
             print()
         flush()
     return rows
