@@ -530,8 +530,9 @@ def write_outputs(out_dir: Path, tab: Table, summaries: list[dict[str, Any]],
     )
     per = [{**p, "gamma": s["gamma"]} for s in summaries for p in s["per_setting"]]
     atomic_write_text(out_dir / "choices.csv", rows_to_csv(per, list(per[0])))
-    if found:
-        atomic_write_text(out_dir / "weights.csv", rows_to_csv(found, list(found[0])))
+    if found:  # one file per searched kind: a folder's audits of several kinds keep each
+        kind = next(k for k, names in WEIGHT_NAMES.items() if names[0] in found[0])
+        atomic_write_text(out_dir / f"weights_{kind}.csv", rows_to_csv(found, list(found[0])))
     audit_figure(out_dir / "audit.png", summaries[0], title)
 
 
@@ -560,7 +561,7 @@ def summary_lines(res: AuditResult) -> list[str]:
     if res.weights:
         n = sum(r["meets"] for r in res.weights)
         lines.append(f"weight search: {n} of {len(res.weights)} vectors x gammas put the optimum "
-                     f"where the {res.criterion} criterion is met (weights.csv)")  # fmt: skip
+                     f"where the {res.criterion} criterion is met (weights_KIND.csv)")  # fmt: skip
         for r in res.weights[:3]:
             w = {k: v for k, v in r.items() if k in sum(WEIGHT_NAMES.values(), ())}
             lines.append(f"  {w} gamma {r['gamma']:g}: {fmt(r)}")
