@@ -14,6 +14,7 @@ from __future__ import annotations
 import statistics
 import time
 
+from marl_ems.bench import check_rounds
 from marl_ems.config import load_scenario
 from marl_ems.ems_corridor_v0 import EmsCorridorEnv
 
@@ -43,6 +44,7 @@ def bench_signals(
     """us per env step with and without the signal agents on the same traffic: medians over
     ``episodes`` rounds; overheads are medians of the per-round ratios, which cancel a shared
     machine's slow drifts. Prints the figures and returns them."""
+    check_rounds(episodes)  # before any SUMO: medians over no rounds are no figures
     base = {"sim.end_on_clear": False, "sim.horizon": steps}
     without_cfg = load_scenario(scenario, {**base, "signals.agents": False})
     green = without_cfg.signals.green

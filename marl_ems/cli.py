@@ -77,7 +77,8 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     controller = make_controller(args.controller, policies)
     env = EmsCorridorEnv(cfg, record=True, backend=args.backend)
     try:
-        res = run_episode(env, controller, seed=args.seed, x_a=args.x_a, d=args.d)
+        res = run_episode(env, controller, seed=args.seed, x_a=args.x_a, d=args.d,
+                          label=args.controller)
     finally:
         env.close()
     rec = res.record
@@ -618,7 +619,8 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--controllers", default="rl:train/policies/paper_1x2,shockwave,idle",
                     help="comma-separated, one panel each (as in evaluate --controllers)")  # fmt: skip
     ts.add_argument("--out", default="report/timespace",
-                    help="folder of the figures (and of the recorded episodes, OUT/results)")  # fmt: skip
+                    help="folder of the figures; the recorded episodes go to OUT/results/X_A_D "
+                    "(one folder per setting)")  # fmt: skip
     ts.set_defaults(func=cmd_timespace)
 
     b = _verb(sub, "bench",

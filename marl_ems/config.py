@@ -528,11 +528,14 @@ def _convert(value: Any, tp: Any, source: str, key: str, meta: dict) -> Any:
         return value
     if tp in (int, float):
         if isinstance(value, bool) or not isinstance(value, int | float):
-            hint = (
-                f" (YAML reads {value.strip()} as a string: write 1.0e+3 or 1000)"
-                if isinstance(value, str) and _looks_like_number(value)
-                else ""
-            )
+            hint = ""
+            if isinstance(value, str) and _looks_like_number(value):
+                hint = (
+                    f" (a number in quotes is a string in YAML: write {value.strip()} without "
+                    "quotes)"
+                    if _yaml_number(value.strip())
+                    else f" (YAML reads {value.strip()} as a string: write 1.0e+3 or 1000)"
+                )
             raise fail(f"must be {_type_name(tp)}, got {value!r}{hint}")
         if tp is int:
             if isinstance(value, float) and not value.is_integer():
@@ -587,6 +590,16 @@ def apply_overrides(
             raise ConfigError(f"{source}: unknown key '{key}'")
         data[sec][leaf] = value
     return config_from_dict(data, f"{cfg.name} with {source}")
+
+
+def _yaml_number(text: str) -> bool:
+    """Whether YAML reads ``text`` unquoted as a number ('175', '1.0e+3'; not '1e3'): a
+    string that does was quoted."""
+    try:
+        v = yaml.safe_load(text)
+    except yaml.YAMLError:
+        return False
+    return isinstance(v, int | float) and not isinstance(v, bool)
 
 
 def _looks_like_number(text: str) -> bool:

@@ -194,9 +194,14 @@ def parse_grid(
         pairs = [tuple(map(float, p)) for p in grid]
     if not pairs:
         raise ValueError(f"scenario '{cfg.name}' has an empty grid '{grid}'")
+    seen: set[tuple[float, float]] = set()
     for p in pairs:
         if len(p) != 2:
             raise ValueError(f"grid entry {p} is not an (x_a, d) pair")
+        if p in seen:  # its rows would be the same episodes twice, counted twice in a mean
+            raise ValueError(f"grid '{grid}' names the setting x_a={p[0]:g}, d={p[1]:g} twice: "
+                             "give each setting once")  # fmt: skip
+        seen.add(p)
     # Every setting must be placeable in this scenario: the config's own check names the bad one.
     from marl_ems.config import apply_overrides
 
