@@ -166,8 +166,12 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
 
         table = seed_table(seed_search, scen, seeds=seeds, workers=workers)
         lines += ["## Every training seed of the config (default grid, against shockwave)", "",
-                  f"The trials of `{seed_search}/trials.csv`, each seed's best held-out policy:", "",
+                  f"The seeds in `{seed_search}`, each seed's best held-out policy:", "",
                   *seed_lines(table), ""]  # fmt: skip
+        if load_scenario(scen).evaluation.test:
+            test = seed_table(seed_search, scen, seeds=3, workers=workers, grid="test")
+            lines += ["## Every training seed on the test set (settings and seeds no selection "
+                      "saw)", "", *seed_lines(test, "test set (evaluation.test)"), ""]  # fmt: skip
     if notes:
         lines += ["## Notes", "", notes.strip(), ""]
     lines += [f"Results: `{csv_path}`.", ""]

@@ -25,6 +25,13 @@ from marl_ems.analysis.figures import (
     short_name,
     time_space_data,
 )
+from marl_ems.analysis.objectives import (
+    AUDITS,
+    audit_lines,
+    objectives_markdown,
+    read_audit,
+    shipped_objectives,
+)
 from marl_ems.analysis.paper_claims import (
     EMS_KEPT_PCT,
     WAIT_RATIO,
@@ -45,6 +52,7 @@ from marl_ems.summary import TIME_METRICS, controller_means, fmt, same_rows, sum
 from marl_ems.versions import command_line, provenance
 
 SCENARIOS = ("paper_1x1", "paper_1x2")
+HEADLINE = "travel_time"  # the objective whose policy the claims table and the figures show
 NAMED = ((1.0, 16.0), (-191.0, 8.5))  # the paper's Fig. 11 and Fig. 12 settings
 CLAIMS_NOTE = (
     "Project: DRL vs the shockwave (model-based) controller, positive = DRL better. Grid "
@@ -97,15 +105,24 @@ def run_sweeps(results: Path, quick: bool, workers: int, backend: str = "local",
         grid = [tuple(p) for p in cfg.evaluation.grid]
         if quick:
             grid = quick_grid(grid)
-        controllers = ["shockwave", "idle", "oracle"]
-        pol = policy_path(scen)
-        if (pol / "SHA256SUMS").exists():
-            controllers.insert(0, f"rl:{pol}")
+        # every shipped objective's policy, the headline first (travel time where shipped)
+        objectives = shipped_objectives(scen, _root() / "train" / "policies")
+        objectives.sort(key=lambda o: o["key"] != HEADLINE)
+        learned = [f"rl:{o['path']}" for o in objectives]
+        controllers = [*learned, "shockwave", "idle", "oracle"]
         sub = results / ("quick" if quick else "full")
         csv_path = evaluate(scen, controllers, grid=grid, seeds=1 if quick else 5, workers=workers,
                             out=sub, record=named_indices(grid), backend=backend,
                             address=address)  # fmt: skip
-        out[scen] = {"csv": csv_path, "controllers": controllers, "grid": grid, "cfg": cfg}
+        test_csv = None
+        if learned and cfg.evaluation.test:  # the test set, which no selection saw
+            test = [tuple(p) for p in cfg.evaluation.test]
+            test_csv = evaluate(scen, [*learned, "shockwave", "idle"],
+                                grid=[test[0], test[-1]] if quick else test,
+                                seeds=1 if quick else 3, workers=workers, out=sub / "test",
+                                backend=backend, address=address)  # fmt: skip
+        out[scen] = {"csv": csv_path, "controllers": controllers, "grid": grid, "cfg": cfg,
+                     "objectives": objectives, "test_csv": test_csv}  # fmt: skip
     return out
 
 
@@ -175,7 +192,17 @@ def scenario_section(
                       "not a result; the search that found nothing better is under Search.**", ""]  # fmt: skip
     if claims is None:
         claims = scenario_claims(scen, info)
-    lines += ["### The paper vs the project", "", *claims_markdown(claims), "", CLAIMS_NOTE, ""]
+    objectives = info.get("objectives") or []
+    if objectives:
+        grids = {"default": rows}
+        if info.get("test_csv"):
+            grids["test"] = read_rows(info["test_csv"])
+        lines += ["### The training objectives", "",
+                  *objectives_markdown(scen, grids, objectives, OBJECTIVE_NOTES), ""]  # fmt: skip
+    head = Path(objectives[0]["path"]).name if objectives else "none"
+    lines += ["### The paper vs the project", "",
+              f"DRL below is the headline policy, `{head}`.", "",
+              *claims_markdown(claims), "", CLAIMS_NOTE, ""]  # fmt: skip
     lines += ["### Means over the grid (95 % interval over seeds)", "",
               "| controller | T_ev (s) | T_cav (s) | q (veh/h/lane) | human delay (s) | collisions |",
               "|---|---|---|---|---|---|"]  # fmt: skip
@@ -212,8 +239,9 @@ def scenario_section(
         lines += ["No shipped policy found under `train/policies/`: DRL rows are absent.", ""]
     # heatmaps
     lines += ["### Heatmaps", ""]
-    pairs = [(c, "shockwave", m) for c in learned for m in ("T_cav", "T_ev", "q")]
-    pairs += [(c, "oracle", m) for c in [*learned, "shockwave", "idle"] for m in ("T_cav", "T_ev")]
+    shown = learned[:1]  # the headline policy's (the others are in the objectives table)
+    pairs = [(c, "shockwave", m) for c in shown for m in ("T_cav", "T_ev", "q")]
+    pairs += [(c, "oracle", m) for c in [*shown, "shockwave", "idle"] for m in ("T_cav", "T_ev")]
     for c, ref, m in pairs:
         data = heatmap_data(rows, c, ref, m)
         name = f"{scen}_heatmap_{short_name(c)}_vs_{ref}_{m}"
@@ -227,7 +255,7 @@ def scenario_section(
     stop_x = [0.0] + ([-cfg.stop_line_gap] if cfg.network.intersections == 2 else [])
     for idx in named_indices(grid):
         panels = []
-        for c in [*learned, "shockwave", "idle"]:
+        for c in [*shown, "shockwave", "idle"]:
             p = trajectory_path(info["csv"].parent, c, idx, 0)
             if p.exists():
                 panels.append(time_space_data(p, stop_x, cfg.network.approach_length,
@@ -297,6 +325,51 @@ def penetration_section(info: dict[str, Any], fig_dir: Path) -> tuple[list[str],
     return lines + more, paths + figs
 
 
+# What the objectives table says under each policy (beside its row)
+OBJECTIVE_NOTES = {
+    "eq7": "Shipped before the audit: its training config's reward has its optimum elsewhere "
+    "(Reward audits below).",
+    "travel_time": "Observation adds t_elapsed (agents.elapsed) and PPO starts braking "
+    "(ppo.init_action_mean -1): labelled options, not the paper's; selection strict on the "
+    "held-out settings.",
+}
+
+
+def audit_section(fig_dir: Path, root: Path | None = None) -> tuple[list[str], list[Path]]:
+    """The shipped reward audits (train/audit/NAME): what each config's reward optimizes."""
+    import shutil
+
+    root = root or (_root() / "train" / "audit")
+    lines = ["## Reward audits: where each training reward's optimum lies", "",
+             "`marl-ems audit` runs the hold:T family (brake for the EMS vehicle at most T s, on "
+             "the paper's observation plus a clock) with idle and shockwave under a training "
+             "config, records each episode's discounted reward components, and says per "
+             "setting which controller the reward prefers and which the criterion (EMS within "
+             "1 % of shockwave's, then the least CAV time; several CAVs: humans no slower than "
+             "under shockwave, then the least EMS time) prefers. No training is involved. The "
+             "criterion's per-setting best is what a policy on that observation can reach.", ""]  # fmt: skip
+    figs = []
+    for name, config in AUDITS:
+        summary = read_audit(root / name)
+        if summary is None:
+            continue
+        lines += audit_lines(name, config, summary)
+        png = root / name / "audit.png"
+        if png.exists():
+            fig_dir.mkdir(parents=True, exist_ok=True)
+            dst = fig_dir / f"audit_{name}.png"
+            shutil.copyfile(png, dst)
+            figs.append(dst)
+            lines += ["", f"![audit of {config}](figures/{dst.name})", "",
+                      f"*Audit of `{config}`: each controller's mean EMS against CAV travel time "
+                      "relative to shockwave over the default grid (penetration: EMS vs idle "
+                      "against the humans vs shockwave), the reward's per-setting optimum (star) "
+                      "and the criterion's per-setting best (diamond). Files: "
+                      f"`train/audit/{name}/`.*"]  # fmt: skip
+        lines += [""]
+    return (lines if figs or len(lines) > 2 else []), figs
+
+
 def write_report(sweeps: dict[str, dict[str, Any]], out: Path, command: str, wall_s: float,
                  penetration: dict[str, Any] | None = None,
                  search_root: Path | None = None,
@@ -321,6 +394,9 @@ def write_report(sweeps: dict[str, dict[str, Any]], out: Path, command: str, wal
         body += lines
         figures += figs
         body += [f"Results: `{info['csv']}` (manifest beside it).", ""]
+    lines, figs = audit_section(fig_dir)
+    body += lines
+    figures += figs
     if penetration:
         lines, figs = penetration_section(penetration, fig_dir)
         body += lines

@@ -15,25 +15,46 @@ from marl_ems.evaluate import evaluate, read_rows
 from marl_ems.summary import TARGET_CAV_CUT, TARGET_EMS_TOLERANCE, target_check
 
 
+def seed_bundles(search: Path) -> list[dict[str, Any]]:
+    """(seed, name, held-out score, bundle) of every training seed: the trials of a
+    ``marl-ems tune`` search (``trials.csv``), or a folder of bundles ``seed_K/`` (each a run's
+    ``best/``, its score read from its policy.json)."""
+    if (search / "trials.csv").exists():
+        return [{"seed": int(float(t["seed"])), "trial": t["trial"], "score": t["score"],
+                 "bundle": search / t["run"] / "best"} for t in read_trials(search / "trials.csv")]  # fmt: skip
+    out = []
+    for b in sorted(search.glob("seed_*")):
+        if not (b / "SHA256SUMS").exists():
+            continue
+        import json
+
+        sel = json.loads((b / "policy.json").read_text()).get("training", {}).get("selected_by", "")
+        score = float(sel.split("score ")[1].split()[0]) if "score " in sel else float("nan")
+        out.append({"seed": int(b.name.split("_")[1]), "trial": b.name, "score": score, "bundle": b})
+    if not out:
+        raise ValueError(f"{search}: neither a search (trials.csv) nor seed_K/ bundles")
+    return out
+
+
 def seed_table(search: str | os.PathLike, scenario: str, seeds: int = 5, workers: int = 2,
-               out: str | os.PathLike | None = None) -> list[dict[str, Any]]:  # fmt: skip
-    """One row per training seed (trial of ``search``): its held-out score and the default
-    grid's target check, evaluated into ``out`` (default ``SEARCH/grid``; reruns reuse rows)."""
+               out: str | os.PathLike | None = None, grid: str = "default"
+               ) -> list[dict[str, Any]]:  # fmt: skip
+    """One row per training seed (``seed_bundles``): its held-out score and the target check
+    on ``grid`` (the default grid, or ``test``: settings no selection saw), evaluated into
+    ``out`` (default ``SEARCH/grid`` or ``SEARCH/test``; reruns reuse rows)."""
     search = Path(search)
-    out_dir = Path(out) if out else search / "grid"
+    out_dir = Path(out) if out else search / ("grid" if grid == "default" else grid)
     table = []
-    for t in sorted(read_trials(search / "trials.csv"), key=lambda r: int(float(r["seed"]))):
-        bundle = search / t["run"] / "best"
-        rl = f"rl:{bundle}"
-        csv_path = evaluate(scenario, [rl, "shockwave"], seeds=seeds, workers=workers,
+    for t in sorted(seed_bundles(search), key=lambda r: r["seed"]):
+        rl = f"rl:{t['bundle']}"
+        csv_path = evaluate(scenario, [rl, "shockwave"], grid=grid, seeds=seeds, workers=workers,
                             out=out_dir / t["trial"], progress=False)  # fmt: skip
         check = target_check(read_rows(csv_path), rl)
-        table.append({"seed": int(float(t["seed"])), "trial": t["trial"], "score": t["score"],
-                      "bundle": str(bundle), **check})  # fmt: skip
+        table.append({**t, "bundle": str(t["bundle"]), **check})
     return table
 
 
-def seed_lines(table: list[dict[str, Any]]) -> list[str]:
+def seed_lines(table: list[dict[str, Any]], where: str = "default grid") -> list[str]:
     """Markdown: the per-seed table and how many seeds meet the bar."""
     met = sum(1 for r in table if r["met"])
     lines = [
@@ -48,5 +69,5 @@ def seed_lines(table: list[dict[str, Any]]) -> list[str]:
     lines += ["", f"{met} of {len(table)} training seeds meet the bar (EMS mean travel time within "
               f"{100 * TARGET_EMS_TOLERANCE:g} % of the shockwave controller's, CAV mean at least "
               f"{100 * TARGET_CAV_CUT:g} % lower, throughput higher, zero collisions; means over the "
-              "default grid and its evaluation seeds; % positive = better)."]  # fmt: skip
+              f"{where} and its evaluation seeds; % positive = better)."]  # fmt: skip
     return lines
