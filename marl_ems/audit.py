@@ -318,7 +318,7 @@ def table(rows: Sequence[dict[str, Any]], window_s: float) -> Table:
         i, j = si[(float(r["x_a_req"]), float(r["d_req"]))], ci[r["controller"]]
         n[i, j] += 1
         for k in sums:
-            v = float(r[k])
+            v = float(r.get(k, math.nan))  # human_tt: absent in rows of older audits
             sums[k][i, j] += window_s if (k in ("T_ev", "T_cav") and math.isnan(v)) else v
     if (n == 0).any():
         missing = [(settings[i], ctrls[j]) for i, j in zip(*np.nonzero(n == 0), strict=True)]
