@@ -34,6 +34,7 @@ OBJECTIVES: tuple[tuple[str, str, str, str], ...] = (
 AUDITS: tuple[tuple[str, str], ...] = (
     ("paper_1x1", "train/configs/paper_1x1.yaml"),
     ("paper_1x2", "train/configs/paper_1x2.yaml"),
+    ("paper_1x1_travel_time", "train/configs/paper_1x1_travel_time.yaml"),
     ("paper_1x2_p025", "train/configs/paper_1x2_p025_travel_time.yaml"),
 )
 
