@@ -4,6 +4,7 @@ function; build_parser() is also what the docs' CLI reference is generated from.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import math
 import os
@@ -211,15 +212,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     tcfg = load_train_config(path, over)
     try:
         bundle = train(tcfg, args.out)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         from pathlib import Path
 
         saved = any((Path(args.out) / "checkpoints").glob("*"))
         where = (f"checkpoint saved in {args.out}/checkpoints" if saved
                  else "before the first checkpoint (--resume starts it over)")  # fmt: skip
-        print(f"interrupted: {where}; resume with marl-ems train --resume {args.out}",
-              file=sys.stderr)  # fmt: skip
-        return 130
+        print(f"interrupted{_by(e)}: {where}; run.json says interrupted; resume with "
+              f"marl-ems train --resume {args.out}", file=sys.stderr)  # fmt: skip
+        return _interrupted_status(e)
     _print_bundles(bundle)
     return 0
 
@@ -684,6 +685,52 @@ _default_showwarning = warnings.showwarning
 
 EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE: what a shell reports for a Unix tool stopped so
 
+_TERMINATED: list[int] = []  # the SIGTERM this process received, once it has
+
+
+def _on_sigterm(signum: int, frame) -> None:
+    """SIGTERM (what ``timeout``, Slurm and ``docker stop`` send) as Ctrl-C: a
+    KeyboardInterrupt where the program is, so that every verb's Ctrl-C path runs (train's
+    checkpoint and run.json ``interrupted``, evaluate's rows kept, tune's graceful stop),
+    then one line and exit 143. A second SIGTERM while that cleans up is ignored (SIGKILL
+    ends it at once)."""
+    if _TERMINATED:
+        return
+    _TERMINATED.append(signum)
+    raise KeyboardInterrupt
+
+
+def _interrupted_status(e: BaseException) -> int:
+    """128 + the signal that interrupted: 130 for Ctrl-C (SIGINT), 143 for SIGTERM."""
+    import signal
+
+    signum = getattr(e, "signum", None) or (_TERMINATED[0] if _TERMINATED else signal.SIGINT)
+    return 128 + int(signum)
+
+
+def _by(e: BaseException) -> str:
+    """' by SIGTERM' where SIGTERM interrupted, '' for Ctrl-C."""
+    import signal
+
+    return " by SIGTERM" if _interrupted_status(e) == 128 + signal.SIGTERM else ""
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """The block with SIGTERM handled as Ctrl-C (_on_sigterm), in the main thread."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    _TERMINATED.clear()
+    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
 
 def _reader_gone() -> bool:
     """After a BrokenPipeError: whether the reader of stdout (or stderr) has gone away, as in
@@ -726,6 +773,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise
     debug = args.debug or os.environ.get("MARL_EMS_DEBUG", "") not in ("", "0")
     warnings.showwarning = _show_warning
+    with _sigterm_as_interrupt():
+        return _run(args, debug)
+
+
+def _run(args: argparse.Namespace, debug: bool) -> int:
     try:
         rc = args.func(args)
         _flush_stdout()
@@ -733,8 +785,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt as e:  # evaluate's says how many rows were kept
         if debug:
             traceback.print_exc()
-        print(f"marl-ems: interrupted{f': {e}' if str(e) else ''}", file=sys.stderr)
-        return 130
+        print(f"marl-ems: interrupted{_by(e)}{f': {e}' if str(e) else ''}", file=sys.stderr)
+        return _interrupted_status(e)
     except Exception as e:
         if isinstance(e, BrokenPipeError) and _reader_gone():
             return EXIT_BROKEN_PIPE  # stop quietly, as Unix tools do

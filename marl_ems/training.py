@@ -931,8 +931,9 @@ def _restore(model, norm: RunningReturnNorm | None, state: dict[str, Any]) -> No
 
 @contextlib.contextmanager
 def _sigint_deferred():
-    """A Ctrl-C during the block is raised when the block has finished: an update interrupted
-    half-way would leave weights no checkpoint should hold."""
+    """A Ctrl-C (or a SIGTERM, which the CLI handles as one) during the block is delivered
+    when the block has finished: an update interrupted half-way would leave weights no
+    checkpoint should hold."""
     import signal
     import threading
 
@@ -940,13 +941,19 @@ def _sigint_deferred():
         yield
         return
     caught: list[int] = []
-    old = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    sigs = (signal.SIGINT, signal.SIGTERM)
+    old = {s: signal.signal(s, lambda signum, frame: caught.append(signum)) for s in sigs}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, old)
-    if caught:
-        raise KeyboardInterrupt
+        for s, h in old.items():
+            signal.signal(s, h)
+    if caught:  # now to the handler it was meant for: Python's Ctrl-C (KeyboardInterrupt),
+        handler = old[caught[0]]  # the CLI's SIGTERM (the same, exit 143), or a default
+        if callable(handler):
+            handler(caught[0], None)
+        elif handler == signal.SIG_DFL:
+            signal.raise_signal(caught[0])
 
 
 def collect_and_update(r: _Run) -> None:
@@ -1111,10 +1118,28 @@ def train(
         meta = json.loads((run / "run.json").read_text())
         if meta.get("status") == "complete" and any(run.glob("policy*/SHA256SUMS")):
             raise RunComplete(run)
-    r = set_up(tcfg, run, resume, progress)
+    try:
+        r = set_up(tcfg, run, resume, progress)
+    except KeyboardInterrupt:
+        mark_interrupted_in_set_up(run)
+        raise
     sb3 = Backend(lambda r: r.steps(), collect_and_update, evaluate_held_out,
                   checkpoint, finish)  # fmt: skip
     return drive(r, sb3, on_eval)
+
+
+def mark_interrupted_in_set_up(run: Path) -> None:
+    """Ctrl-C (or SIGTERM) before the first iteration: a run.json set-up wrote says so
+    instead of ``running`` (``--resume`` starts a new run over, a resumed one from its
+    checkpoint)."""
+    path = run / "run.json"
+    with contextlib.suppress(OSError, ValueError):
+        meta = json.loads(path.read_text())
+        if meta.get("status") != "running":
+            return
+        meta.update(status="interrupted", steps=meta.get("steps", 0))
+        meta["failure"] = {"reason": "interrupted during set-up", "phase": "set-up"}
+        atomic_write_text(path, json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n")
 
 
 @dataclass(frozen=True)
