@@ -584,10 +584,28 @@ def audit_figure(path: Path, summary: dict[str, Any], title: str) -> None:
     pen = summary.get("criterion") == "penetration"
     xk, yk = ("human_tt", "T_ev_vs_idle") if pen else ("T_cav", "T_ev")
     fig, ax = plt.subplots(figsize=(6.4, 4.6))
-    for name, p in summary["controllers"].items():
-        x, y = 100 * p[xk], 100 * p.get(yk, math.nan)
-        ax.scatter(x, y, s=22, color="0.45" if name.startswith("hold") else "C0")
-        ax.annotate(name, (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    # controllers close together share one label ("hold:14, 17, 20"), so that no two labels
+    # print over each other: greedy clusters within 8 % of each axis's span
+    pts = {n: (100 * p[xk], 100 * p.get(yk, math.nan)) for n, p in summary["controllers"].items()}
+    pts = {n: v for n, v in pts.items() if all(map(math.isfinite, v))}
+    for n, (x, y) in pts.items():
+        ax.scatter(x, y, s=22, color="0.45" if n.startswith("hold") else "C0")
+    xs, ys = [v[0] for v in pts.values()] or [0.0], [v[1] for v in pts.values()] or [0.0]
+    sx, sy = (max(xs) - min(xs)) or 1.0, (max(ys) - min(ys)) or 1.0
+    clusters: list[list[str]] = []
+    for n in sorted(pts, key=lambda k: pts[k]):
+        for c in clusters:
+            cx, cy = pts[c[0]]
+            if abs(pts[n][0] - cx) < 0.08 * sx and abs(pts[n][1] - cy) < 0.08 * sy:
+                c.append(n)
+                break
+        else:
+            clusters.append([n])
+    for names in clusters:
+        holds = [n.split(":")[1] for n in names if n.startswith("hold:")]
+        label = ", ".join([n for n in names if not n.startswith("hold:")]
+                          + ([f"hold:{', '.join(holds)}"] if holds else []))  # fmt: skip
+        ax.annotate(label, pts[names[0]], fontsize=7, xytext=(3, 3), textcoords="offset points")
     o, e = summary["optimum"], summary["envelope"]
     ax.scatter(100 * o[xk], 100 * o.get(yk, math.nan), marker="*", s=160, color="C3",
                label="reward's per-setting optimum", zorder=3)  # fmt: skip
