@@ -12,7 +12,11 @@ scenario_overrides:
   sim.horizon: 240
   sim.fast_reset: true
   reward.kind: travel_time
-  reward.w_ev: 10.0          # EMS seconds count ten times a CAV second
+  # EMS seconds count 30 times a CAV second. The audit puts the optimum where the claim is
+  # for any w_ev >= 10 (train/audit/paper_1x1_travel_time: 10: CAV -33 %, 30: -27 %); at 10
+  # the mean over settings of every uniform hold is below idle's, so PPO drifted to idle
+  # (seed 1 in 100k steps); at 30 it settled (runs in train/policies/paper_1x1_travel_time.notes.md).
+  reward.w_ev: 30.0
   reward.w_cav: 1.0
   agents.elapsed: true
 total_steps: 600000          # CAV-row steps
