@@ -74,6 +74,7 @@ nav:
       - Add a scenario: tutorials/scenario.md
       - A penetration study: tutorials/penetration.md
       - A search with marl-ems tune: tutorials/tune.md
+      - Audit a reward before training: tutorials/audit.md
       - On a Ray cluster: tutorials/ray-cluster.md
       - Signal agents and preemption: tutorials/signals.md
   - Reference:
