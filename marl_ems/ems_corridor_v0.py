@@ -734,4 +734,6 @@ class EmsCorridorEnv(ParallelEnv):
         if self._sim is not None:
             self._sim.close()
             self._sim = None
+
+
 from marl_ems.gym_env import gym_env  # noqa: E402, F401 - the single-CAV Gymnasium view
