@@ -38,6 +38,20 @@ def paper_reward(
     return v_cav
 
 
+def cav_and_ems(snapshot: Snapshot, agent: str, nu: RewardConfig):
+    """The CAV's and the EMS vehicle's states as Eq. 7 sees them (None: not in the network);
+    with reward.ems_range, the EMS vehicle beyond it (and once the CAV is gone) as absent."""
+    me = snapshot.vehicles.get(agent)
+    ems = snapshot.vehicles.get(EMS_ID)
+    if (
+        ems is not None
+        and nu.ems_range < NO_EMS_RANGE
+        and (me is None or abs(me.x - ems.x) >= nu.ems_range)
+    ):
+        ems = None
+    return me, ems
+
+
 def cav_reward(snapshot: Snapshot, agent: str, nu: RewardConfig, free_speed: float = 0.0) -> float:
     """Reward of CAV ``agent`` in ``snapshot``. The EMS vehicle counts while it is in the
     network (the reward is the trainer's, not the CAV's sensor, so it is not cut at the V2V
@@ -45,15 +59,7 @@ def cav_reward(snapshot: Snapshot, agent: str, nu: RewardConfig, free_speed: flo
     (it left) gets 0; with ``nu.after_exit == "ems_only"`` nu1 * v_ev while the EMS vehicle is
     in the network (and ems_range is not set); with ``"free_flow"`` the reward of driving on
     far ahead in the left lane at ``free_speed``."""
-    me = snapshot.vehicles.get(agent)
-    ems = snapshot.vehicles.get(EMS_ID)
-    # reward.ems_range: beyond it (and once gone) the CAV earns as with no EMS vehicle
-    if (
-        ems is not None
-        and nu.ems_range < NO_EMS_RANGE
-        and (me is None or abs(me.x - ems.x) >= nu.ems_range)
-    ):
-        ems = None
+    me, ems = cav_and_ems(snapshot, agent, nu)
     if me is None:
         if nu.after_exit == "zero" or (ems is None and nu.after_exit == "ems_only"):
             return 0.0
@@ -154,14 +160,7 @@ def paper_components(snapshot: Snapshot, agent: str, nu: RewardConfig, free_spee
                      ) -> tuple[float, float, float, float, float]:  # fmt: skip
     """``cav_reward``'s terms before weighting: ``reward_weights(nu, "paper")`` dotted with them
     is ``cav_reward(snapshot, agent, nu, free_speed)``."""
-    me = snapshot.vehicles.get(agent)
-    ems = snapshot.vehicles.get(EMS_ID)
-    if (
-        ems is not None
-        and nu.ems_range < NO_EMS_RANGE
-        and (me is None or abs(me.x - ems.x) >= nu.ems_range)
-    ):
-        ems = None
+    me, ems = cav_and_ems(snapshot, agent, nu)
     zero = (0.0, 0.0, 0.0, 0.0, 0.0)
     if me is None:
         if nu.after_exit == "zero" or (ems is None and nu.after_exit == "ems_only"):
