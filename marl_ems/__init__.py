@@ -23,4 +23,13 @@ def _version() -> str:
 
 
 __version__ = _version()
-__all__ = ["SUMO_VERSION", "ConfigError", "ScenarioConfig", "load_scenario"]
+
+# ``marl_ems.evaluate`` is the sweep module and, called, the Python API's evaluate()
+# (marl_ems.api.evaluate): ``from marl_ems import evaluate`` and ``import marl_ems.evaluate``
+# both keep working.
+from marl_ems import evaluate  # noqa: E402 - the sweep module, made callable below
+from marl_ems.api import make_evaluate_callable as _make_evaluate_callable  # noqa: E402
+
+_make_evaluate_callable(evaluate)
+
+__all__ = ["SUMO_VERSION", "ConfigError", "ScenarioConfig", "evaluate", "load_scenario"]
