@@ -37,6 +37,26 @@ def check_ray(address: str | None) -> None:
         raise ValueError(f"--address '{address}': write auto or HOST:PORT (e.g. 10.0.0.1:6379)")
 
 
+def init_ray(**kwargs: Any):
+    """``ray.init`` with SIGTERM blocked while Ray starts its processes (GCS, raylet, workers),
+    which inherit the mask: a SIGTERM to the whole process group (``timeout``, ``kill -TERM
+    -PGID``) then reaches this driver only, which stops gracefully, instead of killing Ray
+    under it (Ray blocks SIGINT in them so for a terminal's Ctrl-C). ``ray.shutdown`` still
+    ends them (SIGKILL after its SIGTERM)."""
+    import signal
+    import threading
+
+    import ray
+
+    if threading.current_thread() is not threading.main_thread():
+        return ray.init(**kwargs)
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+    try:
+        return ray.init(**kwargs)
+    finally:  # a SIGTERM that came meanwhile is delivered now, to this process's handler
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 @contextlib.contextmanager
 def ray_session(address: str | None, workers: int):
     """Use the Ray already initialized in this process, or start one for the block: a local
@@ -51,9 +71,9 @@ def ray_session(address: str | None, workers: int):
         _probe(address)
     try:
         if address is None:  # "local": a new Ray, never a cluster `ray start` left running here
-            ray.init(address="local", num_cpus=workers, **kw)
+            init_ray(address="local", num_cpus=workers, **kw)
         else:
-            ray.init(address=address, **kw)
+            init_ray(address=address, **kw)
     except (ConnectionError, RuntimeError, ValueError) as e:
         where = f"the Ray cluster at {address}" if address else "a local Ray"
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__

@@ -733,8 +733,10 @@ def _init_ray(address: str | None, num_env_runners: int) -> bool:
         kwargs["address"] = address
     else:
         kwargs["num_cpus"] = max(num_env_runners, 1) + 1
+    from marl_ems.evaluate_ray import init_ray
+
     try:
-        ray.init(**kwargs)
+        init_ray(**kwargs)  # a SIGTERM to the process group is this driver's alone
     except (ConnectionError, RuntimeError, ValueError) as e:
         raise ValueError(f"cannot start or reach Ray at {address or 'local'}: {e}") from None
     return True

@@ -27,6 +27,7 @@ Ray is imported only here, and only when a search runs.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -297,6 +298,7 @@ def set_up(config: str | os.PathLike | None, out: str | os.PathLike | None, resu
         meta = {"command": command_line(), "search": asdict(cfg), **provenance()}
         if cfg.audit_prefilter:
             meta["audit"] = meta_audit
+    meta["status"] = "running"  # until finish() says complete or interrupted
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out_dir / "search.json", json.dumps(meta, indent=1, sort_keys=True) + "\n")
     return cfg, out_dir
@@ -375,19 +377,27 @@ def references(cfg: SearchConfig, out: Path) -> Path:
     return path
 
 
-def run_tuner(cfg: SearchConfig, out: Path, address: str | None, resume: bool):
+def run_tuner(cfg: SearchConfig, out: Path, address: str | None, resume: bool,
+              signals: list[int] | None = None):  # fmt: skip
+    """Tune's results; a Ctrl-C or SIGTERM during the search stops it gracefully and is
+    appended to ``signals`` (see _graceful_stop)."""
     import ray
     from ray import tune
     from ray.tune.schedulers import ASHAScheduler, FIFOScheduler
     from ray.tune.search.basic_variant import BasicVariantGenerator
 
     if not ray.is_initialized():
-        ray.init(address=address, include_dashboard=False, log_to_driver=False,
+        from marl_ems.evaluate_ray import init_ray
+
+        # Ray's processes block SIGTERM (and SIGINT): a signal to the process group is this
+        # driver's, which stops the search gracefully (_graceful_stop)
+        init_ray(address=address, include_dashboard=False, log_to_driver=False,
                  configure_logging=False)  # fmt: skip
     setup = {"search": asdict(cfg), "out": str(out)}
     trainable = tune.with_resources(
         tune.with_parameters(run_trial, setup=setup), {"cpu": cfg.trial.workers}
     )
+    signals = [] if signals is None else signals
     exp = out / "tune"
     if resume and tune.Tuner.can_restore(str(exp / cfg.name)):
         tuner = tune.Tuner.restore(str(exp / cfg.name), trainable, resume_unfinished=True,
@@ -415,7 +425,67 @@ def run_tuner(cfg: SearchConfig, out: Path, address: str | None, resume: bool):
             ),  # fmt: skip
             run_config=tune.RunConfig(name=cfg.name, storage_path=str(exp), verbose=1),
         )
-    return tuner.fit()
+    with _graceful_stop(signals):
+        return tuner.fit()
+
+
+class SearchInterrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM during a search, after trials.csv and search.json (status
+    ``interrupted``) were written; ``signum`` is the signal (the exit status is 128 + it)."""
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.signum = signum
+
+
+# Tune's own lines on a stop it was asked for: its advice (Tuner.restore) is not this
+# toolkit's (marl-ems tune --resume), which SearchInterrupted's one line gives.
+_TUNE_STOP_LINES = ("Stop signal received", "Experiment has been interrupted",
+                    "Trials did not complete", "Training has been interrupted")  # fmt: skip
+
+
+@contextlib.contextmanager
+def _graceful_stop(signals: list[int]):
+    """Ctrl-C (SIGINT) and SIGTERM (timeout, Slurm, docker stop) during ``tuner.fit()`` both
+    take Tune's graceful stop (its experiment state saved, the running trials stopped, fit
+    returning what it has), recorded in ``signals``; a second signal stops at once
+    (KeyboardInterrupt). Tune's stop is its SIGUSR1 handler, which fit installs."""
+    import logging
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield  # only the main thread may set handlers
+        return
+
+    def stop(signum, frame):
+        first = not signals
+        signals.append(signum)
+        tune_stop = signal.getsignal(signal.SIGUSR1)
+        if not first or not callable(tune_stop):  # again, or before fit has its handler
+            raise KeyboardInterrupt
+        tune_stop(signal.SIGUSR1, frame)
+
+    class Quiet(logging.Filter):
+        def filter(self, record: logging.LogRecord) -> bool:
+            return not (signals and str(record.msg).startswith(_TUNE_STOP_LINES))
+
+    quiet = Quiet()
+    log = logging.getLogger("ray.tune.tune")
+    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    env = os.environ.get("TUNE_DISABLE_SIGINT_HANDLER")
+    os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"  # ours above, which calls Tune's stop
+    log.addFilter(quiet)
+    try:
+        yield
+    finally:
+        log.removeFilter(quiet)
+        if env is None:
+            os.environ.pop("TUNE_DISABLE_SIGINT_HANDLER", None)
+        else:
+            os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = env
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 def _csv(rows: list[dict[str, Any]]) -> str:
@@ -453,7 +523,8 @@ def trial_row(cfg: SearchConfig, trial_id: str, status: str, params: dict[str, A
               out: Path) -> dict[str, Any]:  # fmt: skip
     """One trials.csv row: identity, parameters, the best held-out evaluation, the command."""
     run = trial_dir(out, trial_id)
-    meta = _settled_meta(run)
+    # an interrupted trial's process is gone: its run.json is what it left
+    meta = _settled_meta(run, wait_s=0.0 if status == INTERRUPTED else 120.0)
     best = _best_eval(run)
     evals = read_rows(run / "evals.csv") if (run / "evals.csv").exists() else []
     row: dict[str, Any] = {"trial": trial_id, "status": status, "seed": _trial_seed(params)}
@@ -468,8 +539,9 @@ def trial_row(cfg: SearchConfig, trial_id: str, status: str, params: dict[str, A
         human_tt=float(best.get("rl_human_tt", math.nan)),
         collisions=int(float(best.get("rl_collisions", 0) or 0)),
         ems_failed=int(float(best.get("rl_ems_failed", 0) or 0)),
-        score=float(best.get("score", math.nan)),
-        beats_shockwave=bool(best.get("beats_shockwave", False)),
+        # an interrupted trial is not ranked: its evaluations so far are no result
+        score=math.nan if status == INTERRUPTED else float(best.get("score", math.nan)),
+        beats_shockwave=status != INTERRUPTED and bool(best.get("beats_shockwave", False)),
         shockwave_T_ev=float(best.get("shockwave_T_ev", math.nan)),
         shockwave_T_cav=float(best.get("shockwave_T_cav", math.nan)),
         shockwave_human_tt=float(best.get("shockwave_human_tt", math.nan)),
@@ -491,15 +563,46 @@ def _trial_id(result) -> str:
     return m.group(1) if m else Path(result.path).name
 
 
-def write_trials(cfg: SearchConfig, out: Path, results) -> Path:
+def _tune_statuses(results) -> list[str | None]:
+    """Tune's own status of each result's trial (TERMINATED, ERROR; RUNNING, PAUSED or
+    PENDING for a trial a stopped search left unfinished), None where it is not known."""
+    try:
+        trials = results._experiment_analysis.trials
+        if len(trials) == len(results):
+            return [str(t.status) for t in trials]
+    except AttributeError:
+        pass
+    return [None] * len(results)
+
+
+INTERRUPTED = "INTERRUPTED"  # a trial a stopped search (Ctrl-C, SIGTERM) left unfinished
+
+
+def write_trials(cfg: SearchConfig, out: Path, results, interrupted: bool = False) -> Path:
+    """trials.csv: one row per trial that ran, best first. A trial a stopped search left
+    unfinished (Tune has it running, paused or pending; or ``interrupted``, this invocation
+    was stopped, and it neither reached its budget nor was ended by the scheduler before) is
+    ``INTERRUPTED``: no score, ranked after every other (``--resume`` runs it again)."""
     rows = []
-    for r in results:
-        if r.config is None:  # a trial a stopped search never started: nothing to record
-            continue
+    for r, tune_status in zip(results, _tune_statuses(results), strict=True):
+        tid = _trial_id(r)
         reached = bool(r.metrics) and r.metrics.get("steps", 0) >= cfg.trial.total_steps
-        status = "ERROR" if r.error else "TERMINATED" if reached else "EARLY_STOPPED"
-        rows.append(trial_row(cfg, _trial_id(r), status, dict(r.config), out))
-    rows.sort(key=lambda r: (math.isnan(r["score"]), r["score"], r["trial"]))
+        unfinished = tune_status not in (None, "TERMINATED", "ERROR") or (
+            interrupted and tune_status is None
+        )
+        if r.config is None or (unfinished and not r.error and not trial_dir(out, tid).exists()):
+            continue  # a trial a stopped search never started: nothing to record
+        if r.error:
+            status = "ERROR"
+        elif reached:
+            status = "TERMINATED"
+        elif unfinished:
+            status = INTERRUPTED
+        else:
+            status = "EARLY_STOPPED"
+        rows.append(trial_row(cfg, tid, status, dict(r.config), out))
+    rows.sort(key=lambda r: (r["status"] == INTERRUPTED, math.isnan(r["score"]), r["score"],
+                             r["trial"]))  # fmt: skip
     path = out / "trials.csv"
     atomic_write_text(path, _csv(rows))
     return path
@@ -520,9 +623,18 @@ def collect(out: str | os.PathLike) -> Path:
         raise ConfigError(f"{exp} holds no Tune experiment to collect")
     if not (out / "references.csv").exists():  # e.g. removed to redo it with today's oracle
         references(cfg, out)
+    return write_trials(cfg, out, _saved_results(cfg, out))
+
+
+def _saved_results(cfg: SearchConfig, out: Path):
+    """The results of the search's saved Tune experiment, with the statuses it saved last:
+    a trial a stopped search left running reads PENDING (it reruns on --resume)."""
+    from ray import tune
+
     setup = {"search": asdict(cfg), "out": str(out)}
-    tuner = tune.Tuner.restore(str(exp), tune.with_parameters(run_trial, setup=setup))
-    return write_trials(cfg, out, tuner.get_results())
+    tuner = tune.Tuner.restore(str(out / "tune" / cfg.name),
+                               tune.with_parameters(run_trial, setup=setup))  # fmt: skip
+    return tuner.get_results()
 
 
 def rerank(out: str | os.PathLike, workers: int = 2) -> Path:
@@ -583,30 +695,54 @@ def run_search(config: str | os.PathLike, out: str | os.PathLike | None = None,
 
     t0 = time.perf_counter()
     cfg, out_dir = set_up(config, out, resume, overrides)
-    if not (out_dir / "references.csv").exists():
-        references(cfg, out_dir)
-    ours = not ray.is_initialized()  # a Ray this search starts, it stops
+    signals: list[int] = []  # a Ctrl-C or SIGTERM that stopped the search gracefully
+    resume_with = f"marl-ems tune --out {shlex.quote(str(out_dir))} --resume"
     try:
-        results = run_tuner(cfg, out_dir, address, resume)
-        path = write_trials(cfg, out_dir, results)
-    finally:
-        if ours and ray.is_initialized():
-            ray.shutdown()
-    finish(out_dir, time.perf_counter() - t0)
-    return path
+        if not (out_dir / "references.csv").exists():
+            references(cfg, out_dir)
+        ours = not ray.is_initialized()  # a Ray this search starts, it stops
+        try:
+            results = run_tuner(cfg, out_dir, address, resume, signals)
+            if signals:  # Tune's statuses as its last saved state has them (trials still
+                results = _saved_results(cfg, out_dir)  # running then), not after it stopped them
+            path = write_trials(cfg, out_dir, results, interrupted=bool(signals))
+        finally:
+            if ours and ray.is_initialized():
+                ray.shutdown()
+    except KeyboardInterrupt as e:  # before the trials (references) or a second signal
+        finish(out_dir, time.perf_counter() - t0, "interrupted")
+        raise SearchInterrupted(
+            f"search {out_dir} stopped before its trials.csv was written; search.json says "
+            f"interrupted; resume with {resume_with}", (signals or [None])[0] or getattr(
+                e, "signum", None))  # fmt: skip
+    if not signals:
+        finish(out_dir, time.perf_counter() - t0, "complete")
+        return path
+    finish(out_dir, time.perf_counter() - t0, "interrupted")
+    from marl_ems.analysis.pareto import read_trials
+
+    trials = read_trials(path)
+    cut = sum(t["status"] == INTERRUPTED for t in trials)
+    raise SearchInterrupted(
+        f"search {out_dir} stopped: {len(trials)} trials in {path} ({cut} {INTERRUPTED}, not "
+        f"ranked); search.json says interrupted; resume with {resume_with}", signals[0])
 
 
-def finish(out: Path, wall_s: float) -> None:
+def finish(out: Path, wall_s: float, status: str = "complete") -> None:
     """search.json gains the wall time of this invocation (``wall_s``, summed over resumes in
-    ``wall_s_total``) and the trial count; the summary is printed."""
+    ``wall_s_total``), its ``status`` (complete, or interrupted by Ctrl-C or SIGTERM) and the
+    trial count; the summary of a complete search is printed."""
     from marl_ems.analysis.pareto import read_trials
 
     meta = json.loads((out / "search.json").read_text())
     meta.setdefault("invocations_wall_s", []).append(round(wall_s, 1))
     meta["wall_s_total"] = round(sum(meta["invocations_wall_s"]), 1)
-    trials = read_trials(out / "trials.csv")
+    meta["status"] = status
+    trials = read_trials(out / "trials.csv") if (out / "trials.csv").exists() else []
     meta["trials"] = len(trials)
     meta["trial_steps_total"] = sum(t["steps"] for t in trials)
     atomic_write_text(out / "search.json", json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    if status != "complete":
+        return
     print(f"{len(trials)} trials, {meta['trial_steps_total']:,} training steps, "
           f"{meta['wall_s_total'] / 60:.1f} min wall time (this machine: {os.cpu_count()} CPUs)")  # fmt: skip
