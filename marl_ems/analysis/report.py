@@ -415,45 +415,33 @@ def write_report(sweeps: dict[str, dict[str, Any]], out: Path, command: str, wal
 
 
 def _html(md: str, out: Path) -> str:
-    """A self-contained HTML page: the markdown's tables, text and images (embedded)."""
-    parts = ["<!doctype html><meta charset='utf-8'><title>marl-ems report</title>",
-             "<style>body{font-family:sans-serif;max-width:1100px;margin:auto}"
-             "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:3px 6px}"
-             "img{max-width:100%}</style>"]  # fmt: skip
-    table: list[str] = []
-    code = False
-    for line in md.splitlines() + [""]:
-        if line.startswith("```"):
-            parts.append("</pre>" if code else "<pre>")
-            code = not code
-            continue
-        if code:
-            parts.append(html.escape(line))
-            continue
-        if line.startswith("|"):
-            cells = [c.strip() for c in line.strip("|").split("|")]
-            if set("".join(cells)) <= set("-"):
-                continue
-            tag = "th" if not table else "td"
-            table.append(
-                "<tr>" + "".join(f"<{tag}>{html.escape(c)}</{tag}>" for c in cells) + "</tr>"
-            )
-            continue
-        if table:
-            parts.append("<table>" + "".join(table) + "</table>")
-            table = []
-        if line.startswith("!["):
-            alt, src = line[2:].split("](", 1)
-            data = base64.b64encode((out / src.rstrip(")")).read_bytes()).decode()
-            parts.append(
-                f"<p><img alt='{html.escape(alt)}' src='data:image/png;base64,{data}'></p>"
-            )
-        elif line.startswith("#"):
-            level = len(line) - len(line.lstrip("#"))
-            parts.append(f"<h{level}>{html.escape(line.lstrip('#').strip())}</h{level}>")
-        elif line.strip():
-            parts.append(f"<p>{html.escape(line)}</p>")
-    return "\n".join(parts) + "\n"
+    """A self-contained HTML page of the report's Markdown, rendered by Python-Markdown
+    (tables, fenced code, lists, emphasis, code spans), the figures embedded as data URIs."""
+    import markdown
+
+    mime = {".png": "image/png", ".svg": "image/svg+xml", ".jpg": "image/jpeg"}
+    lines = []
+    for line in md.splitlines():
+        # An image line becomes its <img> (a figure's file name may hold spaces or parentheses,
+        # which a Markdown link cannot): a raw HTML block, blank lines around it.
+        if line.startswith("![") and line.rstrip().endswith(")") and "](" in line:
+            alt, src = line[2:].rstrip()[:-1].split("](", 1)
+            path = out / src
+            data = base64.b64encode(path.read_bytes()).decode()
+            kind = mime.get(path.suffix.lower(), "application/octet-stream")
+            lines += ["", f"<p><img alt=\"{html.escape(alt)}\" src=\"data:{kind};base64,{data}\"></p>",
+                      ""]  # fmt: skip
+        else:
+            lines.append(line)
+    body = markdown.markdown("\n".join(lines), extensions=["tables", "fenced_code", "sane_lists"],
+                             output_format="html")  # fmt: skip
+    head = ("<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            "<title>marl-ems report</title><style>body{font-family:sans-serif;max-width:1100px;"
+            "margin:auto;padding:0 1em;line-height:1.45}table{border-collapse:collapse;"
+            "margin:0.5em 0}td,th{border:1px solid #ccc;padding:3px 6px}th{background:#f3f3f3}"
+            "code{background:#f3f3f3;padding:0 2px}pre{background:#f6f6f6;padding:0.6em;"
+            "overflow-x:auto}img{max-width:100%}</style></head><body>")  # fmt: skip
+    return head + "\n" + body + "\n</body></html>\n"
 
 
 FIGURE_SUFFIXES = (".png", ".svg", ".pdf", ".jpg", ".jpeg", ".eps")
