@@ -161,6 +161,24 @@ def _run_backend(run: str, asked: str) -> str:
     return str(meta.get("backend", "sb3")) if isinstance(meta, dict) else asked
 
 
+def _check_resume_flags(args: argparse.Namespace) -> None:
+    """--resume continues a run with the config of its run.json (as tune --resume does its
+    search.json): a flag that would change it is refused in one line; --total-steps N is
+    the one that may, extending the run to N steps (recorded in run.json)."""
+    import shlex
+    from pathlib import Path
+
+    given = [f"{flag} {shlex.quote(str(v))}" for flag, v in (
+        ("--config", args.config), ("--scenario", args.scenario), ("--workers", args.workers),
+        ("--seed", args.seed)) if v is not None]  # fmt: skip
+    given += [f"--set {shlex.quote(s)}" for s in args.set or []]
+    if args.out is not None and Path(args.out).resolve() != Path(args.resume).resolve():
+        given.append(f"--out {shlex.quote(args.out)}")
+    if given:
+        raise ValueError(f"a resumed run keeps the config of its run.json: drop "
+                         f"{', '.join(given)} (--total-steps N extends the run to N steps)")  # fmt: skip
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from marl_ems.config import check_value
     from marl_ems.training import (
@@ -171,9 +189,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         train,
     )
 
-    backend = args.backend
+    backend = args.backend or "sb3"
     if args.resume:
-        backend = _run_backend(args.resume, args.backend)
+        _check_resume_flags(args)
+        backend = _run_backend(args.resume, backend)
+        if args.backend is not None and args.backend != backend:
+            raise ValueError(f"{args.resume} was trained with --backend {backend}: a resumed run "
+                             f"keeps its backend; drop --backend {args.backend}")  # fmt: skip
     if backend == "rllib":
         from marl_ems.rllib_train import HASH_SEED  # noqa: F811
         from marl_ems.rllib_train import train_rllib as train
@@ -188,6 +210,11 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         train = functools.partial(train, address=args.address)
     if args.resume:
+        if args.total_steps is not None:  # the run extended (or shortened) to N steps
+            from marl_ems.training import set_total_steps
+
+            set_total_steps(args.resume, check_value(TrainConfig, "total_steps",
+                                                     args.total_steps, "--total-steps"))  # fmt: skip
         try:
             bundle = train(None, args.resume, resume=True)
         except RunComplete as e:
@@ -529,14 +556,16 @@ def build_parser() -> argparse.ArgumentParser:
               "periodic evaluation and policy bundles in the run folder (policy/, best/).",
               ["marl-ems train --scenario paper_1x2 --seed 0 --out runs/paper_1x2_s0",
                "marl-ems train --config train/configs/paper_1x1.yaml --total-steps 4096 --out runs/try",
-               "marl-ems train --resume runs/paper_1x2_s0"])  # fmt: skip
+               "marl-ems train --resume runs/paper_1x2_s0",
+               "marl-ems train --resume runs/paper_1x2_s0 --total-steps 400000"])  # fmt: skip
     t.add_argument("--scenario", default=None,
                    help="a scenario name or YAML (default: the config's)")  # fmt: skip
     t.add_argument(
         "--config", default=None, help="training YAML (default train/configs/SCENARIO.yaml)"
     )
     t.add_argument("--total-steps", type=int, default=None,
-                   help="agent steps of every learning kind (default: the config's total_steps)")  # fmt: skip
+                   help="agent steps of every learning kind (default: the config's total_steps); "
+                   "with --resume: extend the run to this many")  # fmt: skip
     t.add_argument("--workers", type=int, default=None,
                    help="processes, one SUMO each (default: the config's workers)")  # fmt: skip
     t.add_argument("--seed", type=int, default=None,
@@ -546,9 +575,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--resume", default=None, metavar="RUN", help="continue runs/NAME from its last checkpoint"
     )
-    t.add_argument("--backend", choices=("sb3", "rllib"), default="sb3",
+    t.add_argument("--backend", choices=("sb3", "rllib"), default=None,
                    help="sb3: the project's rollout workers and SB3's PPO update (one per kind); rllib: RLlib "
-                   "PPO (new API stack) with policy mapping by agent kind (the [ray] extra)")  # fmt: skip
+                   "PPO (new API stack) with policy mapping by agent kind (the [ray] extra) "
+                   "(default: sb3; with --resume: the run's)")  # fmt: skip
     t.add_argument("--address", default=None,
                    help="with --backend rllib: Ray cluster (auto | HOST:PORT); default: local")  # fmt: skip
     t.add_argument(

@@ -1128,6 +1128,38 @@ def train(
     return drive(r, sb3, on_eval)
 
 
+def set_total_steps(run: str | os.PathLike, total_steps: int) -> None:
+    """``train --resume RUN --total-steps N``: the run's budget becomes N steps before it is
+    resumed (a complete run too: it goes on from its last checkpoint, and its bundles are
+    exported again at N), as SB3's ``reset_num_timesteps=False`` continues a model. run.json
+    records it (``train_config.total_steps``, and the change in ``total_steps_changes``). N
+    must exceed the steps the run has trained (its last checkpoint's); the PPO settings are
+    not changed (their rates are constants, not schedules over the budget)."""
+    run = Path(run)
+    path = run / "run.json"
+    if not path.exists():
+        raise CheckpointError(f"{run} is not a training run (no run.json) to resume")
+    meta = json.loads(path.read_text())
+    old = int(meta["train_config"]["total_steps"])
+    done = int(meta.get("steps") or 0)
+    for ckpt in (run / "checkpoints").glob("ckpt_*.pt"):  # SB3's: the steps in the name
+        with contextlib.suppress(ValueError):
+            done = max(done, int(ckpt.stem.split("_")[1]))
+    if total_steps == old:
+        return  # a resume as asked, the budget unchanged
+    if total_steps <= done:
+        raise ValueError(f"{run} has trained {done:,} steps (of {old:,}): --total-steps "
+                         f"{total_steps} does not extend it; give more than {done}")  # fmt: skip
+    meta["train_config"]["total_steps"] = total_steps
+    meta.setdefault("total_steps_changes", []).append(
+        {"from": old, "to": total_steps, "at_steps": done, "status_before": meta.get("status"),
+         "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "command": command_line()}
+    )  # fmt: skip
+    if meta.get("status") == "complete":
+        meta["status"] = "extended"  # resumed, no longer complete at its new budget
+    atomic_write_text(path, json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n")
+
+
 def mark_interrupted_in_set_up(run: Path) -> None:
     """Ctrl-C (or SIGTERM) before the first iteration: a run.json set-up wrote says so
     instead of ``running`` (``--resume`` starts a new run over, a resumed one from its
