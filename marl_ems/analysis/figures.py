@@ -33,6 +33,10 @@ def _plt():
 
 
 def save(fig, path_stem: Path) -> list[Path]:
+    """Write ``fig`` as PNG and SVG (``path_stem`` plus the suffix) and close it; point labels
+    (annotations) that would print over another text are moved apart first
+    (``separate_labels``). Returns the paths."""
+    separate_labels(fig)
     path_stem.parent.mkdir(parents=True, exist_ok=True)
     out = []
     for ext in ("png", "svg"):  # appended: a stem like x_16.5_46 keeps its ".5_46"
@@ -41,6 +45,93 @@ def save(fig, path_stem: Path) -> list[Path]:
         out.append(p)
     _plt().close(fig)
     return out
+
+
+# --- text labels: what is drawn, where, and overlaps ----------------------------------------
+
+
+def _renderer(fig):
+    if not hasattr(fig.canvas, "get_renderer"):  # a closed figure: draw it with Agg again
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+        FigureCanvasAgg(fig)
+    fig.draw_without_rendering()  # lays out ticks, legends and texts as a save would
+    return fig.canvas.get_renderer()
+
+
+def drawn_texts(fig) -> list:
+    """The figure's text artists that are drawn: titles, axis and colorbar labels, tick labels
+    of the ticks inside the view, legend entries, annotations and free texts (empty or
+    invisible ones left out)."""
+    from matplotlib.text import Text
+
+    ticks, drawn = set(), []
+    for ax in fig.axes:
+        for axis in (ax.xaxis, ax.yaxis):
+            lo, hi = sorted(axis.get_view_interval())
+            eps = 1e-9 * max(1.0, abs(hi - lo))
+            for tick in axis.get_major_ticks() + axis.get_minor_ticks():
+                labels = (tick.label1, tick.label2)
+                ticks.update(labels)
+                if lo - eps <= tick.get_loc() <= hi + eps and tick.get_visible():
+                    drawn += [t for t in labels if t.get_visible() and t.get_text().strip()]
+    for t in fig.findobj(Text):
+        if t in ticks or not t.get_visible() or not t.get_text().strip():
+            continue
+        drawn.append(t)
+    return drawn
+
+
+def text_overlaps(fig, pad: float = 0.0) -> list[tuple[str, str]]:
+    """Pairs of drawn texts (``drawn_texts``) whose rendered bounding boxes overlap (by more
+    than ``pad`` pixels each way), as their strings: a figure whose labels print over each
+    other gives a non-empty list."""
+    r = _renderer(fig)
+    boxes = [(t.get_text(), t.get_window_extent(r)) for t in drawn_texts(fig)]
+    out = []
+    for i, (a, ba) in enumerate(boxes):
+        for b, bb in boxes[i + 1 :]:
+            w = min(ba.x1, bb.x1) - max(ba.x0, bb.x0)
+            h = min(ba.y1, bb.y1) - max(ba.y0, bb.y0)
+            if w > pad and h > pad:
+                out.append((a, b))
+    return out
+
+
+def separate_labels(fig, max_tries: int = 40) -> None:
+    """Move point labels (annotations placed by an offset in points) so that none prints over
+    another text of the figure: each, from the lowest up, tries offsets a line height above and
+    below its place, nearest first. Labels that cannot be freed keep their place."""
+    from matplotlib.text import Annotation
+
+    r = _renderer(fig)
+    labels = [t for t in drawn_texts(fig)
+              if isinstance(t, Annotation) and t.anncoords == "offset points"]  # fmt: skip
+    if not labels:
+        return
+    fixed = [t.get_window_extent(r) for t in drawn_texts(fig) if t not in labels]
+    placed: list = []
+    px_per_pt = fig.dpi / 72.0
+
+    def free(bb) -> bool:
+        return not any(
+            min(bb.x1, o.x1) - max(bb.x0, o.x0) > 0 and min(bb.y1, o.y1) - max(bb.y0, o.y0) > 0
+            for o in fixed + placed
+        )
+
+    for t in sorted(labels, key=lambda t: t.get_window_extent(r).y0):
+        bb = t.get_window_extent(r)
+        dx, dy = t.xyann
+        step = (bb.height + 1.0) / px_per_pt  # a line, in points
+        for k in range(max_tries + 1):
+            shift = 0.0 if k == 0 else step * ((k + 1) // 2) * (1 if k % 2 else -1)
+            moved = bb.translated(0, shift * px_per_pt)
+            if free(moved):
+                t.xyann = (dx, dy + shift)
+                placed.append(moved)
+                break
+        else:
+            placed.append(bb)
 
 
 # --- heatmaps ------------------------------------------------------------------------------
@@ -131,29 +222,86 @@ def short_name(controller: str) -> str:
     return "DRL" if name in ("paper_1x1", "paper_1x2") else f"DRL ({name})"
 
 
+HEATMAP_CMAP = "RdBu"  # diverging and colour-blind safe (ColorBrewer): red worse, blue better
+
+
+def _nice_ceil(v: float) -> float:
+    step = 5.0 if v <= 50 else 10.0 if v <= 200 else 50.0
+    return step * math.ceil(v / step - 1e-9)
+
+
+def heatmap_scale(
+    pct: np.ndarray, floor: float = 5.0, spread: float = 2.5
+) -> tuple[float, np.ndarray]:
+    """The colour scale's half-range ``lim`` (the scale is [-lim, +lim] %) and the cells it
+    clips. The scale covers every cell (rounded up to a multiple of 5 %, at least
+    ``floor``) unless the largest cell exceeds ``spread`` times the 95th percentile of the
+    cells' sizes: then it covers that percentile and the cells beyond are clipped (the figure
+    outlines them and prints their values)."""
+    finite = np.abs(pct[np.isfinite(pct)])
+    if not finite.size:
+        return floor, np.zeros(pct.shape, dtype=bool)
+    top, p95 = float(finite.max()), max(floor, float(np.percentile(finite, 95)))
+    lim = _nice_ceil(max(floor, top)) if top <= spread * p95 else _nice_ceil(p95)
+    with np.errstate(invalid="ignore"):
+        clipped = np.isfinite(pct) & (np.abs(pct) > lim)
+    return lim, clipped
+
+
+def unevenly_spaced(values: list[float]) -> bool:
+    """Whether sorted category values are unevenly spaced (an axis of them is not to scale)."""
+    v = np.sort(np.asarray(values, dtype=float))
+    if len(v) < 3:
+        return False
+    gaps = np.diff(v)
+    return bool(np.ptp(gaps) > 1e-6 * max(1.0, float(np.abs(v).max())))
+
+
 def plot_heatmap(data: HeatmapData, title: str, path_stem: Path) -> list[Path]:
+    """% better than the reference per (x_a, d) cell (``heatmap_data``), positive = better,
+    on a diverging colour-blind-safe map whose scale covers the cells (or outlines the cells
+    it clips, ``heatmap_scale``); n.s. marks cells within the seed-to-seed 95 % interval;
+    axes of unevenly spaced values say so. PNG and SVG at ``path_stem``; returns the paths."""
+    import textwrap
+
+    from matplotlib.patches import Rectangle
+
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(1.0 + 0.75 * len(data.x_a), 1.2 + 0.55 * len(data.d)))
-    finite = np.abs(data.pct[np.isfinite(data.pct)])
-    lim = max(5.0, float(np.percentile(finite, 95))) if finite.size else 5.0
-    im = ax.imshow(np.ma.masked_invalid(data.pct), cmap="RdYlGn", vmin=-lim, vmax=lim,
+    width = max(4.2, 1.6 + 0.85 * len(data.x_a))
+    fig, ax = plt.subplots(figsize=(width, 1.9 + 0.55 * len(data.d)))
+    lim, clipped = heatmap_scale(data.pct)
+    im = ax.imshow(np.ma.masked_invalid(data.pct), cmap=HEATMAP_CMAP, vmin=-lim, vmax=lim,
                    origin="lower", aspect="auto")  # fmt: skip
     x_labels = data.x_labels or [f"{x:g}" for x in data.x_a]
     d_labels = data.d_labels or [f"{d:g}" for d in data.d]
-    ax.set_xticks(range(len(data.x_a)), x_labels, rotation=45, ha="right")
+    ax.set_xticks(range(len(data.x_a)), x_labels, rotation=45, ha="right", rotation_mode="anchor")
     ax.set_yticks(range(len(data.d)), d_labels)
-    ax.set_xlabel("x_a: CAV distance to stop line 1 at t0 (m; negative: downstream)")
-    ax.set_ylabel("d: EMS distance to stop line 1 (m)")
+    x_note = "\n(grid values as columns, unevenly spaced)" if unevenly_spaced(data.x_a) else ""
+    d_note = "\n(rows unevenly spaced)" if unevenly_spaced(data.d) else ""
+    ax.set_xlabel("x_a: CAV distance to stop line 1 at t0 (m; negative: downstream)" + x_note)
+    ax.set_ylabel("d: EMS distance to stop line 1 (m)" + d_note)
     for i in range(len(data.d)):
         for j in range(len(data.x_a)):
             v = data.pct[i, j]
             if math.isnan(v):
                 continue
             mark = "" if data.significant[i, j] else "\n(n.s.)"
-            ax.text(j, i, f"{v:+.0f}%{mark}", ha="center", va="center", fontsize=7)
-    cb = fig.colorbar(im, ax=ax)
-    cb.set_label(f"% better than {short_name(data.reference)}")
-    ax.set_title(title, fontsize=9)
+            dark = abs(v) > 0.6 * lim
+            ax.text(j, i, f"{round(v):+d}%{mark}", ha="center", va="center", fontsize=7,
+                    color="white" if dark else "black")  # fmt: skip
+            if clipped[i, j]:
+                ax.add_patch(Rectangle((j - 0.46, i - 0.46), 0.92, 0.92, fill=False, lw=1.4,
+                                       ls="--", edgecolor="black"))  # fmt: skip
+    finite = data.pct[np.isfinite(data.pct)]
+    low, high = bool((finite < -lim).any()), bool((finite > lim).any())
+    extend = {(True, True): "both", (True, False): "min", (False, True): "max"}.get((low, high),
+                                                                                   "neither")  # fmt: skip
+    cb = fig.colorbar(im, ax=ax, extend=extend)
+    label = f"% better than {short_name(data.reference)}"
+    if clipped.any():
+        label += f"\n(dashed cells lie beyond +-{lim:g} %)"
+    cb.set_label(label)
+    ax.set_title(textwrap.fill(title, max(40, int(width * 12))), fontsize=9)
     return save(fig, path_stem)
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -104,7 +105,8 @@ def pareto_data(trials_rows: list[dict[str, Any]], ref_rows: list[dict[str, Any]
     q, score, collisions); front: the non-dominated points (minimizing T_ev and ``y``: the CAV's
     travel time, or ``human_tt`` for several CAVs), increasing T_ev; references: controller ->
     its metrics; best: the trial of lowest finite score (or None); counts: n_trials (all rows)
-    and by_status; y: the second coordinate."""
+    and by_status; y: the second coordinate; varying: the ``param:`` keys whose values differ
+    between the trials."""
     keys = ("trial", "status", "T_ev", "T_cav", "human_tt", "q", "score", "collisions")
     points = [
         {k: t.get(k, math.nan) for k in keys}
@@ -118,8 +120,11 @@ def pareto_data(trials_rows: list[dict[str, Any]], ref_rows: list[dict[str, Any]
     for t in trials_rows:
         by_status[t["status"]] = by_status.get(t["status"], 0) + 1
     refs = {r["controller"]: {k: r.get(k, math.nan) for k in _METRICS} for r in ref_rows}
+    keys = sorted({k for t in trials_rows for k in t if k.startswith("param:")})
+    varying = [k for k in keys if len({str(t.get(k)) for t in trials_rows}) > 1]
     return {"points": points, "front": [points[i] for i in idx], "references": refs,
-            "best": best, "n_trials": len(trials_rows), "by_status": by_status, "y": y}  # fmt: skip
+            "best": best, "n_trials": len(trials_rows), "by_status": by_status, "y": y,
+            "varying": varying}  # fmt: skip
 
 
 _REF_STYLE = {
@@ -130,8 +135,44 @@ _REF_STYLE = {
 }
 
 
+def trial_label(trial: dict[str, Any], keys: Iterable[str] | None = None, width: int = 44) -> str:
+    """A trial as a reader names it: ``trial 8`` (Tune's number, not the run's hash prefix
+    ``bdf2b_``) and its searched values by short keys (``nu2 0.3, lr 0.000859``); with
+    ``keys`` (``param:...`` names, e.g. ``pareto_data``'s ``varying``) only those."""
+    import re
+
+    tid = str(trial.get("trial", "?"))
+    m = re.search(r"(?:^|_)(\d+)$", tid)
+    name = f"trial {int(m.group(1))}" if m else f"trial {tid}"
+    params = params_of(trial)
+    if keys is not None:
+        wanted = {k.removeprefix("param:") for k in keys}
+        params = {k: v for k, v in params.items() if k in wanted}
+    short = {"learning_rate": "lr", "ent_coef": "ent", "gae_lambda": "lambda",
+             "n_epochs": "epochs", "target_kl": "kl"}  # fmt: skip
+    parts = []
+    for k, v in sorted(params.items()):
+        key = k.rsplit(".", 1)[-1]
+        key = short.get(key, key)
+        parts.append(f"{key} {v:.3g}" if isinstance(v, float) else f"{key} {v}")
+    if not parts:
+        return name
+    lines, line = [], f"{name} ("
+    for k, part in enumerate(parts):  # broken between values, never inside one
+        part += ")" if k == len(parts) - 1 else ","
+        if len(line) + 1 + len(part) > width and not line.endswith("("):
+            lines.append(line)
+            line = part
+        else:
+            line = f"{line}{'' if line.endswith('(') else ' '}{part}"
+    return "\n".join([*lines, line])
+
+
 def plot_pareto(data: dict, title: str, path_stem: Path) -> list[Path]:
-    """Trials as dots, the front as a step line, the references as labelled markers."""
+    """The search's figure (``pareto_data``): trials as dots, the non-dominated front as a
+    step line, the best-scored trial circled and named (``trial_label``), the references
+    (idle, shockwave, oracle, ...) as labelled markers; a footnote under the x-axis label says
+    what the times average. PNG and SVG at ``path_stem``; returns the paths."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 4.8))
     y = data.get("y", "T_cav")
@@ -146,7 +187,7 @@ def plot_pareto(data: dict, title: str, path_stem: Path) -> list[Path]:
     best = data.get("best")
     if best is not None and not (math.isnan(best["T_ev"]) or math.isnan(best.get(y, math.nan))):
         ax.scatter([best["T_ev"]], [best[y]], s=90, facecolors="none", edgecolors="k",
-                   lw=1.4, label=f"best score ({best['trial']})")  # fmt: skip
+                   lw=1.4, label=f"best score: {trial_label(best, data.get('varying'))}")  # fmt: skip
     for name, ref in data["references"].items():
         if math.isnan(ref["T_ev"]) or math.isnan(ref[y]):
             continue
@@ -160,7 +201,12 @@ def plot_pareto(data: dict, title: str, path_stem: Path) -> list[Path]:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
     ax.set_title(title, fontsize=9)
-    # Below the axes, clear of the points and the references' labels.
-    ax.text(1.0, -0.1, "held-out settings (mean over settings and eval seeds)",
-            transform=ax.transAxes, ha="right", va="top", fontsize=7, color="0.35")  # fmt: skip
+    # The footnote under the x-axis label (placed from its drawn box: never over it).
+    fig.draw_without_rendering()
+    box = ax.xaxis.label.get_window_extent(fig.canvas.get_renderer())
+    to_fig = fig.transFigure.inverted()
+    _, y0 = to_fig.transform((0, box.y0 - 4))
+    x1, _ = to_fig.transform((ax.get_window_extent().x1, 0))
+    fig.text(x1, y0, "held-out settings (mean over settings and eval seeds)", ha="right",
+             va="top", fontsize=7, color="0.35")  # fmt: skip
     return save(fig, path_stem)
