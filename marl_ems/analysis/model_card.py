@@ -19,6 +19,41 @@ from marl_ems.policy import load_bundle
 from marl_ems.summary import controller_means, fmt, same_rows, summary_table
 
 
+def _count(n: Any, noun: str) -> str:
+    """``1 seed``, ``5 seeds`` (``? seeds`` where not known)."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
+def _value(v: Any) -> str:
+    """A setting's value as text, not JSON: numbers as written (0.0003, 61), lists in
+    brackets, the pairs of a list of settings in parentheses ([(8.5, 23.5), (16, 31)])."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return f"{v:g}"
+    if v is None:
+        return "none"
+    if isinstance(v, list | tuple):
+        if v and all(isinstance(x, list | tuple) for x in v):
+            return "[" + ", ".join("(" + ", ".join(_value(y) for y in x) + ")" for x in v) + "]"
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return _settings(v)
+    return str(v)
+
+
+def _settings(d: dict[str, Any], sep: str = " = ", prefix: str = "") -> str:
+    """Settings as a reader's list (`start.x_a` = [-200, 40], ...: nested keys dotted, each
+    in backticks), not a JSON dict; ``none`` for an empty one."""
+    items = []
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            items.append(_settings(v, sep, f"{prefix}{k}."))
+        else:
+            items.append(f"`{prefix}{k}`{sep}{_value(v)}")
+    return ", ".join(items) or "none"
+
+
 def _criterion(search: dict[str, Any]) -> str:
     if search.get("selection", "paper") == "penetration":
         return ("EMS travel time, the humans' mean travel time no higher than under the shockwave "
@@ -50,12 +85,12 @@ def search_lines(search: str | os.PathLike) -> list[str]:
         f"Search: `{meta.get('command', 'marl-ems tune')}` ({search}/trials.csv): {len(trials)} "
         f"trials ({', '.join(f'{n} {k}' for k, n in sorted(status.items()))}), {steps:,} training "
         f"steps, {wall / 60:.0f} min of trial wall time, selected on the held-out settings "
-        f"{meta.get('search', {}).get('held_out', '')} by {_criterion(meta.get('search', {}))}.",
+        f"{_value(meta.get('search', {}).get('held_out', ''))} by {_criterion(meta.get('search', {}))}.",
     ]
     if best:
         params = {k[len("param:") :]: v for k, v in best.items() if k.startswith("param:")}
         lines += ["", f"Best trial `{best['trial']}` (score {best['score']:.2f}, T_ev "
-                  f"{best['T_ev']:.2f} s, T_cav {best['T_cav']:.2f} s): `{json.dumps(params)}`."]  # fmt: skip
+                  f"{best['T_ev']:.2f} s, T_cav {best['T_cav']:.2f} s): {_settings(params)}."]  # fmt: skip
     return lines
 
 
@@ -103,7 +138,7 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
     lines += [
         "Shared-policy PPO (stable-baselines3 update, marl-ems rollout workers), MLP 3 x 32 tanh "
         "for policy and value, trained on the scenario with (x_a, d) sampled per episode from "
-        f"the training ranges {json.dumps(tr['train_config'].get('scenario_overrides', {}))}.",
+        f"the training ranges: {_settings(tr['train_config'].get('scenario_overrides', {}))}.",
         "",
         "## Training",
         "",
@@ -117,10 +152,10 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
         + (f"{beat / 60:.1f} min" if (beat := tr.get("first_beats_shockwave_wall_s")
            or run_meta.get("first_beats_shockwave_wall_s")) else "not reached during training"),
         f"- this bundle: {tr.get('selected_by', 'the final policy')}",
-        f"- PPO settings: {json.dumps(tr['train_config']['ppo'])}",
+        f"- PPO settings: {_settings(tr['train_config']['ppo'])}",
         "",
-        f"## Evaluation on the default grid ({len({r['setting'] for r in rows})} settings x {seeds} seeds"
-        + (f", {json.dumps(agents_over)}" if agents_over else "") + ")",
+        f"## Evaluation on the default grid ({_count(len({r['setting'] for r in rows}), 'setting')} x "
+        f"{_count(seeds, 'seed')}" + (f", {_settings(agents_over)}" if agents_over else "") + ")",
         "",
         f"Command: `marl-ems card --policy {policy} --seeds {seeds}` ({took}). "
         "Means over the grid with 95 % intervals over seeds; travel times censored at the 120 s "
@@ -204,7 +239,7 @@ def _late_selection(meta: dict[str, Any], scen: str) -> str:
         return "outside the training's selection settings"
     return (
         f"the training selected on {n} of these {len(LATE_GRID)} settings, with its first "
-        f"{tc.get('eval_seeds', '?')} seeds: not independent of the selection"
+        f"{_count(tc.get('eval_seeds', '?'), 'seed')}: not independent of the selection"
     )
 
 
@@ -236,21 +271,21 @@ def _trained_lines(meta: dict[str, Any], kind: str, partner: Path | None) -> lis
     layers = " x ".join(str(n) for n in arch.get("pi", [])) or "?"
     backend = tr.get("backend", "sb3")
     how = ("RLlib PPO (one policy per agent kind, mapped by "
-           f"{json.dumps(tc.get('rllib', {}).get('policy_mapping', {}))})" if backend == "rllib"
+           f"{_settings(tc.get('rllib', {}).get('policy_mapping', {}), ' -> ')})" if backend == "rllib"
            else "shared-policy PPO (stable-baselines3 update, marl-ems rollout workers)")  # fmt: skip
     what = (f"A signal policy (kind tls): one network shared by every signal agent (tls_*), "
             f"{arch.get('action', 'keep / advance')}; the env enforces minimum green, yellow and "
             "maximum green whatever it asks." if kind == "tls" else
             "A CAV policy (kind cav) trained on a scenario whose signals are agents.")  # fmt: skip
     frozen = tc.get("frozen") or {}
-    others = (f"the other kinds held by controllers {json.dumps(frozen)}" if frozen
+    others = (f"the other kinds held by controllers ({_settings(frozen, ': ')})" if frozen
               else "no kind frozen (every kind learned)")  # fmt: skip
     beat = tr.get("first_beats_shockwave_wall_s")
     lines = [
         what, "",
         f"Trained with {how}, MLP {layers} tanh, on `{meta['scenario']['name']}` with "
         f"{others}; (x_a, d) sampled per episode from the training ranges "
-        f"{json.dumps(tc.get('scenario_overrides', {}))}.", "",
+        f"{_settings(tc.get('scenario_overrides', {}))}.", "",
         "## Training", "",
         f"- command: `{tr.get('command') or _run_command(tr)}`",
         f"- total steps: {tr['total_steps']:,} (agent steps), workers: {tr.get('workers')}, "
@@ -263,7 +298,7 @@ def _trained_lines(meta: dict[str, Any], kind: str, partner: Path | None) -> lis
         "selection's bar: " + (f"{beat / 60:.1f} min" if beat else "not reached during training"),
         f"- trained together with: `{_shown(partner)}`" if partner else "- trained together with: "
         "no partner bundle shipped next to it",
-        f"- PPO settings: {json.dumps(tc.get('ppo', {}))}",
+        f"- PPO settings: {_settings(tc.get('ppo', {}))}",
         "",
     ]  # fmt: skip
     return lines
@@ -338,7 +373,7 @@ def signal_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2,
                  "the selection)" if name == "held_out" else f"`{name}`")  # fmt: skip
         if name == "late":
             where = "arrivals after the green (d 53.5-61 m, " + _late_selection(meta, scen) + ")"
-        lines += [f"## Evaluation: {where}, {n_set} setting(s) x {seeds} seed(s)", "",
+        lines += [f"## Evaluation: {where}, {_count(n_set, 'setting')} x {_count(seeds, 'seed')}", "",
                   f"Command: `marl-ems card --policy {policy} --seeds {seeds}` ({took}). Means "
                   "over the settings with 95 % intervals over seeds; travel times censored at "
                   "the 120 s window; cross delay: the cross street's stopped delay per episode.",
