@@ -296,6 +296,32 @@ def cmd_audit(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_clone(args: argparse.Namespace) -> int:
+    from marl_ems.warm_start import clone
+
+    path = clone(args.config, args.controller, args.out, overrides=_overrides(args.set),
+                 seed=args.seed)  # fmt: skip
+    print(f"{path}  (a behaviour clone of {args.controller}: give it as init_policy)")
+    return 0
+
+
+def _add_clone(sub) -> None:
+    c = _verb(sub, "clone", "a policy bundle that imitates a controller, to start PPO from",
+              "Behaviour cloning for a warm start: run the controller once in every queue slot "
+              "setting of a training config's start ranges and fit the config's policy network "
+              "to its actions (braking, or no command as full acceleration, which SUMO caps by "
+              "its safe speed). The bundle is an init_policy for that config, not a result.",
+              ["marl-ems clone --config train/configs/paper_1x1_travel_time.yaml "
+               "--controller hold:30 --out train/warm/paper_1x1_hold30"])  # fmt: skip
+    c.add_argument("--config", required=True, help="training YAML (scenario, observation, network)")
+    c.add_argument("--controller", default="hold:30", help="the controller to imitate")
+    c.add_argument("--out", required=True, help="bundle folder to write")
+    c.add_argument("--seed", type=int, default=0, help="SUMO and torch seed")
+    c.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a training key (scenario_overrides.agents.elapsed=true)")  # fmt: skip
+    c.set_defaults(func=cmd_clone)
+
+
 def _add_audit(sub) -> None:
     a = _verb(sub, "audit", "where a training config's reward has its optimum, before training",
               "Run the hold:T family (brake for the EMS vehicle at most T s) with idle, shockwave "
@@ -611,6 +637,7 @@ def build_parser() -> argparse.ArgumentParser:
     tu.set_defaults(func=cmd_tune)
 
     _add_audit(sub)
+    _add_clone(sub)
 
     rp = _verb(sub, "reproduce", "sweeps of both paper scenarios, figures and the report",
                "Run the sweeps of both paper scenarios (baselines, oracle, shipped policies; CAV "
