@@ -17,6 +17,7 @@ import contextlib
 import contextvars
 import inspect
 import os
+import sys
 import tempfile
 import threading
 import types
@@ -73,7 +74,9 @@ def evaluate(
     not pickle): a sweep with any instance runs all of its episodes so, whatever ``workers``
     says (its manifest records ``workers: 1``), and needs the local backend. The rows do not
     depend on it. libsumo runs one simulation per process: close your own libsumo env before.
-    Named controllers alone run in ``workers`` processes, as the CLI's do.
+    Named controllers alone run in ``workers`` processes, as the CLI's do (a script needs
+    the ``if __name__ == "__main__":`` guard of multiprocessing; a program read from stdin,
+    whose workers could not import it, runs in this process too).
 
     Raises:
         ValueError: a bad scenario, controller, grid or option (before any simulation).
@@ -84,25 +87,26 @@ def evaluate(
     import marl_ems.evaluate as ev  # the sweep module
 
     options = {"progress": False, **options}
-    for bad in ("controllers", "grid", "seeds", "out"):
-        options.pop(bad, None)
     names, instances = _split(controllers)
     if options.get("record", "none") != "none" and out is None:
         raise ValueError("record saves trajectory files: give out, the folder to keep them in")
     cfg = load_scenario(scenario, options.get("overrides"))
     pairs = ev.parse_grid(cfg, grid)
     signal_names = ev.validate_signal_controllers(cfg, options.get("signal_controllers"))
-    if instances:
-        if options.get("backend", "local") != "local":
-            raise ValueError(
-                "Controller instances run in this process: use backend 'local' (or give the "
-                "controllers by name, e.g. py:MODULE:CLASS, to run them on Ray)"
-            )
+    local = options.get("backend", "local") == "local"
+    if instances and not local:
+        raise ValueError(
+            "Controller instances run in this process: use backend 'local' (or give the "
+            "controllers by name, e.g. py:MODULE:CLASS, to run them on Ray)"
+        )
+    # in this process: instances, or a caller whose worker processes could not start
+    here = bool(instances) or (local and _main_not_importable())
+    if here:
         options["workers"] = 1
     with contextlib.ExitStack() as stack:
         if out is None:
             out = stack.enter_context(tempfile.TemporaryDirectory(prefix="marl_ems_evaluate_"))
-        if instances:
+        if here:
             stack.enter_context(_in_process(instances))
         csv_path = ev.evaluate(scenario, names, grid=pairs, seeds=seeds, out=out, **options)
         rows = ev.read_rows(csv_path)
@@ -112,6 +116,15 @@ def evaluate(
     return [r for r in rows
             if r["controller"] in canon and int(r["setting"]) < len(pairs)
             and int(r["seed"]) < seeds and (not sig or r.get("signal_controller") in sig)]  # fmt: skip
+
+
+def _main_not_importable() -> bool:
+    """Whether spawned worker processes would fail to start: they import the caller's main
+    module from its file, and a program read from stdin (``python - < script.py``) has none.
+    (A notebook or ``python -c`` has no file to import, which is fine.)"""
+    main = sys.modules.get("__main__")
+    path = getattr(main, "__file__", None)
+    return getattr(main, "__spec__", None) is None and path is not None and not os.path.isfile(path)
 
 
 def controller_name(controller: Controller) -> str:

@@ -144,5 +144,21 @@ print("ok")
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
 
 
+def test_a_program_read_from_stdin_runs_its_sweep_here(tmp_path):
+    """``python - < script.py``: spawned workers could not import such a main module, so the
+    sweep runs in the calling process (manifest: 1 worker), with the same rows."""
+    code = (
+        "from marl_ems import evaluate\n"
+        f"rows = evaluate('paper_1x1', ['idle'], grid='1,16', seeds=1, out={str(tmp_path)!r})\n"
+        "print(rows[0]['T_ev'])\n"
+    )
+    proc = subprocess.run([sys.executable, "-"], input=code, capture_output=True, text=True,
+                          cwd=tmp_path, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    manifest = json.loads((tmp_path / "paper_1x1" / "manifest.json").read_text())
+    assert manifest["workers"] == 1 and manifest["status"] == "complete"
+    assert float(proc.stdout.split()[-1]) > 0
+
+
 def test_the_package_exports_it():
     assert "evaluate" in marl_ems.__all__ and marl_ems.evaluate is evaluate
