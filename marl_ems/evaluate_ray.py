@@ -136,12 +136,12 @@ def _episode(chash: str, shared: list, task: Task) -> tuple[dict[str, Any], dict
 def _cluster(ray, address: str | None) -> dict[str, Any]:
     res = ray.cluster_resources()
     nodes = [n for n in ray.nodes() if n.get("Alive")]
+    # no machine addresses (node IPs, the --address given) in a results folder that ships
     return {
-        "address": address or "local",
+        "address": "local" if address is None else "cluster",
         "cluster_resources": {k: res[k] for k in sorted(res) if not k.startswith("node:")},
         "nodes": {
             n["NodeID"]: {
-                "ip": n["NodeManagerAddress"],
                 "head": "node:__internal_head__" in n.get("Resources", {}),
                 "cpus": n.get("Resources", {}).get("CPU", 0),
                 "tasks": 0,
@@ -194,7 +194,7 @@ def run_ray(
                         cause = getattr(e, "cause", None)
                         raise (cause if isinstance(cause, Exception) else e) from None
                     nodes = info["nodes"]
-                    new = {"ip": "?", "head": False, "cpus": 0, "tasks": 0}  # joined since
+                    new = {"head": False, "cpus": 0, "tasks": 0}  # joined since
                     nodes.setdefault(node, new)["tasks"] += 1
                     submit(2 * cpus)
                     yield row, traj

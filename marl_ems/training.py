@@ -705,7 +705,9 @@ def _bundle_meta(tcfg: TrainConfig, scfg, steps: int, wall: float, run: Path) ->
             "wall_s": round(wall, 1),
             "seed": tcfg.seed,
             "workers": tcfg.workers,
-            "run": str(run),
+            # the run folder relative to the bundle (which lies in it: policy/, best/): no
+            # machine's path; the command (--out) names it as a user would
+            "run": "..",
             "train_config": asdict(tcfg),
         },
         **provenance(),

@@ -42,7 +42,7 @@ from typing import Any, Literal
 from marl_ems.config import ConfigError, _rng, dataclass_from_yaml, load_scenario
 from marl_ems.evaluate import atomic_write_text, read_rows, rows_to_csv
 from marl_ems.training import TrainConfig, load_train_config
-from marl_ems.versions import command_line, provenance
+from marl_ems.versions import command_line, portable_path, provenance, recorded_command
 
 REPO = Path(__file__).resolve().parent.parent
 SAMPLERS = ("grid", "choice", "uniform", "loguniform", "randint")
@@ -194,12 +194,20 @@ def trial_train_config(cfg: SearchConfig, params: dict[str, Any], seed: int) -> 
 
 
 def trial_command(cfg: SearchConfig, params: dict[str, Any], seed: int, out: str) -> str:
-    """The ``marl-ems train`` command (run from the repository's root) that reruns a trial bit
-    for bit (same weights) into ``out``."""
+    """The ``marl-ems train`` command, run from the root of a checkout, that reruns a trial
+    bit for bit (same weights) into ``out``: the training config as a path in the source
+    tree (train/configs/x.yaml, whichever copy of the tree the search ran in; absolute only
+    for a config outside any), the trial's every setting a ``--set``."""
     over = trial_overrides(cfg, params, seed)
     sets = " ".join(f"--set {shlex.quote(f'{k}={json.dumps(v)}')}" for k, v in over.items())
-    cfg_path = os.path.relpath(cfg.train_config, REPO)
+    cfg_path = portable_path(cfg.train_config)
     return f"marl-ems train --config {shlex.quote(cfg_path)} {sets} --out {shlex.quote(out)}"
+
+
+def rerun_command(cfg: SearchConfig, params: dict[str, Any], trial_id: str) -> str:
+    """A trial's command as every record of it has it (trials.csv, its run.json, its
+    bundles' policy.json and model cards): into runs/rerun/SEARCH/TRIAL."""
+    return trial_command(cfg, params, _trial_seed(params), f"runs/rerun/{cfg.name}/{trial_id}")
 
 
 def _trial_seed(params: dict[str, Any]) -> int:
@@ -228,7 +236,8 @@ def run_trial(config: dict[str, Any], setup: dict[str, Any]) -> None:
     from marl_ems.training import train
 
     cfg = search_from_dict(setup["search"])
-    run = trial_dir(Path(setup["out"]), tune.get_context().get_trial_id())
+    trial_id = tune.get_context().get_trial_id()
+    run = trial_dir(Path(setup["out"]), trial_id)
     if run.exists():  # an unfinished trial of an interrupted search restarts from scratch
         shutil.rmtree(run)
     tcfg = trial_train_config(cfg, config, _trial_seed(config))
@@ -243,7 +252,10 @@ def run_trial(config: dict[str, Any], setup: dict[str, Any]) -> None:
         else:
             tune.report(_tune_metrics(row))
 
-    train(tcfg, run, progress=False, on_eval=report)
+    # run.json, the bundles and their cards record the marl-ems command that reruns the
+    # trial, not this process's (Ray's default_worker.py with its node's address)
+    with recorded_command(rerun_command(cfg, config, trial_id)):
+        train(tcfg, run, progress=False, on_eval=report)
     if last:
         tune.report(_tune_metrics(last[-1]))
 
@@ -547,9 +559,7 @@ def trial_row(cfg: SearchConfig, trial_id: str, status: str, params: dict[str, A
         shockwave_human_tt=float(best.get("shockwave_human_tt", math.nan)),
         run_status=meta.get("status", "missing"),
         run=os.path.relpath(run, out),
-        command=trial_command(
-            cfg, params, _trial_seed(params), f"runs/rerun/{cfg.name}/{trial_id}"
-        ),
+        command=rerun_command(cfg, params, trial_id),
     )
     return row
 

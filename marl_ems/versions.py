@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import platform
 import subprocess
 import sys
@@ -42,14 +44,51 @@ def git_commit() -> str:
     return (sha + ("-dirty" if dirty else "")) if sha else "unknown"
 
 
+def checkout_root(path: str | os.PathLike) -> Path | None:
+    """The marl-ems source tree (a checkout, or a copy of one) that holds ``path``: the
+    nearest folder above it with pyproject.toml and marl_ems/; None outside any."""
+    p = Path(path).resolve()
+    for root in p.parents:
+        if (root / "pyproject.toml").is_file() and (root / "marl_ems").is_dir():
+            return root
+    return None
+
+
+def portable_path(path: str | os.PathLike) -> str:
+    """``path`` as it holds on another machine: relative to the source tree it lies in
+    (train/configs/x.yaml, runs/NAME), else its absolute form."""
+    p = Path(path).resolve()
+    root = checkout_root(p)
+    return p.relative_to(root).as_posix() if root is not None else str(p)
+
+
 def provenance() -> dict[str, object]:
     return {"versions": package_versions(), "git_commit": git_commit()}
 
 
+_RECORDED: list[str] = []  # the command to record instead of this process's (recorded_command)
+
+
+@contextlib.contextmanager
+def recorded_command(command: str):
+    """``command_line()`` is ``command`` in the block: a run made by another program (a Ray
+    Tune trial, whose process is Ray's ``default_worker.py``) records the ``marl-ems``
+    command that reruns it, not that program's command line."""
+    _RECORDED.append(command)
+    try:
+        yield
+    finally:
+        _RECORDED.pop()
+
+
 def command_line() -> str:
-    """The command that is running, as a user would type it (``marl-ems ...``)."""
+    """The command that is running, as a user would type it (``marl-ems ...``), or the one
+    ``recorded_command`` names."""
     import os
     import shlex
+
+    if _RECORDED:
+        return _RECORDED[-1]
 
     prog = os.path.basename(sys.argv[0]) if sys.argv else "python"
     if prog in ("cli.py", "__main__.py"):

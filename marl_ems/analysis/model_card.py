@@ -112,7 +112,7 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
         return signal_card(policy, seeds=seeds, workers=workers, results=results, notes=notes,
                            grids=grids)  # fmt: skip
     tr = meta["training"]
-    run = Path(tr["run"])
+    run = _run_dir(tr, policy)
     run_meta: dict[str, Any] = {}
     if (run / "run.json").exists():
         run_meta = json.loads((run / "run.json").read_text())
@@ -142,7 +142,7 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
         "",
         "## Training",
         "",
-        f"- command: `{tr.get('command') or run_meta.get('command', 'see run.json')}`",
+        f"- command: `{_command(tr.get('command') or run_meta.get('command', ''))}`",
         f"- total steps: {tr['total_steps']:,} (CAV-row steps), workers: {tr['workers']}, seed: {tr['seed']}",
         f"- wall time: {tr['wall_s'] / 60:.1f} min on {meta['versions']['platform']} "
         f"({os.cpu_count()} CPUs), SUMO {meta['versions']['eclipse-sumo']}, torch {meta['versions']['torch']}",
@@ -254,14 +254,32 @@ def card_grids(scen: str) -> dict[str, Any]:
     return grids
 
 
-def _run_command(tr: dict[str, Any]) -> str:
-    run = Path(tr.get("run", "")) / "run.json"
+def _run_dir(tr: dict[str, Any], policy: Path) -> Path:
+    """The bundle's run folder: recorded relative to the bundle ('..': the bundle lies in
+    its run; older bundles recorded an absolute path)."""
+    run = Path(tr.get("run", "") or "..")
+    return run if run.is_absolute() else policy / run
+
+
+def _command(command: str) -> str:
+    """A recorded command as the card shows it; a Ray worker's command line (what older tune
+    trials recorded, with a node's address) is no way to rerun the run, nor to be shipped."""
+    if not command:
+        return "see run.json"
+    if "default_worker.py" in command or "--node-ip-address" in command:
+        return "a Ray Tune trial's: the marl-ems train command of its row in trials.csv"
+    return command
+
+
+def _run_command(tr: dict[str, Any], policy: Path) -> str:
+    run = _run_dir(tr, policy) / "run.json"
     if tr.get("run") and run.exists():
-        return json.loads(run.read_text()).get("command", "see run.json")
+        return _command(json.loads(run.read_text()).get("command", ""))
     return "see run.json"
 
 
-def _trained_lines(meta: dict[str, Any], kind: str, partner: Path | None) -> list[str]:
+def _trained_lines(meta: dict[str, Any], kind: str, partner: Path | None,
+                   policy: Path = Path(".")) -> list[str]:  # fmt: skip
     """What the bundle is and how it was trained (either backend's bundle)."""
     from marl_ems.analysis.signals import _shown
 
@@ -287,7 +305,7 @@ def _trained_lines(meta: dict[str, Any], kind: str, partner: Path | None) -> lis
         f"{others}; (x_a, d) sampled per episode from the training ranges "
         f"{_settings(tc.get('scenario_overrides', {}))}.", "",
         "## Training", "",
-        f"- command: `{tr.get('command') or _run_command(tr)}`",
+        f"- command: `{_command(tr['command']) if tr.get('command') else _run_command(tr, policy)}`",
         f"- total steps: {tr['total_steps']:,} (agent steps), workers: {tr.get('workers')}, "
         f"seed: {tr.get('seed')}",
         f"- wall time: {tr['wall_s'] / 60:.1f} min on {meta['versions']['platform']}, SUMO "
@@ -357,7 +375,7 @@ def signal_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2,
     out_dir = Path(results) if results else policy / "evaluation"
     what = "signal policy" if kind == "tls" else "CAV policy"
     lines = [f"# Model card: `{policy.name}` ({scen}, {what})", "",
-             *_trained_lines(meta, kind, partner)]  # fmt: skip
+             *_trained_lines(meta, kind, partner, policy)]  # fmt: skip
     csvs = []
     for name, grid in grids.items():
         t = time.perf_counter()
