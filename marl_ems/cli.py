@@ -78,8 +78,9 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     controller = make_controller(args.controller, policies)
     env = EmsCorridorEnv(cfg, record=True, backend=args.backend)
     try:
-        res = run_episode(env, controller, seed=args.seed, x_a=args.x_a, d=args.d,
-                          label=args.controller)
+        res = run_episode(
+            env, controller, seed=args.seed, x_a=args.x_a, d=args.d, label=args.controller
+        )
     finally:
         env.close()
     rec = res.record

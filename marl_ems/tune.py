@@ -724,7 +724,7 @@ def run_search(config: str | os.PathLike, out: str | os.PathLike | None = None,
         raise SearchInterrupted(
             f"search {out_dir} stopped before its trials.csv was written; search.json says "
             f"interrupted; resume with {resume_with}", (signals or [None])[0] or getattr(
-                e, "signum", None))  # fmt: skip
+                e, "signum", None)) from None  # fmt: skip
     if not signals:
         finish(out_dir, time.perf_counter() - t0, "complete")
         return path
@@ -735,7 +735,9 @@ def run_search(config: str | os.PathLike, out: str | os.PathLike | None = None,
     cut = sum(t["status"] == INTERRUPTED for t in trials)
     raise SearchInterrupted(
         f"search {out_dir} stopped: {len(trials)} trials in {path} ({cut} {INTERRUPTED}, not "
-        f"ranked); search.json says interrupted; resume with {resume_with}", signals[0])
+        f"ranked); search.json says interrupted; resume with {resume_with}",
+        signals[0],
+    )
 
 
 def finish(out: Path, wall_s: float, status: str = "complete") -> None:

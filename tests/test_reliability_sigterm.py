@@ -48,7 +48,9 @@ def term(p: subprocess.Popen, how: str) -> None:
 
 
 def one_line(err: str, start: str) -> str:
-    assert "Traceback" not in err and "BrokenPipe" not in err and "KeyboardInterrupt" not in err, err
+    assert "Traceback" not in err and "BrokenPipe" not in err and "KeyboardInterrupt" not in err, (
+        err
+    )
     lines = [ln for ln in err.splitlines() if ln.startswith(start)]
     assert len(lines) == 1, err
     return lines[0]

@@ -59,14 +59,14 @@ def test_bench_episodes_0_on_a_signal_scenario_is_one_line_before_sumo():
     assert "median" not in lines[0].split("(")[0]
 
 
-BOOM = '''
+BOOM = """
 from marl_ems.controllers import Controller
 
 
 class Boom(Controller):
     def act(self, observations):
         raise RuntimeError("kaboom")
-'''
+"""
 
 
 def test_rollout_names_a_failing_controller_as_given(tmp_path):
