@@ -169,6 +169,10 @@ def search_section(scen: str, search_dir: Path, fig_dir: Path,
                       f"{float(first['score']):.3g}, T_ev {float(first['T_ev']):.1f} s, T_cav "
                       f"{float(first['T_cav']):.1f} s).", ""]  # fmt: skip
     lines += [f"![{title}](figures/{paths[0].name})", "",
+              f"*Each trial of the `marl-ems tune` search: its best held-out evaluation (mean "
+              f"over the held-out settings and evaluation seeds), EMS against {what}; the "
+              "non-dominated front, the best-scored trial and the references on the same "
+              "settings and seeds. Drawn by `marl-ems reproduce` from the trials file.*", "",
               f"Trials: `{_shown(trials_csv)}`.", ""]  # fmt: skip
     return lines, paths
 
@@ -249,7 +253,15 @@ def scenario_section(
                  "(n.s.: within the seed-to-seed 95 % interval)")  # fmt: skip
         paths = plot_heatmap(data, title, fig_dir / name)
         figs += paths
-        lines += [f"![{title}](figures/{paths[0].name})", ""]
+        lines += [f"![{title}](figures/{paths[0].name})", "",
+                  f"*Each cell: how much {'more' if m == 'q' else 'less'} "
+                  f"{METRIC_TITLE[m]} {short_name(c)} has than {ref}, in %, at that start "
+                  f"setting (x_a, d) of the "
+                  f"{len(info['grid'])} settings swept, mean over "
+                  f"{(n_seeds := len({r['seed'] for r in rows}))} seed{'' if n_seeds == 1 else 's'} "
+                  f"(positive: {short_name(c)} better; n.s.: within the seed-to-seed 95 % "
+                  f"interval). Drawn by `marl-ems reproduce` from `{_shown(info['csv'])}`.*",
+                  ""]  # fmt: skip
     # time-space diagrams
     grid = info["grid"]
     stop_x = [0.0] + ([-cfg.stop_line_gap] if cfg.network.intersections == 2 else [])
@@ -267,7 +279,12 @@ def scenario_section(
             )
             paths = plot_time_space(panels, title, fig_dir / f"{scen}_timespace_set{idx}")
             figs += paths
-            lines += [f"![{title}](figures/{paths[0].name})", ""]
+            lines += [f"![{title}](figures/{paths[0].name})", "",
+                      "*Distance against time of the vehicles in the CAV's lane (grey), the CAV "
+                      "(orange) and the EMS vehicle (pink; dashed while in the other lane), one "
+                      f"panel per controller, seed 0 of setting {idx}; bands: the corridor "
+                      "signal at each stop line. Drawn by `marl-ems reproduce`; one setting: "
+                      f"`marl-ems timespace --scenario {scen} --x-a {x_a:g} --d {d:g}`.*", ""]  # fmt: skip
     search_lines, search_figs = search_section(scen, search_dir or search_path(scen), fig_dir)
     lines += search_lines
     figs += search_figs
