@@ -77,7 +77,7 @@ nav:
       - Audit a reward before training: tutorials/audit.md
       - On a Ray cluster: tutorials/ray-cluster.md
       - Signal agents and preemption: tutorials/signals.md
-      - "The Python API: Gymnasium and evaluate": tutorials/python-api.md
+      - "The Python API: Gymnasium, evaluate, figures": tutorials/python-api.md
   - Reference:
       - CLI: reference/cli.md
       - Scenario keys: reference/scenario-keys.md

@@ -193,7 +193,11 @@ def heatmap_data(
     rows: list[dict[str, Any]], controller: str, reference: str, metric: str
 ) -> HeatmapData:
     """% better than the reference per (x_a, d) cell: positive = ``controller`` is better.
-    Cells sit at the requested setting, so the paper's grid reads as the paper's."""
+    Cells sit at the requested setting, so the paper's grid reads as the paper's.
+
+    ``rows``: a sweep's rows (``marl_ems.evaluate(...)``'s, or ``read_rows`` of an
+    episodes.csv) holding both controllers; ``metric``: ``T_cav``, ``T_ev`` or ``q``. Draw it
+    with ``plot_heatmap``."""
     cells = compare(rows, controller, reference, TIME_METRICS.get(metric, metric))
     req = [(c.x_a if math.isnan(c.x_a_req) else c.x_a_req,
             c.d if math.isnan(c.d_req) else c.d_req) for c in cells]  # fmt: skip
@@ -350,6 +354,11 @@ _SIGNAL_COLOR = {"G": "#2ca02c", "y": "#ffbf00", "r": "#d62728"}
 def plot_time_space(
     panels: list[TimeSpaceData], title: str, path_stem: Path, lane: int = 1
 ) -> list[Path]:
+    """Time-space diagram, one panel per recorded episode (``time_space_data``, e.g. one per
+    controller at one setting): distance from the corridor entrance against time of the
+    vehicles in ``lane`` (grey), the CAV (orange) and the EMS vehicle (pink; dashed while in
+    the other lane); bands on each stop line: the corridor signal (green, yellow, red).
+    PNG and SVG at ``path_stem``; returns the paths."""
     plt = _plt()
     fig, axes = plt.subplots(
         1, len(panels), figsize=(5.2 * len(panels), 4.2), sharey=True, squeeze=False
