@@ -104,6 +104,8 @@ def separate_labels(fig, max_tries: int = 40) -> None:
     below its place, nearest first. Labels that cannot be freed keep their place."""
     from matplotlib.text import Annotation
 
+    if not any(isinstance(t, Annotation) for ax in fig.axes for t in ax.texts):
+        return  # nothing to place (heatmaps, time-space diagrams): no layout pass
     r = _renderer(fig)
     labels = [t for t in drawn_texts(fig)
               if isinstance(t, Annotation) and t.anncoords == "offset points"]  # fmt: skip
