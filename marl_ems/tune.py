@@ -193,15 +193,21 @@ def trial_train_config(cfg: SearchConfig, params: dict[str, Any], seed: int) -> 
     return load_train_config(cfg.train_config, trial_overrides(cfg, params, seed))
 
 
+TRIAL_ENV = "OMP_NUM_THREADS=1"  # what a Ray worker runs with, written before the command
+
+
 def trial_command(cfg: SearchConfig, params: dict[str, Any], seed: int, out: str) -> str:
     """The ``marl-ems train`` command, run from the root of a checkout, that reruns a trial
     bit for bit (same weights) into ``out``: the training config as a path in the source
     tree (train/configs/x.yaml, whichever copy of the tree the search ran in; absolute only
-    for a config outside any), the trial's every setting a ``--set``."""
+    for a config outside any), the trial's every setting a ``--set``, and the one BLAS thread
+    Ray gives its workers (``OMP_NUM_THREADS=1``: with the machine's default thread count
+    the weights differ in their last bits)."""
     over = trial_overrides(cfg, params, seed)
     sets = " ".join(f"--set {shlex.quote(f'{k}={json.dumps(v)}')}" for k, v in over.items())
     cfg_path = portable_path(cfg.train_config)
-    return f"marl-ems train --config {shlex.quote(cfg_path)} {sets} --out {shlex.quote(out)}"
+    return (f"{TRIAL_ENV} marl-ems train --config {shlex.quote(cfg_path)} {sets} "
+            f"--out {shlex.quote(out)}")  # fmt: skip
 
 
 def rerun_command(cfg: SearchConfig, params: dict[str, Any], trial_id: str) -> str:

@@ -71,11 +71,11 @@ def test_a_trial_reruns_from_its_row_with_identical_weights(search: Path, tmp_pa
     row = _rows(search / "trials.csv")[0]
     rerun = tmp_path / "rerun"
     args = shlex.split(row["command"])
-    assert args[:2] == ["marl-ems", "train"] and args[args.index("--out") + 1].startswith(
-        "runs/rerun/"
-    )
+    # as written in a shell: the env assignment first (Ray's one BLAS thread), then the command
+    assert args[:3] == ["OMP_NUM_THREADS=1", "marl-ems", "train"], row["command"]
+    assert args[args.index("--out") + 1].startswith("runs/rerun/")
     args[args.index("--out") + 1] = str(rerun)
-    r = _cli(*args[1:])
+    r = _cli(*args[2:], env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert r.returncode == 0, r.stderr[-3000:]
     a, b = _weights(search / row["run"] / "policy"), _weights(rerun / "policy")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

@@ -51,7 +51,8 @@ def test_a_trial_reruns_in_another_tree_from_its_row_and_records_it_everywhere(t
         (row,) = list(csv.DictReader(fh))
     command = row["command"]
     args = shlex.split(command)
-    assert args[:4] == ["marl-ems", "train", "--config", "train/configs/paper_1x2.yaml"], command
+    assert args[:5] == ["OMP_NUM_THREADS=1", "marl-ems", "train", "--config",
+                        "train/configs/paper_1x2.yaml"], command  # fmt: skip
     run = out / row["run"]
     assert json.loads((run / "run.json").read_text())["command"] == command
     for bundle in ("policy", "best"):
@@ -66,7 +67,7 @@ def test_a_trial_reruns_in_another_tree_from_its_row_and_records_it_everywhere(t
     # machine's cores) the weights differ (a gap of its own, in the report of issue 22)
     rerun = tmp_path / "rerun"
     args[args.index("--out") + 1] = str(rerun)
-    r = subprocess.run([sys.executable, "-m", "marl_ems.cli", *args[1:]], cwd=ROOT,
+    r = subprocess.run([sys.executable, "-m", "marl_ems.cli", *args[2:]], cwd=ROOT,
                        env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True,
                        text=True, timeout=900)  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
