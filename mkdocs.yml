@@ -89,5 +89,6 @@ nav:
       - Speed: lab-notes/speed.md
       - Training: lab-notes/training.md
       - Results: lab-notes/results.md
+      - Objectives and the audit: lab-notes/objectives.md
       - RLlib and Ray: lab-notes/ray.md
       - Signal agents: lab-notes/signals.md
