@@ -28,7 +28,7 @@ OBJECTIVES: tuple[tuple[str, str, str, str], ...] = (
     ("fork", "the authors' code reward", "{scen}_fork",
      "reward.kind fork (Flow's rl_forEV_env.py)"),
     ("travel_time", "travel time", "{scen}_travel_time",
-     "reward.kind travel_time, w_ev 10, w_cav 1"),
+     "-w_ev per s of EMS time, -w_cav per s of CAV time"),
 )  # fmt: skip
 # Shipped audits (train/audit/NAME, marl-ems audit --out train/audit/NAME) and their configs.
 AUDITS: tuple[tuple[str, str], ...] = (
@@ -39,13 +39,37 @@ AUDITS: tuple[tuple[str, str], ...] = (
 )
 
 
+def trained_with(path: Path) -> str:
+    """The reward and the labelled options a bundle was trained with (from its policy.json)."""
+    try:
+        tc = json.loads((path / "policy.json").read_text())["training"]["train_config"]
+    except (OSError, KeyError, ValueError):
+        return ""
+    over, ppo = tc.get("scenario_overrides", {}), tc.get("ppo", {})
+    kind = over.get("reward.kind", "paper")
+    keys = {"paper": ("nu1", "nu2", "nu3", "nu4"), "fork": ("fork_ev", "fork_cav"),
+            "travel_time": ("w_ev", "w_cav", "w_humans")}[kind]  # fmt: skip
+    weights = ", ".join(f"{k} {over[f'reward.{k}']:g}" for k in keys if f"reward.{k}" in over)
+    parts = [f"reward.kind {kind}" + (f" ({weights})" if weights else ""),
+             f"gamma {ppo.get('gamma', 0):g}"]  # fmt: skip
+    if over.get("agents.elapsed"):
+        parts.append("t_elapsed in the observation")
+    if ppo.get("init_action_mean"):
+        parts.append(f"PPO started at action mean {ppo['init_action_mean']:g}")
+    if tc.get("init_policy"):
+        parts.append(f"warm start {tc['init_policy']}")
+    return "; ".join(parts)
+
+
 def shipped_objectives(scen: str, policies: Path) -> list[dict[str, str]]:
     """The objectives of ``OBJECTIVES`` with a shipped bundle for ``scen``, in order."""
     out = []
     for key, label, folder, what in OBJECTIVES:
         path = policies / folder.format(scen=scen)
         if (path / "SHA256SUMS").exists():
-            out.append({"key": key, "label": label, "path": str(path), "what": what})
+            how = trained_with(path)
+            out.append({"key": key, "label": label, "path": str(path),
+                        "what": f"{what}; trained with {how}" if how else what})  # fmt: skip
     return out
 
 

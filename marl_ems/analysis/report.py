@@ -52,7 +52,10 @@ from marl_ems.summary import TIME_METRICS, controller_means, fmt, same_rows, sum
 from marl_ems.versions import command_line, provenance
 
 SCENARIOS = ("paper_1x1", "paper_1x2")
-HEADLINE = "travel_time"  # the objective whose policy the claims table and the figures show
+# The objective whose policy the claims table and the figures show, per scenario: the one
+# whose shipped policy meets the bar (paper_1x1's travel-time policy; paper_1x2's travel-time
+# policy does not, so its section keeps the Eq. 7 policy shipped before).
+HEADLINE = {"paper_1x1": "travel_time", "paper_1x2": "eq7"}
 NAMED = ((1.0, 16.0), (-191.0, 8.5))  # the paper's Fig. 11 and Fig. 12 settings
 CLAIMS_NOTE = (
     "Project: DRL vs the shockwave (model-based) controller, positive = DRL better. Grid "
@@ -107,7 +110,7 @@ def run_sweeps(results: Path, quick: bool, workers: int, backend: str = "local",
             grid = quick_grid(grid)
         # every shipped objective's policy, the headline first (travel time where shipped)
         objectives = shipped_objectives(scen, _root() / "train" / "policies")
-        objectives.sort(key=lambda o: o["key"] != HEADLINE)
+        objectives.sort(key=lambda o: o["key"] != HEADLINE.get(scen, "travel_time"))
         learned = [f"rl:{o['path']}" for o in objectives]
         controllers = [*learned, "shockwave", "idle", "oracle"]
         sub = results / ("quick" if quick else "full")
