@@ -73,6 +73,12 @@ def _root() -> Path:
     return Path(__file__).resolve().parents[2]
 
 
+def _safe(name: str) -> str:
+    """A figure's file name: letters, digits, '-', '_' and '.' (a policy's label has spaces
+    and parentheses, which Markdown image links and shells take apart)."""
+    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name).strip("_")
+
+
 def policy_path(scenario: str) -> Path:
     return _root() / "train" / "policies" / scenario
 
@@ -251,7 +257,7 @@ def scenario_section(
     pairs += [(c, "oracle", m) for c in [*shown, "shockwave", "idle"] for m in ("T_cav", "T_ev")]
     for c, ref, m in pairs:
         data = heatmap_data(rows, c, ref, m)
-        name = f"{scen}_heatmap_{short_name(c)}_vs_{ref}_{m}"
+        name = _safe(f"{scen}_heatmap_{short_name(c)}_vs_{ref}_{m}")
         title = (f"{scen}: {METRIC_TITLE[m]}, % {short_name(c)} better than {ref} "
                  "(n.s.: within the seed-to-seed 95 % interval)")  # fmt: skip
         paths = plot_heatmap(data, title, fig_dir / name)
