@@ -43,3 +43,23 @@ def make_env():
     yield _make
     for env in envs:
         env.close()
+
+
+def start_cli(*args: str, log: Path) -> subprocess.Popen:
+    """marl-ems in its own session (a terminal's process group, or a job a scheduler
+    starts), Ctrl-C restored, stderr to ``log``."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "marl_ems.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
+        stderr=open(log, "w"), text=True, start_new_session=True,  # noqa: SIM115
+        preexec_fn=sigint_default,
+    )  # fmt: skip
+
+
+def wait_for(cond, timeout: float, what: str) -> None:
+    import time
+
+    end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.1)

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, sigint_default
+from conftest import ROOT, start_cli, wait_for
 from proctable import alive, descendants
 from sweeps import assert_interrupted_sweep
 
@@ -26,21 +26,6 @@ ORACLE = dict(
 )  # fmt: skip  (analytic rows: no SUMO, fast)
 
 
-def start_cli(*args: str, log: Path) -> subprocess.Popen:
-    """marl-ems in its own session (a terminal's process group), stderr to ``log``."""
-    return subprocess.Popen(
-        [sys.executable, "-m", "marl_ems.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
-        stderr=open(log, "w"), text=True, start_new_session=True,  # noqa: SIM115
-        preexec_fn=sigint_default,
-    )  # fmt: skip
-
-
-def wait_for(cond, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.1)
 
 
 def test_a_csv_cut_mid_line_drops_that_row_and_recomputes_it(tmp_path):

@@ -8,12 +8,10 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
-from conftest import ROOT, sigint_default
+from conftest import start_cli, wait_for
 from proctable import alive, descendants
 
 from marl_ems.evaluate import read_rows
@@ -21,21 +19,6 @@ from marl_ems.evaluate import read_rows
 EXIT_SIGTERM = 128 + signal.SIGTERM
 
 
-def start_cli(*args: str, log: Path) -> subprocess.Popen:
-    """marl-ems in its own session (as a job a scheduler starts), stderr to ``log``."""
-    return subprocess.Popen(
-        [sys.executable, "-m", "marl_ems.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
-        stderr=open(log, "w"), text=True, start_new_session=True,  # noqa: SIM115
-        preexec_fn=sigint_default,
-    )  # fmt: skip
-
-
-def wait_for(cond, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.1)
 
 
 def term(p: subprocess.Popen, how: str) -> None:
