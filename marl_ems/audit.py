@@ -555,8 +555,11 @@ def summary_lines(res: AuditResult) -> list[str]:
                      f"is the criterion's in {s['agree']} of {s['settings']} settings")  # fmt: skip
         lines.append(
             f"  reward's per-setting optimum: {fmt(s['optimum'])}"
-            + ("  (meets the criterion)" if meets(s["optimum"], tolerance, cav_gain,
-                                                  res.criterion) else "")  # fmt: skip
+            + (
+                "  (meets the criterion)"
+                if meets(s["optimum"], tolerance, cav_gain, res.criterion)
+                else ""
+            )  # fmt: skip
         )
         lines.append(f"  criterion's envelope (best per setting): {fmt(s['envelope'])}")
     if res.weights:

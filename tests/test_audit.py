@@ -150,7 +150,14 @@ def test_a_small_real_audit_writes_its_files_and_resumes(tmp_path):
     first = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert first.returncode == 0, first.stderr
     assert "first choice is the criterion's in" in first.stdout
-    for f in ("audit.csv", "manifest.json", "summary.json", "choices.csv", "weights_paper.csv", "audit.png"):
+    for f in (
+        "audit.csv",
+        "manifest.json",
+        "summary.json",
+        "choices.csv",
+        "weights_paper.csv",
+        "audit.png",
+    ):
         assert (out / f).is_file(), f
     text = (out / "audit.csv").read_text()
     assert text.count("\n") == 1 + 2 * 3  # header + settings x (idle, shockwave, hold:10)

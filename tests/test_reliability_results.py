@@ -26,8 +26,6 @@ ORACLE = dict(
 )  # fmt: skip  (analytic rows: no SUMO, fast)
 
 
-
-
 def test_a_csv_cut_mid_line_drops_that_row_and_recomputes_it(tmp_path):
     path = evaluate("paper_1x2", out=tmp_path, **ORACLE)
     whole = path.read_text()

@@ -19,8 +19,6 @@ from marl_ems.evaluate import read_rows
 EXIT_SIGTERM = 128 + signal.SIGTERM
 
 
-
-
 def term(p: subprocess.Popen, how: str) -> None:
     """SIGTERM to the process (docker stop, kill PID) or to its whole group (timeout, a
     Slurm job step's processes)."""

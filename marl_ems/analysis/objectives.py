@@ -83,7 +83,9 @@ def _per_seed_pct(rows: list[dict[str, Any]], controller: str, reference: str,
             if not (isinstance(v, float) and math.isnan(v)):
                 sums[(r["controller"], int(r["seed"]))].append(float(v))
     seeds = sorted({s for c, s in sums if c == controller} & {s for c, s in sums if c == reference})
-    return [100 * (np.mean(sums[(controller, s)]) / np.mean(sums[(reference, s)]) - 1) for s in seeds]
+    return [
+        100 * (np.mean(sums[(controller, s)]) / np.mean(sums[(reference, s)]) - 1) for s in seeds
+    ]
 
 
 def _ci(values: list[float]) -> str:
@@ -120,7 +122,11 @@ def verdict(row: dict[str, Any]) -> str:
         return "= idle (drives as a human): a baseline, not a result"
     parts = [
         ("EMS kept" if row["ems_kept"] else "EMS not kept"),
-        (f"CAV >= {100 * TARGET_CAV_CUT:g} % faster" if row["cav_cut"] else "CAV cut short of the bar"),
+        (
+            f"CAV >= {100 * TARGET_CAV_CUT:g} % faster"
+            if row["cav_cut"]
+            else "CAV cut short of the bar"
+        ),
         ("throughput higher" if row["q_raised"] else "throughput not higher"),
     ]
     return ("**meets the bar**: " if row["met"] else "misses: ") + ", ".join(parts)
@@ -172,7 +178,9 @@ def audit_lines(name: str, config: str, summary: dict[str, Any]) -> list[str]:
         if pen:
             return (f"EMS {100 * p.get('T_ev_vs_idle', math.nan):+.1f} % vs idle, humans "
                     f"{100 * p['human_tt']:+.1f} % vs shockwave")  # fmt: skip
-        return f"EMS {100 * p['T_ev']:+.1f} %, CAV {100 * p['T_cav']:+.1f} %, q {100 * p['q']:+.1f} %"
+        return (
+            f"EMS {100 * p['T_ev']:+.1f} %, CAV {100 * p['T_cav']:+.1f} %, q {100 * p['q']:+.1f} %"
+        )
 
     lines = [f"**{name}** (`marl-ems audit --config {config}`, reward {summary['summaries'][0]['kind']} "
              f"{summary['summaries'][0]['weights']}):", ""]  # fmt: skip

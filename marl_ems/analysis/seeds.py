@@ -30,7 +30,9 @@ def seed_bundles(search: Path) -> list[dict[str, Any]]:
 
         sel = json.loads((b / "policy.json").read_text()).get("training", {}).get("selected_by", "")
         score = float(sel.split("score ")[1].split()[0]) if "score " in sel else float("nan")
-        out.append({"seed": int(b.name.split("_")[1]), "trial": b.name, "score": score, "bundle": b})
+        out.append(
+            {"seed": int(b.name.split("_")[1]), "trial": b.name, "score": score, "bundle": b}
+        )
     if not out:
         raise ValueError(f"{search}: neither a search (trials.csv) nor seed_K/ bundles")
     return out
