@@ -132,3 +132,10 @@ def test_verdict_texts():
     assert verdict(-3.1, ">=", 9.0, ">= +9 %", "-3.1 %", 0.0)[0] == "opposite (-3.1 % vs >= +9 %)"
     assert verdict(-12.0, "<=", -27.0, "<= -27 %", "-12.0 %", 0.0)[0].startswith("not reproduced")
     assert verdict(math.nan, ">=", 9.0, "", "")[1] is None
+
+
+def test_a_policy_equal_to_idle_counts_as_idle_not_as_drl(tmp_path):
+    claims = paper_claims_table(make_rows(tmp_path, scenario="paper_1x1"), "paper_1x1", RL)
+    line = claims_overview("paper_1x1", claims, baseline="idle")
+    assert "rows equal idle's" in line and "no claim is measured for DRL" in line
+    assert "reproduced" not in line

@@ -336,8 +336,15 @@ def claims_markdown(claims: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
-def claims_overview(scenario: str, claims: list[dict[str, Any]]) -> str:
-    """One line for the report's top: how many claims hold, and which do not, by how much."""
+def claims_overview(
+    scenario: str, claims: list[dict[str, Any]], baseline: str | None = None
+) -> str:
+    """One line for the report's top: how many claims hold, and which do not, by how much.
+    ``baseline``: the controller whose rows the DRL policy's equal (e.g. idle): then none of
+    its claims counts as the DRL policy's, and the line says so."""
+    if baseline:
+        return (f"{scenario}: the learned policy's rows equal {baseline}'s, so no claim is "
+                f"measured for DRL ({baseline} is a baseline, not a result).")  # fmt: skip
     ok = [c["short"] for c in claims if c["reproduced"] is True]
     bad = [f"{c['short']}: {c['verdict']}" for c in claims if c["reproduced"] is False]
     na = [c["short"] for c in claims if c["reproduced"] is None]

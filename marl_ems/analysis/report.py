@@ -135,6 +135,14 @@ def run_sweeps(results: Path, quick: bool, workers: int, backend: str = "local",
     return out
 
 
+def _baseline_of(info: dict[str, Any]) -> str | None:
+    """'idle' when the headline policy's rows equal idle's (it then counts as idle)."""
+    learned = [c for c in info["controllers"] if c.startswith("rl:")]
+    if not learned:
+        return None
+    return "idle" if same_rows(read_rows(info["csv"]), learned[0], "idle") else None
+
+
 def scenario_claims(scen: str, info: dict[str, Any]) -> list[dict[str, Any]]:
     rows = read_rows(info["csv"])
     learned = [c for c in info["controllers"] if c.startswith("rl:")]
@@ -410,7 +418,9 @@ def write_report(sweeps: dict[str, dict[str, Any]], out: Path, command: str, wal
              f"SUMO {prov['versions']['eclipse-sumo']}, at {time.strftime('%Y-%m-%d %H:%M %Z')}.", ""]  # fmt: skip
     claims = {scen: scenario_claims(scen, info) for scen, info in sweeps.items()}
     body += ["## The paper's claims: verdicts", ""]
-    body += [f"- {claims_overview(scen, c)}" for scen, c in claims.items()]
+    body += [
+        f"- {claims_overview(scen, c, _baseline_of(sweeps[scen]))}" for scen, c in claims.items()
+    ]
     body += ["", "Each scenario's section opens with the table (paper, source, project value, "
              "95 % interval, verdict).", ""]  # fmt: skip
     figures: list[Path] = []
