@@ -529,34 +529,7 @@ class EmsCorridorEnv(ParallelEnv):
             )
         if self._snapshot is None or not self.agents:
             raise RuntimeError("call reset() before step() (the episode has ended)")
-        if not isinstance(actions, dict):
-            raise ActionError(
-                f"actions must be a dict of agent name -> action, got {type(actions).__name__} "
-                f"{actions!r:.80}"
-            )
-        if not self._agent_set.issuperset(actions):
-            unknown = sorted(map(str, set(actions) - self._agent_set))
-            raise ActionError(
-                f"actions for unknown agent(s) {unknown}: this env's agents are "
-                f"{self.possible_agents[0]}..{self.possible_agents[-1]}"
-            )
-        # Hot path (the env's cost next to SUMO's step): constants bound at construction,
-        # plain-float clipping, loops over the slots that hold a vehicle only.
-        limit = self._max_accel
-        accel: dict[str, float | None] = {}
-        isfinite, ndarray = math.isfinite, np.ndarray
-        for a, vid in self._assigned:
-            act = actions.get(a)
-            if act is None:
-                accel[vid] = None
-                continue
-            if type(act) is ndarray and act.shape == (1,) and act.dtype.kind == "f":
-                u = float(act[0])  # the common case: a policy's float row
-            else:
-                u = _action_value(a, act)
-            if not isfinite(u):
-                raise ActionError(f"action for {a}: {act!r} is not finite")
-            accel[vid] = (1.0 if u > 1.0 else (u if u >= -1.0 else -1.0)) * limit
+        accel = self._accelerations(actions)
         if self._n_tls:
             self._signals.apply(actions, self._snapshot, self._sim.set_phase)
         snap = self._sim.step(accel)
@@ -587,36 +560,14 @@ class EmsCorridorEnv(ParallelEnv):
             self._assign_inflow_cavs(snap)
         pending_before = self._pending[:] if self._reward_kind == "travel_time" else None
         if self._pending:
-            vehicles, exit_x = snap.vehicles, self._exit_x
-            # gone from the network (only possible past the last signal) or on its exit road
-            passed = [v for v in self._pending if (st := vehicles.get(v)) is None or st.x <= exit_x]
-            for vid in passed:
-                self._t_pass[vid] = snap.time
-                self._pending.remove(vid)
+            self._mark_passed(snap)
         agents = self.agents
         # Empty slots: reward 0; a CAV that has left earns by reward.after_exit.
         rewards = dict.fromkeys(agents, 0.0)
         if self._n_tls:
             self._signals.outputs(snap, rewards)
         obs = self._observations(snap)
-        nu, v_free, vehicles, skip_absent = (
-            self._nu,
-            self._v_free,
-            snap.vehicles,
-            self._zero_after_exit,
-        )
-        if self._reward_kind == "paper":
-            for a, vid in self._assigned:
-                if not (skip_absent and vid not in vehicles):
-                    rewards[a] = cav_reward(snap, vid, nu, v_free)
-        elif self._reward_kind == "fork":
-            self._fork_rewards(snap, rewards)
-        else:
-            ems_in = EMS_ID in pending_before
-            humans = snap.corridor_humans
-            for a, vid in self._assigned:
-                rewards[a] = travel_time_reward(ems_in, vid in pending_before, humans,
-                                                self._dt, nu)  # fmt: skip
+        self._cav_rewards(snap, rewards, pending_before)
         cleared = self._end_on_clear and not self._pending
         truncated = self._steps >= self._horizon and not cleared
         terminations = dict.fromkeys(agents, cleared)
@@ -630,6 +581,67 @@ class EmsCorridorEnv(ParallelEnv):
             for k, a in enumerate(self.tls_agents):
                 infos[a].update(self._signals.sums(k))
         return obs, rewards, terminations, truncations, infos
+
+    def _accelerations(self, actions: Any) -> dict[str, float | None]:
+        """SUMO id -> acceleration (m/s^2; None: SUMO's model) of every slot holding a vehicle;
+        ActionError for a non-dict, an unknown agent or an unusable action."""
+        if not isinstance(actions, dict):
+            raise ActionError(
+                f"actions must be a dict of agent name -> action, got {type(actions).__name__} "
+                f"{actions!r:.80}"
+            )
+        if not self._agent_set.issuperset(actions):
+            unknown = sorted(map(str, set(actions) - self._agent_set))
+            raise ActionError(
+                f"actions for unknown agent(s) {unknown}: this env's agents are "
+                f"{self.possible_agents[0]}..{self.possible_agents[-1]}"
+            )
+        # Hot path (the env's cost next to SUMO's step): constants bound at construction,
+        # plain-float clipping, loops over the slots that hold a vehicle only.
+        limit = self._max_accel
+        accel: dict[str, float | None] = {}
+        isfinite, ndarray = math.isfinite, np.ndarray
+        for a, vid in self._assigned:
+            act = actions.get(a)
+            if act is None:
+                accel[vid] = None
+                continue
+            if type(act) is ndarray and act.shape == (1,) and act.dtype.kind == "f":
+                u = float(act[0])  # the common case: a policy's float row
+            else:
+                u = _action_value(a, act)
+            if not isfinite(u):
+                raise ActionError(f"action for {a}: {act!r} is not finite")
+            accel[vid] = (1.0 if u > 1.0 else (u if u >= -1.0 else -1.0)) * limit
+        return accel
+
+    def _mark_passed(self, snap: Snapshot) -> None:
+        """Record the passing time of every pending vehicle that is gone from the network
+        (only possible past the last signal) or on its exit road."""
+        vehicles, exit_x = snap.vehicles, self._exit_x
+        passed = [v for v in self._pending if (st := vehicles.get(v)) is None or st.x <= exit_x]
+        for vid in passed:
+            self._t_pass[vid] = snap.time
+            self._pending.remove(vid)
+
+    def _cav_rewards(self, snap: Snapshot, rewards: dict[str, float],
+                     pending_before: list[str] | None) -> None:  # fmt: skip
+        """Each CAV slot's reward by reward.kind (``pending_before``: the vehicles not yet
+        past the last signal at the step's start, for travel_time)."""
+        nu, vehicles = self._nu, snap.vehicles
+        if self._reward_kind == "paper":
+            v_free, skip_absent = self._v_free, self._zero_after_exit
+            for a, vid in self._assigned:
+                if not (skip_absent and vid not in vehicles):
+                    rewards[a] = cav_reward(snap, vid, nu, v_free)
+        elif self._reward_kind == "fork":
+            self._fork_rewards(snap, rewards)
+        else:
+            assert pending_before is not None
+            ems_in, humans = EMS_ID in pending_before, snap.corridor_humans
+            for a, vid in self._assigned:
+                rewards[a] = travel_time_reward(ems_in, vid in pending_before, humans,
+                                                self._dt, nu)  # fmt: skip
 
     def _fork_rewards(self, snap: Snapshot, rewards: dict[str, float]) -> None:
         """reward.kind fork: the authors' code reward per CAV (marl_ems.rewards.fork_reward)."""
