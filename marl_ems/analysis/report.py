@@ -203,7 +203,6 @@ def scenario_section(
 ) -> tuple[list[str], list[Path]]:
     rows = read_rows(info["csv"])
     controllers = info["controllers"]
-    cfg = info["cfg"]
     lines = [f"## {scen}", ""]
     figs: list[Path] = []
     for c in (c for c in controllers if c.startswith("rl:")):
@@ -224,6 +223,24 @@ def scenario_section(
     lines += ["### The paper vs the project", "",
               f"DRL below is the headline policy, `{head}`.", "",
               *claims_markdown(claims), "", CLAIMS_NOTE, ""]  # fmt: skip
+    learned = [c for c in controllers if c.startswith("rl:")]
+    shown = learned[:1]  # the headline policy's figures (the others are in the objectives table)
+    lines += grid_tables(rows, controllers, learned)
+    heat_lines, heat_figs = heatmap_figures(scen, info, rows, shown, fig_dir)
+    ts_lines, ts_figs = timespace_figures(scen, info, rows, shown, fig_dir)
+    lines += heat_lines + ts_lines
+    figs += heat_figs + ts_figs
+    search_lines, search_figs = search_section(scen, search_dir or search_path(scen), fig_dir)
+    lines += search_lines
+    figs += search_figs
+    return lines, figs
+
+
+def grid_tables(
+    rows: list[dict[str, Any]], controllers: list[str], learned: list[str]
+) -> list[str]:
+    """The means over the grid and the summary against shockwave, a row per controller."""
+    lines: list[str] = []
     lines += ["### Means over the grid (95 % interval over seeds)", "",
               "| controller | T_ev (s) | T_cav (s) | q (veh/h/lane) | human delay (s) | collisions |",
               "|---|---|---|---|---|---|"]  # fmt: skip
@@ -245,7 +262,6 @@ def scenario_section(
     lines += ["", "T_ev and T_cav: t0 to entering the road after the last intersection, censored at "
               "the 120 s window for a vehicle that never passed. q: at the last intersection, "
               "vehicles crossing after the EMS vehicle in the same green.", ""]  # fmt: skip
-    learned = [c for c in controllers if c.startswith("rl:")]
     lines += ["### Summary vs the shockwave controller (positive = better)", "",
               "| controller | CAV travel time | EMS travel time | throughput | settings with CAV >= 25 % better | collisions |",
               "|---|---|---|---|---|---|"]  # fmt: skip
@@ -258,9 +274,15 @@ def scenario_section(
     lines += [""]
     if not learned:
         lines += ["No shipped policy found under `train/policies/`: DRL rows are absent.", ""]
-    # heatmaps
+    return lines
+
+
+def heatmap_figures(scen: str, info: dict[str, Any], rows: list[dict[str, Any]],
+                    shown: list[str], fig_dir: Path) -> tuple[list[str], list[Path]]:  # fmt: skip
+    """The headline policy's heatmaps against shockwave and everyone's against the oracle."""
+    lines: list[str] = []
+    figs: list[Path] = []
     lines += ["### Heatmaps", ""]
-    shown = learned[:1]  # the headline policy's (the others are in the objectives table)
     pairs = [(c, "shockwave", m) for c in shown for m in ("T_cav", "T_ev", "q")]
     pairs += [(c, "oracle", m) for c in [*shown, "shockwave", "idle"] for m in ("T_cav", "T_ev")]
     for c, ref, m in pairs:
@@ -279,7 +301,15 @@ def scenario_section(
                   f"(positive: {short_name(c)} better; n.s.: within the seed-to-seed 95 % "
                   f"interval). Drawn by `marl-ems reproduce` from `{_shown(info['csv'])}`.*",
                   ""]  # fmt: skip
-    # time-space diagrams
+    return lines, figs
+
+
+def timespace_figures(scen: str, info: dict[str, Any], rows: list[dict[str, Any]],
+                      shown: list[str], fig_dir: Path) -> tuple[list[str], list[Path]]:  # fmt: skip
+    """Time-space diagrams of the named settings, a panel per controller."""
+    cfg = info["cfg"]
+    lines: list[str] = []
+    figs: list[Path] = []
     grid = info["grid"]
     stop_x = [0.0] + ([-cfg.stop_line_gap] if cfg.network.intersections == 2 else [])
     for idx in named_indices(grid):
@@ -302,9 +332,6 @@ def scenario_section(
                       f"panel per controller, seed 0 of setting {idx}; bands: the corridor "
                       "signal at each stop line. Drawn by `marl-ems reproduce`; one setting: "
                       f"`marl-ems timespace --scenario {scen} --x-a {x_a:g} --d {d:g}`.*", ""]  # fmt: skip
-    search_lines, search_figs = search_section(scen, search_dir or search_path(scen), fig_dir)
-    lines += search_lines
-    figs += search_figs
     return lines, figs
 
 
