@@ -94,6 +94,24 @@ def search_lines(search: str | os.PathLike) -> list[str]:
     return lines
 
 
+def seed_sections(seed_search: str | os.PathLike, scen: str, seeds: int, workers: int) -> list[str]:
+    """Every training seed of the config against shockwave: on the default grid, and on the
+    scenario's test set where it has one."""
+    from marl_ems.analysis.seeds import seed_lines, seed_table
+
+    lines: list[str] = []
+
+    table = seed_table(seed_search, scen, seeds=seeds, workers=workers)
+    lines += ["## Every training seed of the config (default grid, against shockwave)", "",
+              f"The seeds in `{seed_search}`, each seed's best held-out policy:", "",
+              *seed_lines(table), ""]  # fmt: skip
+    if load_scenario(scen).evaluation.test:
+        test = seed_table(seed_search, scen, seeds=3, workers=workers, grid="test")
+        lines += ["## Every training seed on the test set (settings and seeds no selection "
+                  "saw)", "", *seed_lines(test, "test set (evaluation.test)"), ""]  # fmt: skip
+    return lines
+
+
 def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2,
                      results: str | os.PathLike | None = None, notes: str = "",
                      search: str | os.PathLike | None = None,
@@ -197,16 +215,7 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
     if search:
         lines += ["## The search that chose the config", "", *search_lines(search), ""]
     if seed_search:
-        from marl_ems.analysis.seeds import seed_lines, seed_table
-
-        table = seed_table(seed_search, scen, seeds=seeds, workers=workers)
-        lines += ["## Every training seed of the config (default grid, against shockwave)", "",
-                  f"The seeds in `{seed_search}`, each seed's best held-out policy:", "",
-                  *seed_lines(table), ""]  # fmt: skip
-        if load_scenario(scen).evaluation.test:
-            test = seed_table(seed_search, scen, seeds=3, workers=workers, grid="test")
-            lines += ["## Every training seed on the test set (settings and seeds no selection "
-                      "saw)", "", *seed_lines(test, "test set (evaluation.test)"), ""]  # fmt: skip
+        lines += seed_sections(seed_search, scen, seeds, workers)
     if notes:
         lines += ["## Notes", "", notes.strip(), ""]
     lines += [f"Results: `{csv_path}`.", ""]
