@@ -869,8 +869,6 @@ def _run_pool(
     any other failure in a worker a SweepError (with the worker's traceback)."""
     from multiprocessing.connection import wait
 
-    from marl_ems.rollout import ControllerError
-
     ctx = mp.get_context("spawn")
     todo = list(reversed(tasks))  # popped from the end: in the given order
     lost: dict[Task, str] = {}  # tasks whose worker died once: how that worker ended
@@ -923,35 +921,47 @@ def _run_pool(
                 except (EOFError, OSError):
                     died(slot)
                     continue
-                kind, value = msg
-                if kind == "ok":
-                    slot.task = None
-                    if todo:
-                        give(slot, todo.pop())
-                    yield value
-                elif kind == "controller":
-                    raise ControllerError(value)
-                elif kind == "init":
-                    raise SweepError(f"evaluate worker (pid {slot.proc.pid}) could not start "
-                                     f"its simulation: {value}")  # fmt: skip
-                else:
-                    what = describe_task(cfg, slot.task)
-                    raise SweepError(f"evaluate worker (pid {slot.proc.pid}) failed" + (
-                        f": {value}" if value.startswith(what) or what in value.split("\n")[0]
-                        else f" running {what}: {value}"))  # fmt: skip
+                value = _pool_result(cfg, slot, msg)  # raises on a worker's error
+                slot.task = None
+                if todo:
+                    give(slot, todo.pop())
+                yield value
     finally:
-        for slot in slots:  # idle workers end on None; busy ones (an error, Ctrl-C) are killed
-            with contextlib.suppress(OSError):
-                if slot.task is None:
-                    slot.conn.send(None)
-                else:
-                    slot.proc.terminate()
-        for slot in slots:
-            slot.proc.join(timeout=10)
-            if slot.proc.exitcode is None:
-                slot.proc.kill()
-                slot.proc.join()
-            slot.conn.close()
+        _stop_workers(slots)
+
+
+def _pool_result(cfg: ScenarioConfig, slot: _Slot, msg: tuple[str, Any]) -> Any:
+    """A worker's message: the value of an "ok", else the error it stands for."""
+    from marl_ems.rollout import ControllerError
+
+    kind, value = msg
+    if kind == "ok":
+        return value
+    if kind == "controller":
+        raise ControllerError(value)
+    if kind == "init":
+        raise SweepError(f"evaluate worker (pid {slot.proc.pid}) could not start "
+                         f"its simulation: {value}")  # fmt: skip
+    what = describe_task(cfg, slot.task)
+    raise SweepError(f"evaluate worker (pid {slot.proc.pid}) failed" + (
+        f": {value}" if value.startswith(what) or what in value.split("\n")[0]
+        else f" running {what}: {value}"))  # fmt: skip
+
+
+def _stop_workers(slots: list[_Slot]) -> None:
+    """Idle workers end on None; busy ones (an error, Ctrl-C) are terminated; all joined."""
+    for slot in slots:
+        with contextlib.suppress(OSError):
+            if slot.task is None:
+                slot.conn.send(None)
+            else:
+                slot.proc.terminate()
+    for slot in slots:
+        slot.proc.join(timeout=10)
+        if slot.proc.exitcode is None:
+            slot.proc.kill()
+            slot.proc.join()
+        slot.conn.close()
 
 
 def evaluate_penetration(
