@@ -419,7 +419,9 @@ def audit_section(fig_dir: Path, root: Path | None = None) -> tuple[list[str], l
         if png.exists():
             fig_dir.mkdir(parents=True, exist_ok=True)
             dst = fig_dir / f"audit_{name}.png"
-            shutil.copyfile(png, dst)
+            tmp = dst.with_name(f".{dst.name}.tmp")  # whole or not at all
+            shutil.copyfile(png, tmp)
+            os.replace(tmp, dst)
             figs.append(dst)
             lines += ["", f"![audit of {config}](figures/{dst.name})", "",
                       f"*Audit of `{config}`: each controller's mean EMS against CAV travel time "
