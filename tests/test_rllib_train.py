@@ -314,7 +314,10 @@ def test_lean_sampling_log_probs_are_the_distributions():
     want = torch.distributions.Normal(
         torch.tensor(inputs[:, :1]), torch.tensor(inputs[:, 1:]).exp()
     )
-    np.testing.assert_allclose(logp, want.log_prob(torch.tensor(act)).sum(-1).numpy(), rtol=1e-5)
+    # float32 arithmetic: an absolute floor for log-probabilities near zero
+    np.testing.assert_allclose(
+        logp, want.log_prob(torch.tensor(act)).sum(-1).numpy(), rtol=1e-5, atol=1e-6
+    )
     mean, _ = _gaussian(inputs, explore=False)
     np.testing.assert_array_equal(mean, inputs[:, :1])
     logits = np.array([[0.0, 2.0], [1.0, -1.0], [0.3, 0.3]], dtype=np.float32)
@@ -326,7 +329,9 @@ def test_lean_sampling_log_probs_are_the_distributions():
     assert set(draws.tolist()) == {0, 1}
     assert draws.mean() == pytest.approx(math.exp(2) / (1 + math.exp(2)), abs=0.03)
     cat = torch.distributions.Categorical(logits=torch.tensor(logits[:1]))
-    np.testing.assert_allclose(logp, cat.log_prob(torch.tensor(draws)).numpy(), rtol=1e-5)
+    np.testing.assert_allclose(
+        logp, cat.log_prob(torch.tensor(draws)).numpy(), rtol=1e-5, atol=1e-6
+    )
 
 
 def test_signals_observe_only_at_their_decision_steps():
