@@ -83,7 +83,44 @@ nav:
       - Scenario keys: reference/scenario-keys.md
       - Training keys: reference/training-keys.md
       - Result CSV columns: reference/csv-columns.md
-      - Python API: reference/api.md
+      - Python API:
+          - Overview: reference/api/index.md
+          - ems_corridor_v0: reference/api/ems_corridor_v0.md
+          - gym_env: reference/api/gym_env.md
+          - config: reference/api/config.md
+          - start_state: reference/api/start_state.md
+          - observations: reference/api/observations.md
+          - rewards: reference/api/rewards.md
+          - agents: reference/api/agents.md
+          - network: reference/api/network.md
+          - sim: reference/api/sim.md
+          - controllers: reference/api/controllers.md
+          - rollout: reference/api/rollout.md
+          - records: reference/api/records.md
+          - metrics: reference/api/metrics.md
+          - oracle: reference/api/oracle.md
+          - api: reference/api/api.md
+          - evaluate: reference/api/evaluate.md
+          - evaluate_ray: reference/api/evaluate_ray.md
+          - summary: reference/api/summary.md
+          - policy: reference/api/policy.md
+          - training: reference/api/training.md
+          - rllib_train: reference/api/rllib_train.md
+          - warm_start: reference/api/warm_start.md
+          - frozen: reference/api/frozen.md
+          - tune: reference/api/tune.md
+          - audit: reference/api/audit.md
+          - analysis.figures: reference/api/analysis/figures.md
+          - analysis.penetration: reference/api/analysis/penetration.md
+          - analysis.pareto: reference/api/analysis/pareto.md
+          - analysis.signals: reference/api/analysis/signals.md
+          - analysis.paper_claims: reference/api/analysis/paper_claims.md
+          - analysis.objectives: reference/api/analysis/objectives.md
+          - analysis.seeds: reference/api/analysis/seeds.md
+          - analysis.model_card: reference/api/analysis/model_card.md
+          - analysis.report: reference/api/analysis/report.md
+          - errors: reference/api/errors.md
+          - versions: reference/api/versions.md
   - Lab notes:
       - About the lab notes: lab-notes/index.md
       - Speed: lab-notes/speed.md

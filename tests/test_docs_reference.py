@@ -348,9 +348,17 @@ def test_the_site_builds_strictly_with_the_generated_pages(tmp_path):
         ("scenario-keys.html", "signals.min_green"),
         ("training-keys.html", "ppo.n_steps"),
         ("csv-columns.html", "cross_delay"),
-        ("api.html", "marl_ems.ems_corridor_v0.parallel_env"),
+        ("api/index.html", "marl_ems.analysis.figures"),
+        ("api/ems_corridor_v0.html", "marl_ems.ems_corridor_v0.parallel_env"),
+        ("api/controllers.html", "marl_ems.controllers.shockwave.ShockwaveController"),
+        ("api/analysis/figures.html", "marl_ems.analysis.figures.heatmap_data"),
     ):
         html = (site / "reference" / page).read_text()
         assert must in html, page
         assert "marl-ems-reference:" not in html, page  # every placeholder was filled
     assert not (site / "hooks.py").exists()
+    # the Python API is one page per module, none of them a megabyte (issue 24)
+    api_pages = sorted((site / "reference" / "api").rglob("*.html"))
+    assert len(api_pages) > 20
+    big = {p.name: p.stat().st_size for p in api_pages if p.stat().st_size > 600_000}
+    assert not big, big
