@@ -1,6 +1,7 @@
 # The docs site: `mkdocs build --strict` (CI does it; the site/ it writes is not committed).
 # The reference pages' tables are generated at build time from the code (docs/hooks.py,
-# marl_ems/reference.py); the API pages come from the docstrings (mkdocstrings).
+# marl_ems/reference.py); the API pages come from the docstrings (mkdocstrings); each notebook
+# of docs/notebooks/ gets a page generated from its cells (docs/hooks.py, on_files).
 site_name: marl-ems
 site_description: >-
   CAVs and signals learning to clear a corridor for an emergency vehicle, in real SUMO
@@ -78,6 +79,7 @@ nav:
       - On a Ray cluster: tutorials/ray-cluster.md
       - Signal agents and preemption: tutorials/signals.md
       - "The Python API: Gymnasium, evaluate, figures": tutorials/python-api.md
+      - "Notebook: quick start": notebooks/quickstart.md
   - Reference:
       - CLI: reference/cli.md
       - Scenario keys: reference/scenario-keys.md
