@@ -123,6 +123,7 @@ nav:
           - analysis.report: reference/api/analysis/report.md
           - errors: reference/api/errors.md
           - versions: reference/api/versions.md
+          - resources: reference/api/resources.md
   - Lab notes:
       - About the lab notes: lab-notes/index.md
       - Speed: lab-notes/speed.md

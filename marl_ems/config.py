@@ -321,8 +321,9 @@ _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
 
 
 def scenarios_dir() -> Path:
-    env = os.environ.get("MARL_EMS_SCENARIOS")
-    return Path(env) if env else Path(__file__).resolve().parent.parent / "scenarios"
+    from marl_ems.resources import scenarios_dir as shipped
+
+    return shipped()
 
 
 def available_scenarios() -> list[str]:

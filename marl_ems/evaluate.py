@@ -45,6 +45,7 @@ import numpy as np
 
 from marl_ems.config import ScenarioConfig, load_scenario
 from marl_ems.errors import warn
+from marl_ems.resources import resolve_policy
 from marl_ems.versions import command_line, provenance
 
 KEY_COLUMNS = ("scenario", "controller", "setting", "x_a_req", "d_req", "seed")
@@ -113,7 +114,7 @@ def validate_signal_controllers(cfg: ScenarioConfig, names: Sequence[str] | None
     names = names or ["fixed"]
     for n in names:
         if n.startswith("rl:"):
-            if not Path(n[3:]).exists():
+            if not resolve_policy(n[3:]).exists():
                 raise ValueError(f"signal controller '{n}': no policy bundle at {n[3:]}")
         elif n.startswith("py:"):
             from marl_ems.controllers import make_controller
@@ -148,7 +149,7 @@ def validate_controllers(names: Sequence[str]) -> list[str]:
 
             out.append(hold_name(parse_hold(n)))  # canonical: hold:10.0 and hold:10 are one
         elif n.startswith("rl:"):
-            path = Path(n[3:])
+            path = resolve_policy(n[3:])
             if not path.exists():
                 raise ValueError(f"controller '{n}': no policy bundle at {path}")
             out.append(n)

@@ -13,13 +13,13 @@ from __future__ import annotations
 from typing import Any
 
 from marl_ems.config import ConfigError
+from marl_ems.resources import resolve_policy
 
 KINDS = {"cav": "cav_", "tls": "tls_"}  # kind -> agent-name prefix
 
 
 def check_frozen(frozen: dict[str, str], source: str = "frozen") -> dict[str, str]:
     """The mapping, checked: known kinds, controller names of that kind (bundles must exist)."""
-    from pathlib import Path
 
     from marl_ems.controllers import SIMULATED
     from marl_ems.controllers.signals import SIGNAL_CONTROLLERS
@@ -31,7 +31,7 @@ def check_frozen(frozen: dict[str, str], source: str = "frozen") -> dict[str, st
         if not isinstance(name, str):
             raise ConfigError(f"{source}.{kind}: {name!r} is not a controller name")
         if name.startswith("rl:"):
-            if not Path(name[3:]).exists():
+            if not resolve_policy(name[3:]).exists():
                 raise ConfigError(f"{source}.{kind}: no policy bundle at {name[3:]}")
         elif name.startswith("py:"):
             from marl_ems.controllers import make_controller

@@ -207,7 +207,9 @@ def load_bundle(folder: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[
     naming the file."""
     import torch
 
-    folder = Path(folder)
+    from marl_ems.resources import resolve_policy
+
+    folder = resolve_policy(folder)
     sums_path = folder / "SHA256SUMS"
     if not sums_path.exists():
         raise BundleError(f"{folder} is not a policy bundle (no SHA256SUMS)")

@@ -209,7 +209,9 @@ def _with_scenario_overrides(tcfg: TrainConfig, scenario_keys: dict[str, Any]) -
 
 
 def default_train_config_path(scenario: str) -> Path | None:
-    p = Path(__file__).resolve().parent.parent / "train" / "configs" / f"{scenario}.yaml"
+    from marl_ems.resources import train_dir
+
+    p = train_dir() / "configs" / f"{scenario}.yaml"
     return p if p.exists() else None
 
 

@@ -70,7 +70,10 @@ CLAIMS_NOTE = (
 
 
 def _root() -> Path:
-    return Path(__file__).resolve().parents[2]
+    """The shipped files' root: the checkout, or the installed wheel's copy."""
+    from marl_ems.resources import data_root
+
+    return data_root()
 
 
 def _safe(name: str) -> str:

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from marl_ems.resources import resolve_policy
 from marl_ems.summary import fmt, mean_ci
 
 SCENARIO = "paper_1x2_signals"
@@ -311,7 +312,10 @@ def signals_paragraph(rows: list[dict[str, Any]]) -> list[str]:
 
 
 def _root() -> Path:
-    return Path(__file__).resolve().parents[2]
+    """The shipped files' root: the checkout, or the installed wheel's copy."""
+    from marl_ems.resources import data_root
+
+    return data_root()
 
 
 def shipped_bundles(policies: Path | None = None) -> tuple[list[str], list[str], list[str]]:
@@ -408,7 +412,7 @@ def selection_notes(bundles: list[str], grids: dict[str, list[tuple[float, float
     study = {name: {tuple(map(float, p)) for p in parse_grid(cfg, g)} for name, g in grids.items()}
     out = []
     for name in bundles:
-        tc = json.loads((Path(name[3:]) / "policy.json").read_text())["training"].get(
+        tc = json.loads((resolve_policy(name[3:]) / "policy.json").read_text())["training"].get(
             "train_config", {})  # fmt: skip
         seen = selection_settings(tc) or set()
         parts = [f"{len(seen & pts)} of {len(pts)} {g}" for g, pts in study.items() if seen & pts]
