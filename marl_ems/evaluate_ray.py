@@ -37,6 +37,33 @@ def check_ray(address: str | None) -> None:
         raise ValueError(f"--address '{address}': write auto or HOST:PORT (e.g. 10.0.0.1:6379)")
 
 
+# Ray's own notices that say nothing about a run of this toolkit: RLlib's banner that PPO
+# runs on its new API stack (the default), the deprecation of RLlib's internal RLModuleConfig
+# (raised inside RLlib, not by the project's module), Tune's hint to install gputil.
+RAY_NOTICES = {
+    "ray.rllib.algorithms.algorithm_config": "on the new API stack!",
+    "ray._common.deprecation": "RLModule(config=[RLModuleConfig",
+    "ray.tune.utils.util": "Install gputil",
+}
+
+
+class _DropNotice(logging.Filter):
+    def __init__(self, text: str):
+        super().__init__()
+        self.text = text
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return self.text not in record.getMessage()
+
+
+def quiet_ray_notices() -> None:
+    """Drop RAY_NOTICES' lines from this process's console (once per logger)."""
+    for name, text in RAY_NOTICES.items():
+        log = logging.getLogger(name)
+        if not any(isinstance(f, _DropNotice) for f in log.filters):
+            log.addFilter(_DropNotice(text))
+
+
 def init_ray(**kwargs: Any):
     """``ray.init`` with SIGTERM blocked while Ray starts its processes (GCS, raylet, workers),
     which inherit the mask: a SIGTERM to the whole process group (``timeout``, ``kill -TERM
@@ -48,6 +75,7 @@ def init_ray(**kwargs: Any):
 
     import ray
 
+    quiet_ray_notices()
     if threading.current_thread() is not threading.main_thread():
         return ray.init(**kwargs)
     old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})

@@ -442,10 +442,66 @@ def run_tuner(cfg: SearchConfig, out: Path, address: str | None, resume: bool,
                     points_to_evaluate=[dict(p) for p in cfg.points.values()] or None,
                 ),
             ),  # fmt: skip
-            run_config=tune.RunConfig(name=cfg.name, storage_path=str(exp), verbose=1),
+            # Tune's own status tables off: the console carries the project's trial lines
+            run_config=tune.RunConfig(
+                name=cfg.name, storage_path=str(exp), verbose=0, callbacks=[_trial_lines(out)]
+            ),  # fmt: skip
         )
     with _graceful_stop(signals):
         return tuner.fit()
+
+
+def trial_line(trial_id: str, event: str, params: dict[str, Any],
+               result: dict[str, Any] | None = None) -> str:  # fmt: skip
+    """The console's line for a trial's start, end or failure."""
+    line = f"trial {trial_id} {event}"
+    if params:
+        line += ": " + ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                                 for k, v in sorted(params.items()))  # fmt: skip
+    if result and "steps" in result:
+        beats = "yes" if result.get("beats_shockwave") else "no"
+        line += (f"; {int(result['steps']):,} steps, best score {result['best_score']:.2f} "
+                 f"(T_ev {result['T_ev']:.1f} s, T_cav {result['T_cav']:.1f} s, beats "
+                 f"shockwave: {beats})")  # fmt: skip
+    return line
+
+
+def _trial_lines(out: Path):
+    """A Tune callback that prints one line per trial started, ended or failed (Tune's status
+    tables are off: verbose=0). It is a progress reporter of Tune's output engine because Tune
+    prints its experiment banner (a configuration table, the results folder, a TensorBoard
+    command into Ray's temp folder) through the first such reporter whatever the verbosity:
+    here that is this one, which prints none of it (Ray 2.61, ray.tune.experimental.output)."""
+    from ray.tune.experimental.output import AirVerbosity, ProgressReporter
+
+    class TrialLines(ProgressReporter):
+        # the thresholds Tune's own reporters set: at SILENT, its per-result lines are skipped
+        _heartbeat_threshold = AirVerbosity.DEFAULT
+        _intermediate_result_verbosity = AirVerbosity.VERBOSE
+        _start_end_verbosity = AirVerbosity.DEFAULT
+
+        def __init__(self):
+            super().__init__(AirVerbosity.SILENT)
+
+        def experiment_started(self, *args, **kwargs):  # noqa: ANN002, ANN003
+            pass
+
+        def print_heartbeat(self, *args, **kwargs):  # noqa: ANN002, ANN003
+            pass  # the status table every 30 s
+
+        def on_trial_start(self, iteration, trials, trial, **info):  # noqa: ANN001
+            print(trial_line(trial.trial_id, "started", trial.config), flush=True)
+
+        def on_trial_complete(self, iteration, trials, trial, **info):  # noqa: ANN001
+            print(trial_line(trial.trial_id, "ended", trial.config, trial.last_result),
+                  flush=True)  # fmt: skip
+
+        def on_trial_error(self, iteration, trials, trial, **info):  # noqa: ANN001
+            where = trial_dir(out, trial.trial_id)
+            print(trial_line(trial.trial_id, f"failed (its run folder: {where})", trial.config),
+                  flush=True)  # fmt: skip
+
+    return TrialLines()
 
 
 class SearchInterrupted(KeyboardInterrupt):

@@ -175,7 +175,19 @@ def trained(tmp_path_factory) -> Path:
     # a relative --out, as users write it (RLlib's checkpoint writer refuses relative paths)
     p = _cli("train", "--backend", "rllib", "--out", os.path.relpath(run, REPO), *SMALL)
     assert p.returncode == 0, p.stderr[-3000:]
+    (run.parent / "console.txt").write_text(p.stdout + p.stderr)
     return run
+
+
+def test_the_console_has_none_of_rays_notices(trained):
+    """RLlib's new-API-stack banner, its internal RLModuleConfig deprecation and Tune's gputil
+    hint are dropped (evaluate_ray.RAY_NOTICES); the project's own lines stay."""
+    from marl_ems.evaluate_ray import RAY_NOTICES
+
+    text = (trained.parent / "console.txt").read_text()
+    assert "policy bundle:" in text
+    for notice in RAY_NOTICES.values():
+        assert notice not in text
 
 
 def test_run_folder_like_the_sb3_path(trained):

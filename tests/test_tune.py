@@ -45,7 +45,33 @@ def search(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("tune") / "smoke"
     r = _cli("tune", "--config", str(SMOKE), "--out", str(out))
     assert r.returncode == 0, r.stderr[-3000:]
+    (out.parent / "console.txt").write_text(r.stdout + r.stderr)
     return out
+
+
+def test_the_console_carries_the_projects_lines_not_tunes_tables(search: Path):
+    text = (search.parent / "console.txt").read_text()
+    lines = text.splitlines()
+    assert sum(ln.startswith("trial ") and " started: reward.nu1=" in ln for ln in lines) == 2
+    ended = [ln for ln in lines if ln.startswith("trial ") and " ended: " in ln]
+    assert len(ended) == 2 and all("4,096 steps, best score" in ln for ln in ended)
+    for tune_line in ("Configuration for experiment", "View detailed results", "tensorboard",
+                      "Trial status", "Logical resource usage", "Install gputil"):  # fmt: skip
+        assert tune_line not in text
+
+
+def test_a_trial_line_by_hand():
+    from marl_ems.tune import trial_line
+
+    assert trial_line("ab_00001", "started", {"reward.nu1": 0.5, "ppo.n_steps": 256}) == (
+        "trial ab_00001 started: ppo.n_steps=256, reward.nu1=0.5"
+    )
+    result = {"steps": 4096, "best_score": 24.3125, "T_ev": 22.06, "T_cav": 24.31,
+              "beats_shockwave": True}  # fmt: skip
+    assert trial_line("ab_00001", "ended", {}, result) == (
+        "trial ab_00001 ended; 4,096 steps, best score 24.31 (T_ev 22.1 s, T_cav 24.3 s, "
+        "beats shockwave: yes)"
+    )
 
 
 def test_two_trial_search_writes_tidy_rows(search: Path):
