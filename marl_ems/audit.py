@@ -24,11 +24,10 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing as mp
-import signal
 import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from itertools import product
 from pathlib import Path
 from typing import Any
@@ -173,10 +172,9 @@ def audit_tasks(cfg: ScenarioConfig, controllers: Sequence[str],
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(cfg: ScenarioConfig, gammas: tuple[float, ...], policies: dict) -> None:
+def _worker_init(cfg: ScenarioConfig, policies: dict, gammas: tuple[float, ...] = ()) -> None:
     from marl_ems.ems_corridor_v0 import EmsCorridorEnv
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's
     _WORKER.update(
         cfg=cfg, gammas=gammas, policies=policies, controllers={},
         env=EmsCorridorEnv(cfg, record=True, record_corridor=True, end_on_clear=False,
@@ -185,11 +183,14 @@ def _worker_init(cfg: ScenarioConfig, gammas: tuple[float, ...], policies: dict)
 
 
 def _run_task(task: AuditTask) -> dict[str, Any]:
-    try:
-        return audit_row(_WORKER["cfg"], _WORKER["env"], task, _WORKER["gammas"],
-                         _WORKER["controllers"], _WORKER["policies"])  # fmt: skip
-    except Exception as e:  # libsumo's exceptions do not pickle: send the message
-        raise RuntimeError(f"{task}: {type(e).__name__}: {e}") from None
+    return audit_row(_WORKER["cfg"], _WORKER["env"], task, _WORKER["gammas"],
+                     _WORKER["controllers"], _WORKER["policies"])  # fmt: skip
+
+
+def describe_task(cfg: ScenarioConfig, task: AuditTask) -> str:
+    """An audit episode for messages: its controller, setting and seed."""
+    return (f"controller {task.controller}, {cfg.name} x_a {task.x_a_req:g} m, d "
+            f"{task.d_req:g} m, seed {task.seed}")  # fmt: skip
 
 
 def audit_row(cfg: ScenarioConfig, env, task: AuditTask, gammas: Sequence[float],
@@ -259,22 +260,25 @@ def run_audit(
 
     tty = sys.stdout.isatty()
     if todo:
-        policies = _read_policies(controllers)
-        ctx = mp.get_context("forkserver")
-        with ctx.Pool(
-            min(workers, len(todo)), _worker_init, (cfg, tuple(gammas), policies)
-        ) as pool:
-            try:
-                for i, row in enumerate(pool.imap_unordered(_run_task, todo), 1):
-                    rows.append(row)
-                    if progress and (i == len(todo) or i % 25 == 0 or tty):
-                        print(f"\raudit: {i}/{len(todo)} episodes", end="" if tty else "\n",
-                              flush=True)  # fmt: skip
-                    if i % 50 == 0:
-                        flush()
-            except KeyboardInterrupt:
-                flush()
-                raise
+        from marl_ems.evaluate import PoolWork, _run_pool
+
+        # evaluate's pool: a dead worker's episode reruns once in a fresh worker, errors are
+        # one line naming the episode, Ctrl-C stops the workers (multiprocessing.Pool hangs on
+        # a killed worker)
+        work = PoolWork(init=partial(_worker_init, gammas=tuple(gammas)), run=_run_task,
+                        describe=describe_task, name="audit")  # fmt: skip
+        try:
+            results = _run_pool(cfg, todo, workers, _read_policies(controllers), work)
+            for i, row in enumerate(results, 1):
+                rows.append(row)
+                if progress and (i == len(todo) or i % 25 == 0 or tty):
+                    print(f"\raudit: {i}/{len(todo)} episodes", end="" if tty else "\n",
+                          flush=True)  # fmt: skip
+                if i % 50 == 0:
+                    flush()
+        except BaseException:
+            flush()  # what finished is kept: a rerun resumes from it
+            raise
         if progress and tty:
             print()
         flush()

@@ -797,7 +797,24 @@ def _evaluate_locked(
     return csv_path
 
 
-def _pool_worker(conn, cfg: ScenarioConfig, policies: dict[str, tuple[dict, dict]]) -> None:
+@dataclass(frozen=True)
+class PoolWork:
+    """What a pool worker does (top-level functions, so that a spawned worker can import
+    them): ``init(cfg, policies)`` once, ``run(task)`` per task; ``describe(cfg, task)`` names
+    a task in messages. The default is a sweep's episode (episode rows); ``marl-ems audit``
+    gives its own, with the same handling of dead workers, errors and Ctrl-C."""
+
+    init: Any
+    run: Any
+    describe: Any
+    name: str = "evaluate"
+
+
+SWEEP_WORK = PoolWork(init=_worker_init, run=run_task, describe=describe_task)
+
+
+def _pool_worker(conn, cfg: ScenarioConfig, policies: dict[str, tuple[dict, dict]],
+                 work: PoolWork | None = None) -> None:  # fmt: skip
     """A sweep worker: tasks in over ``conn``, one message back per task ("ok", result),
     ("controller", message) or ("error", message); None (or the parent gone) ends it."""
     import traceback
@@ -807,8 +824,9 @@ def _pool_worker(conn, cfg: ScenarioConfig, policies: dict[str, tuple[dict, dict
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _die_with_parent()  # a worker never outlives its evaluate, even a SIGKILLed one
+    work = work or SWEEP_WORK
     try:
-        _worker_init(cfg, policies)
+        work.init(cfg, policies)
     except BaseException as e:  # noqa: BLE001 - sent to the parent, which raises it
         with contextlib.suppress(OSError):
             conn.send(("init", f"{type(e).__name__}: {e}\n{traceback.format_exc()}"))
@@ -822,7 +840,7 @@ def _pool_worker(conn, cfg: ScenarioConfig, policies: dict[str, tuple[dict, dict
             if task is None:
                 return
             try:
-                msg: tuple = ("ok", run_task(task))
+                msg: tuple = ("ok", work.run(task))
             except ControllerError as e:
                 msg = ("controller", str(e))
             except BaseException as e:  # noqa: BLE001 - sent to the parent, which raises it
@@ -830,7 +848,7 @@ def _pool_worker(conn, cfg: ScenarioConfig, policies: dict[str, tuple[dict, dict
             conn.send(msg)
     finally:
         with contextlib.suppress(Exception):
-            _WORKER["env"].close()
+            _WORKER["env"].close()  # the sweep's; the audit's workers end with their process
 
 
 def _exit_how(proc: mp.process.BaseProcess) -> str:
@@ -860,8 +878,10 @@ def _run_pool(
     tasks: list[Task],
     workers: int,
     policies: dict[str, tuple[dict, dict]],
-) -> Iterator[tuple[dict[str, Any], dict | None]]:
-    """(row, trajectories or None) of every task, in the order they finish, from ``workers``
+    work: PoolWork | None = None,
+) -> Iterator[Any]:
+    """(row, trajectories or None) of every task (``work.run``'s value: PoolWork), in the
+    order they finish, from ``workers``
     spawned processes (one SUMO each), one task at a time each; closing the generator stops
     them. A worker that dies (a SIGKILL, the out-of-memory killer, ``os._exit`` in a
     controller) is seen at once (its process's sentinel): its task runs again once, in a
@@ -870,6 +890,7 @@ def _run_pool(
     any other failure in a worker a SweepError (with the worker's traceback)."""
     from multiprocessing.connection import wait
 
+    work = work or SWEEP_WORK
     ctx = mp.get_context("spawn")
     todo = list(reversed(tasks))  # popped from the end: in the given order
     lost: dict[Task, str] = {}  # tasks whose worker died once: how that worker ended
@@ -878,8 +899,8 @@ def _run_pool(
     def start() -> _Slot:
         here, there = ctx.Pipe()
         with _sigint_ignored():
-            proc = ctx.Process(target=_pool_worker, args=(there, cfg, policies), daemon=True,
-                               name="marl-ems evaluate worker")  # fmt: skip
+            proc = ctx.Process(target=_pool_worker, args=(there, cfg, policies, work),
+                               daemon=True, name=f"marl-ems {work.name} worker")  # fmt: skip
             proc.start()
         there.close()  # the worker's end: a dead worker is EOF here
         slot = _Slot(proc, here)
@@ -894,16 +915,16 @@ def _run_pool(
     def died(slot: _Slot) -> None:
         task = slot.task
         assert task is not None
-        how = f"evaluate worker (pid {slot.proc.pid}) {_exit_how(slot.proc)}"
+        how = f"{work.name} worker (pid {slot.proc.pid}) {_exit_how(slot.proc)}"
         slot.conn.close()
         slots.remove(slot)
         if task in lost:
             raise SweepError(
-                f"{how} running {describe_task(cfg, task)}, as did {lost[task]} before it: "
+                f"{how} running {work.describe(cfg, task)}, as did {lost[task]} before it: "
                 "the task kills its worker (a controller calling os._exit, memory?)"
             )
         lost[task] = how
-        warn(f"{how} running {describe_task(cfg, task)}; running it again in a new worker")
+        warn(f"{how} running {work.describe(cfg, task)}; running it again in a new worker")
         give(start(), task)
 
     try:
@@ -922,7 +943,7 @@ def _run_pool(
                 except (EOFError, OSError):
                     died(slot)
                     continue
-                value = _pool_result(cfg, slot, msg)  # raises on a worker's error
+                value = _pool_result(cfg, slot, msg, work)  # raises on a worker's error
                 slot.task = None
                 if todo:
                     give(slot, todo.pop())
@@ -931,8 +952,10 @@ def _run_pool(
         _stop_workers(slots)
 
 
-def _pool_result(cfg: ScenarioConfig, slot: _Slot, msg: tuple[str, Any]) -> Any:
+def _pool_result(cfg: ScenarioConfig, slot: _Slot, msg: tuple[str, Any],
+                 work: PoolWork | None = None) -> Any:  # fmt: skip
     """A worker's message: the value of an "ok", else the error it stands for."""
+    work = work or SWEEP_WORK
     from marl_ems.rollout import ControllerError
 
     kind, value = msg
@@ -941,10 +964,10 @@ def _pool_result(cfg: ScenarioConfig, slot: _Slot, msg: tuple[str, Any]) -> Any:
     if kind == "controller":
         raise ControllerError(value)
     if kind == "init":
-        raise SweepError(f"evaluate worker (pid {slot.proc.pid}) could not start "
+        raise SweepError(f"{work.name} worker (pid {slot.proc.pid}) could not start "
                          f"its simulation: {value}")  # fmt: skip
-    what = describe_task(cfg, slot.task)
-    raise SweepError(f"evaluate worker (pid {slot.proc.pid}) failed" + (
+    what = work.describe(cfg, slot.task)
+    raise SweepError(f"{work.name} worker (pid {slot.proc.pid}) failed" + (
         f": {value}" if value.startswith(what) or what in value.split("\n")[0]
         else f" running {what}: {value}"))  # fmt: skip
 

@@ -170,3 +170,69 @@ def test_a_small_real_audit_writes_its_files_and_resumes(tmp_path):
     other = subprocess.run([*cmd[:-1], "--gammas", "0.9"], capture_output=True, text=True)
     assert other.returncode == 2 and "marl-ems: error:" in other.stderr
     assert "gammas" in other.stderr
+
+
+DIES = '''
+import os
+from pathlib import Path
+
+from marl_ems.controllers import IdleController
+
+HERE = Path(__file__).parent
+
+
+class Dies(IdleController):
+    """idle, but os._exit(3) at the setting d = 46 while the file 'exit' is there; the first
+    episode to find the file 'once' takes it away and exits (a worker lost once)."""
+
+    name = "dies"
+
+    def reset(self, context):
+        self.die = context.d == 46 and (HERE / "exit").exists()
+        try:
+            (HERE / "once").unlink()
+            self.die = True
+        except FileNotFoundError:
+            pass
+
+    def act(self, observations):
+        if self.die:
+            os._exit(3)
+        return super().act(observations)
+'''
+
+
+def test_an_audit_worker_that_dies_is_replaced_or_named_in_one_line(tmp_path):
+    """The audit runs on evaluate's pool (a multiprocessing.Pool hung on a killed worker): an
+    episode whose worker dies runs again once (a warning); one that kills two workers ends the
+    audit in one line naming it, the rows done are kept and a rerun resumes."""
+    (tmp_path / "mine.py").write_text(DIES)
+    dies = f"py:{tmp_path / 'mine.py'}:Dies"
+    out = tmp_path / "aud"
+    cmd = [sys.executable, "-m", "marl_ems.cli", "audit", "--config",
+           "train/configs/paper_1x1.yaml", "--grid", "1,16;31,46", "--holds", "10",
+           "--controllers", dies, "--seeds", "1", "--gammas", "0.99", "--out", str(out)]  # fmt: skip
+    (tmp_path / "once").touch()
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.count("marl-ems: warning: audit worker (pid ") == 1, r.stderr
+    assert "exited with code 3 running controller " + dies in r.stderr
+    assert "; running it again in a new worker" in r.stderr
+    assert (out / "audit.csv").read_text().count("\n") == 1 + 2 * 4
+
+    out2 = tmp_path / "aud2"
+    (tmp_path / "exit").touch()
+    cmd2 = [*cmd[:-1], str(out2)]
+    r = subprocess.run(cmd2, capture_output=True, text=True, timeout=300)  # a hang fails
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr
+    line = [ln for ln in r.stderr.splitlines() if "marl-ems: error:" in ln]
+    assert len(line) == 1, r.stderr
+    assert line[0].count("audit worker (pid ") == 2, line
+    assert f"controller {dies}, paper_1x1 x_a 31 m, d 46 m, seed 0" in line[0], line
+    kept = (out2 / "audit.csv").read_text().count("\n") - 1
+    assert 0 < kept < 8
+    (tmp_path / "exit").unlink()
+    r = subprocess.run(cmd2, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert (out2 / "audit.csv").read_text().count("\n") == 1 + 2 * 4
