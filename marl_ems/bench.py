@@ -382,6 +382,7 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
     # at best spread the workers' and the update's CPU time over all cores.
     cores = os.cpu_count() or 1
     overlap = per_rollout / ((workers * n_w * w_us / 1e6 + update) / min(cores, workers + 1))
+    rest_us = w_us - sumo_us - reset_us
     out = {"raw_steps_per_s": raw, "raw_bench_steps_per_s": raw_bench,
            "raw_parallel_steps_per_s": raw_par, "train_steps_per_s": done / wall,
            "train_loop_steps_per_s": loop, "update_s": update, "collect_s": collect,
@@ -400,7 +401,8 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
         f"  marl-ems train, end to end           : {done / wall:8.0f} steps/s   ({done / wall / raw:.2f}x raw; start-up included)"
     )
     print(f"  marl-ems train, rollout + update loop: {loop:8.0f} steps/s   ({loop / raw:.2f}x raw)")
-    print(f"    per {per_rollout}-step rollout: collect {collect:.3f} s, SB3 update {update:.3f} s "
+    kind = "SB3's update" if tcfg.ppo.update == "sb3" else "update (ppo.update fast)"
+    print(f"    per {per_rollout}-step rollout: collect {collect:.3f} s, {kind} {update:.3f} s "
           f"(medians over {len(rows) - 1} rollouts)")  # fmt: skip
     print(f"  raw libsumo, {workers} processes at once   : {raw_par:8.0f} steps/s   "
           f"({raw_par / raw:.2f}x one core)")  # fmt: skip
@@ -424,6 +426,7 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
               f"({ceiling_traffic / raw:.2f}x raw; the policy's traffic, env, policy and resets free)")  # fmt: skip
         print(f"  bound if the update overlapped       : {overlap:8.0f} steps/s   ({overlap / raw:.2f}x raw; "
               f"async PPO, a policy lag: workers' and update's time over {min(cores, workers + 1)} cores)")  # fmt: skip
+    _print_targets(update * 2048 / per_rollout, loop / raw, rest_us)
     if baseline:
         rate = _supersuit_sb3_rate(scenario, tcfg, min(steps, 20_000), workers)
         out["supersuit_sb3_steps_per_s"] = rate
@@ -431,6 +434,27 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
             f"  SB3 PPO + SuperSuit, per-step IPC    : {rate:8.0f} steps/s   ({rate / raw:.2f}x raw)"
         )
     return out
+
+
+# The speed targets of the training loop (issue 21), as bench --train checks them.
+TARGET_UPDATE_S = 0.04  # per 2048-sample rollout (10 epochs x 4 minibatches of 512)
+TARGET_LOOP_X_RAW = 0.8  # rollout + update against one core's raw libsumo rate
+TARGET_REST_US = 60.0  # env + policy + rest per worker step
+
+
+def _print_targets(update_2048: float, loop_x: float, rest_us: float) -> None:
+    """The targets, each with the measured value and whether it is met."""
+
+    def mark(ok: bool) -> str:
+        return "met" if ok else "NOT met"
+
+    print("  targets:")
+    print(f"    update per 2048 samples <= {TARGET_UPDATE_S:.3f} s : {update_2048:.3f} s  "
+          f"{mark(update_2048 <= TARGET_UPDATE_S)}")  # fmt: skip
+    print(f"    rollout + update loop   >= {TARGET_LOOP_X_RAW:.2f}x raw: {loop_x:.2f}x  "
+          f"{mark(loop_x >= TARGET_LOOP_X_RAW)}")  # fmt: skip
+    print(f"    env + policy + rest     <= {TARGET_REST_US:.0f} us   : {rest_us:.1f} us  "
+          f"{mark(rest_us <= TARGET_REST_US)}")  # fmt: skip
 
 
 def _supersuit_sb3_rate(scenario: str, tcfg, steps: int, workers: int) -> float:

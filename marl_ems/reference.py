@@ -131,6 +131,7 @@ TRAINING_UNITS: dict[str, str] = {
     "ppo.normalize_reward": "",
     "ppo.mask_inactive": "",
     "ppo.overlap_update": "",
+    "ppo.update": "",
     "init_policy": "",
     "selection_ems_tolerance": "",
     "selection_strict": "",

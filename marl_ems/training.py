@@ -84,6 +84,10 @@ class PPOConfig:
     # cores busy during the update, but changes the algorithm and learned worse on paper_1x2
     # (docs/lab-notes/speed.md), so off by default (the shipped policies ran without it).
     overlap_update: bool = False
+    # The PPO update (SB3 backend): "fast", marl_ems.ppo_update (SB3's PPO.train arithmetic,
+    # minibatch order and records, bit for bit the same weights, without SB3's per-minibatch
+    # overhead), or "sb3", SB3's own PPO.train (the reference the tests compare it with).
+    update: Literal["fast", "sb3"] = "fast"
 
 
 @dataclass(frozen=True)
@@ -960,6 +964,16 @@ def _sigint_deferred():
             signal.raise_signal(caught[0])
 
 
+def ppo_train(model, update: str = "fast") -> None:
+    """One PPO update of ``model`` on its filled rollout buffer (``ppo.update``)."""
+    if update == "sb3":
+        model.train()
+    else:
+        from marl_ems.ppo_update import train as fast_train
+
+        fast_train(model)
+
+
 def collect_and_update(r: _Run) -> None:
     """One PPO iteration: a rollout from the workers, SB3's update (one per learning kind), a
     progress row."""
@@ -976,7 +990,7 @@ def collect_and_update(r: _Run) -> None:
     for kind, (m, _) in r.learners().items():
         m._update_current_progress_remaining(r.steps(), tcfg.total_steps)
         with _unchecked_distributions(), _sigint_deferred():
-            m.train()
+            ppo_train(m, tcfg.ppo.update)
         bad = non_finite_tensors(m.policy.state_dict())
         if bad:
             which = "the policy's" if not r.others else f"the {kind} policy's"
