@@ -165,6 +165,88 @@ def _buffer_tensors(model) -> dict[str, Any]:
             "advantages": _flat(buf.advantages).flatten(), "returns": _flat(buf.returns).flatten()}  # fmt: skip
 
 
+class _FlatAdam:
+    """The policy's own Adam step and gradient clipping on flat copies of the parameters,
+    gradients and moments (one tensor op per arithmetic step, where torch's foreach Adam on the
+    CPU loops over the 16 tensors in Python and C++): the same elementwise arithmetic as
+    ``clip_grad_norm_`` and ``torch.optim.Adam(foreach=True)`` (SB3's optimizer here), so the
+    same weights bit for bit. The moments and the step count are written back into the
+    optimizer's state at the end of the update (``finish``), so checkpoints keep its format.
+    ``make`` returns None for an optimizer it does not mirror (another class or option)."""
+
+    def __init__(self, opt, params: list[Any]):
+        import torch
+
+        self.opt, self.params = opt, params
+        group = opt.param_groups[0]
+        self.lr, (self.b1, self.b2), self.eps = group["lr"], group["betas"], group["eps"]
+        for p in params:  # torch's _init_group for a parameter's first step
+            st = opt.state[p]
+            if not st:
+                st["step"] = torch.tensor(0.0)
+                st["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                st["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+        states = [opt.state[p] for p in params]
+        self.steps = float(states[0]["step"])
+        self.m = torch.cat([s["exp_avg"].reshape(-1) for s in states])
+        self.v = torch.cat([s["exp_avg_sq"].reshape(-1) for s in states])
+        self.p = torch.cat([p.detach().reshape(-1) for p in params])
+        self.sizes = [p.numel() for p in params]
+
+    @classmethod
+    def make(cls, opt, params: list[Any]) -> _FlatAdam | None:
+        import torch
+
+        if type(opt) is not torch.optim.Adam or len(opt.param_groups) != 1:
+            return None
+        g = opt.param_groups[0]
+        if (g["amsgrad"] or g["weight_decay"] or g["maximize"] or g["capturable"]
+                or g["differentiable"] or g.get("fused") or not g.get("foreach")
+                or isinstance(g["lr"], torch.Tensor) or g.get("decoupled_weight_decay")):  # fmt: skip
+            return None
+        steps = {float(opt.state[p]["step"]) for p in params if opt.state[p]}
+        if len(steps) > 1 or (steps and len(opt.state) != len(params)):
+            return None
+        return cls(opt, params)
+
+    def step(self, max_grad_norm: float) -> None:
+        """clip_grad_norm_(params, max_grad_norm), then Adam's step."""
+        import torch
+
+        grads = [p.grad for p in self.params]
+        # clip_grad_norm_: the norm of the per-tensor norms, then every gradient scaled
+        norms = torch._foreach_norm(grads, 2.0)
+        total = torch.linalg.vector_norm(torch.stack(norms), 2.0)
+        coef = torch.clamp(max_grad_norm / (total + 1e-6), max=1.0)
+        g = torch.cat([x.reshape(-1) for x in grads])
+        g.mul_(coef)
+        # Adam (torch's _multi_tensor_adam, no amsgrad, weight decay or capturable)
+        self.steps += 1.0
+        self.m.lerp_(g, 1 - self.b1)
+        self.v.mul_(self.b2)
+        self.v.addcmul_(g, g, value=1 - self.b2)
+        bc1, bc2 = 1 - self.b1**self.steps, 1 - self.b2**self.steps
+        denom = self.v.sqrt()
+        denom.div_(bc2**0.5)
+        denom.add_(self.eps)
+        self.p.addcdiv_(self.m, denom, value=(self.lr / bc1) * -1)
+        with torch.no_grad():
+            torch._foreach_copy_([p.view(-1) for p in self.params], self.p.split(self.sizes))
+        for p in self.params:
+            p.grad = None  # zero_grad(set_to_none=True)
+
+    def finish(self) -> None:
+        """The moments and the step count back into the optimizer's state tensors."""
+        import torch
+
+        states = [self.opt.state[p] for p in self.params]
+        torch._foreach_copy_([s["exp_avg"].view(-1) for s in states], self.m.split(self.sizes))
+        torch._foreach_copy_([s["exp_avg_sq"].view(-1) for s in states],
+                             self.v.split(self.sizes))  # fmt: skip
+        for s in states:
+            s["step"].fill_(self.steps)
+
+
 def train(model) -> None:
     """``model.train()`` (SB3's PPO update) on the same buffer, the same minibatches and the same
     arithmetic, faster (the module's docstring says where the time went)."""
@@ -189,6 +271,9 @@ def train(model) -> None:
     kls: list[Any] = []
     terms: dict[str, Any] = {}
     go_on = True
+    flat = _FlatAdam.make(pol.optimizer, params)
+    for p in params:
+        p.grad = None
     for _epoch in range(model.n_epochs):
         kls = []
         perm = torch.from_numpy(np.random.permutation(n))  # SB3's draw, from numpy's RNG
@@ -202,13 +287,19 @@ def train(model) -> None:
             if model.target_kl is not None and terms["approx_kl"].item() > 1.5 * model.target_kl:
                 go_on = False
                 break
-            pol.optimizer.zero_grad()
-            terms["loss"].backward()
-            torch.nn.utils.clip_grad_norm_(params, model.max_grad_norm)
-            pol.optimizer.step()
+            if flat is None:
+                pol.optimizer.zero_grad()
+                terms["loss"].backward()
+                torch.nn.utils.clip_grad_norm_(params, model.max_grad_norm)
+                pol.optimizer.step()
+            else:
+                terms["loss"].backward()
+                flat.step(model.max_grad_norm)
         model._n_updates += 1
         if not go_on:
             break
+    if flat is not None:
+        flat.finish()
     _record(model, logs, kls, terms, clip_range, clip_range_vf, explained_variance)
 
 

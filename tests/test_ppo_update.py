@@ -82,16 +82,27 @@ SETTINGS = [{}, {"ent_coef": 0.01, "clip_range_vf": 0.2}, {"normalize_advantage"
 @pytest.mark.parametrize("kw", SETTINGS, ids=["default", "entropy+vf-clip", "raw-advantages"])
 def test_one_batch_losses_and_gradients_are_sb3s(discrete, kw):
     """One epoch, one minibatch (the whole buffer), no gradient clipping: the gradients SB3's
-    update leaves in .grad and its logged losses, to 1e-6 (here: bit for bit)."""
+    update leaves in .grad against ppo_update.minibatch_loss's on the same minibatch, and the
+    logged losses of both updates, to 1e-6."""
     a, b = twins(discrete, n_epochs=1, batch_size=512, max_grad_norm=1e9, **kw)
-    fill(a, 1, discrete)
-    fill(b, 1, discrete)
+    c = model(discrete, n_epochs=1, batch_size=512, max_grad_norm=1e9, **kw)
+    c.policy.load_state_dict(a.policy.state_dict())
+    for m in (a, b, c):
+        fill(m, 1, discrete)
     assert ppo_update.supported(b)
     la, lb = run_both(a, b)
-    for (name, pa), (_, pb) in zip(a.policy.named_parameters(), b.policy.named_parameters(),
+    np.random.seed(5)  # the minibatch SB3 drew in run_both
+    perm = torch.from_numpy(np.random.permutation(512))
+    batch = {k: v.index_select(0, perm) for k, v in ppo_update._buffer_tensors(c).items()}
+    c.policy.set_training_mode(True)
+    clip_vf = kw.get("clip_range_vf")
+    terms = ppo_update.minibatch_loss(c, ppo_update._net(c), batch, 0.2, clip_vf)
+    terms["loss"].backward()
+    assert terms["loss"].item() == pytest.approx(la["train/loss"], rel=1e-6, abs=1e-6)
+    for (name, pa), (_, pc) in zip(a.policy.named_parameters(), c.policy.named_parameters(),
                                    strict=True):  # fmt: skip
         assert pa.grad is not None and pa.grad.abs().sum() > 0 or name == "log_std", name
-        torch.testing.assert_close(pb.grad, pa.grad, rtol=0, atol=1e-6, msg=name)
+        torch.testing.assert_close(pc.grad, pa.grad, rtol=0, atol=1e-6, msg=name)
     for key in ("train/loss", "train/policy_gradient_loss", "train/value_loss",
                 "train/entropy_loss", "train/approx_kl", "train/clip_fraction"):  # fmt: skip
         assert lb[key] == pytest.approx(la[key], rel=1e-6, abs=1e-6), key
@@ -165,3 +176,11 @@ def test_a_real_training_has_the_same_weights_on_both_updates(tmp_path):
     assert set(ta) == set(tb) and all(torch.equal(ta[k], tb[k]) for k in ta)
     meta = (tmp_path / "fast" / "run.json").read_text()
     assert '"update": "fast"' in meta
+
+
+def test_a_model_card_names_the_update_that_trained_the_bundle():
+    from marl_ems.analysis.model_card import update_words
+
+    assert update_words({}) == "stable-baselines3 update"  # bundles from before ppo.update
+    assert update_words({"ppo": {"update": "sb3"}}) == "stable-baselines3 update"
+    assert update_words({"ppo": {"update": "fast"}}).startswith("marl-ems's PPO update")

@@ -19,6 +19,13 @@ from marl_ems.policy import load_bundle
 from marl_ems.summary import controller_means, fmt, same_rows, summary_table
 
 
+def update_words(train_config: dict) -> str:
+    """Which PPO update trained a bundle (``ppo.update``; SB3's own before the key existed)."""
+    if (train_config.get("ppo") or {}).get("update", "sb3") == "fast":
+        return "marl-ems's PPO update, SB3's arithmetic bit for bit"
+    return "stable-baselines3 update"
+
+
 def _count(n: Any, noun: str) -> str:
     """``1 seed``, ``5 seeds`` (``? seeds`` where not known)."""
     return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
@@ -154,7 +161,8 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
     rows = read_rows(csv_path)
     lines = [f"# Model card: `{policy.name}` ({scen})", ""]
     lines += [
-        "Shared-policy PPO (stable-baselines3 update, marl-ems rollout workers), MLP 3 x 32 tanh "
+        f"Shared-policy PPO ({update_words(tr['train_config'])}, marl-ems rollout workers), "
+        "MLP 3 x 32 tanh "
         "for policy and value, trained on the scenario with (x_a, d) sampled per episode from "
         f"the training ranges: {_settings(tr['train_config'].get('scenario_overrides', {}))}.",
         "",
@@ -299,7 +307,7 @@ def _trained_lines(meta: dict[str, Any], kind: str, partner: Path | None,
     backend = tr.get("backend", "sb3")
     how = ("RLlib PPO (one policy per agent kind, mapped by "
            f"{_settings(tc.get('rllib', {}).get('policy_mapping', {}), ' -> ')})" if backend == "rllib"
-           else "shared-policy PPO (stable-baselines3 update, marl-ems rollout workers)")  # fmt: skip
+           else f"shared-policy PPO ({update_words(tc)}, marl-ems rollout workers)")  # fmt: skip
     what = (f"A signal policy (kind tls): one network shared by every signal agent (tls_*), "
             f"{arch.get('action', 'keep / advance')}; the env enforces minimum green, yellow and "
             "maximum green whatever it asks." if kind == "tls" else
