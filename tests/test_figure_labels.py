@@ -133,8 +133,12 @@ def test_shipped_pareto_figures(drawn, tmp_path, scen):
     search = ROOT / "train" / "search" / scen
     if not (search / "trials.csv").exists():
         pytest.skip(f"no shipped search for {scen}")
-    data = pareto_data(read_trials(search / "trials.csv"),
-                       read_references(search / "references.csv"))  # fmt: skip
+    refs = read_references(search / "references.csv")
+    # the report's figure carries the hold:T family: points spread along it, labelled ends
+    sw = next(r for r in refs if r["controller"] == "shockwave")
+    holds = [{"controller": f"hold:{t}", "T_ev": sw["T_ev"] + 0.1 * k, "T_cav": sw["T_cav"] - k,
+              "human_tt": math.nan, "q": math.nan} for k, t in enumerate((4, 14, 30))]  # fmt: skip
+    data = pareto_data(read_trials(search / "trials.csv"), refs, holds=holds)
     plot_pareto(data, f"{scen}: search trials, EMS vs CAV travel time (held-out settings)",
                 tmp_path / "pareto")  # fmt: skip
     assert no_overlaps(drawn) == {}

@@ -82,3 +82,39 @@ def test_front_over_humans_travel_time_for_several_cavs():
     assert [p["trial"] for p in data["front"]] == ["a", "c"] and data["y"] == "human_tt"
     # over the CAV's time b is on the front instead of c
     assert [p["trial"] for p in pareto_data(trials, [])["front"]] == ["a", "b"]
+
+
+EPISODES = """controller,setting,seed,T_ev_c,T_cav_c,q,human_tt,collisions,ems_passed
+shockwave,0,0,21.0,33.0,1500,30.0,0,True
+shockwave,1,0,21.0,33.0,1500,30.0,0,True
+hold:4,0,0,24.0,21.0,1800,29.0,0,True
+hold:4,1,0,23.0,20.0,1800,29.0,0,True
+hold:30,0,0,20.0,40.0,1400,31.0,0,True
+hold:30,1,0,21.0,38.0,1400,31.0,0,True
+"""
+
+
+def test_the_hold_family_joins_the_figure_only_on_the_references_settings(tmp_path):
+    """report.search_holds: hold:T means (by hand: hold:4 23.5 s / 20.5 s, hold:30 20.5 s /
+    39 s) in T's order, drawn as one line; left out with a note where the sweep's shockwave
+    means are not references.csv's (other settings or seeds)."""
+    from marl_ems.analysis.report import search_holds
+
+    csv_path = tmp_path / "episodes.csv"
+    csv_path.write_text(EPISODES)
+    (tmp_path / "references.csv").write_text(REFS)
+    refs = read_references(tmp_path / "references.csv")
+    holds, note = search_holds(csv_path, refs)
+    assert [h["controller"] for h in holds] == ["hold:4", "hold:30"]
+    assert (holds[0]["T_ev"], holds[0]["T_cav"]) == (23.5, 20.5)
+    assert (holds[1]["T_ev"], holds[1]["T_cav"]) == (20.5, 39.0)
+    assert "T = 4, 30 s" in note
+    (tmp_path / "trials.csv").write_text(TRIALS)
+    data = pareto_data(read_trials(tmp_path / "trials.csv"), refs, holds=holds)
+    assert data["holds"] == holds
+    plot_pareto(data, "t", tmp_path / "pareto")
+    other = REFS.replace("shockwave,21.0,33.0", "shockwave,21.5,33.0")
+    (tmp_path / "references.csv").write_text(other)
+    holds, note = search_holds(csv_path, read_references(tmp_path / "references.csv"))
+    assert holds == [] and "left out" in note
+    assert search_holds(None, refs) == ([], "")

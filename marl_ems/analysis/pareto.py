@@ -100,13 +100,14 @@ def params_of(trial: dict[str, Any]) -> dict[str, Any]:
 
 
 def pareto_data(trials_rows: list[dict[str, Any]], ref_rows: list[dict[str, Any]],
-                y: str = "T_cav") -> dict:  # fmt: skip
+                y: str = "T_cav", holds: list[dict[str, Any]] | None = None) -> dict:  # fmt: skip
     """points: the trials with both coordinates (dicts: trial, status, T_ev, T_cav, human_tt,
     q, score, collisions); front: the non-dominated points (minimizing T_ev and ``y``: the CAV's
     travel time, or ``human_tt`` for several CAVs), increasing T_ev; references: controller ->
     its metrics; best: the trial of lowest finite score (or None); counts: n_trials (all rows)
     and by_status; y: the second coordinate; varying: the ``param:`` keys whose values differ
-    between the trials."""
+    between the trials; holds: the scripted hold:T points given (controller and metrics, in T's
+    order), drawn as one family."""
     keys = ("trial", "status", "T_ev", "T_cav", "human_tt", "q", "score", "collisions")
     points = [
         {k: t.get(k, math.nan) for k in keys}
@@ -124,7 +125,7 @@ def pareto_data(trials_rows: list[dict[str, Any]], ref_rows: list[dict[str, Any]
     varying = [k for k in keys if len({str(t.get(k)) for t in trials_rows}) > 1]
     return {"points": points, "front": [points[i] for i in idx], "references": refs,
             "best": best, "n_trials": len(trials_rows), "by_status": by_status, "y": y,
-            "varying": varying}  # fmt: skip
+            "varying": varying, "holds": list(holds or [])}  # fmt: skip
 
 
 _REF_STYLE = {
@@ -168,6 +169,19 @@ def trial_label(trial: dict[str, Any], keys: Iterable[str] | None = None, width:
     return "\n".join([*lines, line])
 
 
+def _plot_holds(ax, holds: list[dict[str, Any]], y: str) -> None:
+    """The hold:T family as a line through its points in T's order, the end points' T named."""
+    if not holds:
+        return
+    xs, ys = [h["T_ev"] for h in holds], [h[y] for h in holds]
+    ts = [h["controller"].split(":", 1)[1] for h in holds]
+    ax.plot(xs, ys, "-o", ms=3.5, lw=0.9, color="#8c564b", alpha=0.85, zorder=2,
+            label=f"hold:T, T = {ts[0]}-{ts[-1]} s ({len(holds)})")  # fmt: skip
+    for i in {0, len(holds) - 1}:
+        ax.annotate(f"T {ts[i]}", (xs[i], ys[i]), textcoords="offset points", xytext=(-4, -10),
+                    fontsize=7, color="#8c564b", ha="right")  # fmt: skip
+
+
 def plot_pareto(data: dict, title: str, path_stem: Path) -> list[Path]:
     """The search's figure (``pareto_data``): trials as dots, the non-dominated front as a
     step line, the best-scored trial circled and named (``trial_label``), the references
@@ -188,6 +202,8 @@ def plot_pareto(data: dict, title: str, path_stem: Path) -> list[Path]:
     if best is not None and not (math.isnan(best["T_ev"]) or math.isnan(best.get(y, math.nan))):
         ax.scatter([best["T_ev"]], [best[y]], s=90, facecolors="none", edgecolors="k",
                    lw=1.4, label=f"best score: {trial_label(best, data.get('varying'))}")  # fmt: skip
+    _plot_holds(ax, [h for h in data.get("holds", [])
+                     if not (math.isnan(h["T_ev"]) or math.isnan(h.get(y, math.nan)))], y)  # fmt: skip
     for name, ref in data["references"].items():
         if math.isnan(ref["T_ev"]) or math.isnan(ref[y]):
             continue
@@ -199,7 +215,7 @@ def plot_pareto(data: dict, title: str, path_stem: Path) -> list[Path]:
     ax.set_xlabel("EMS travel time (s)")
     ax.set_ylabel(Y_LABEL.get(y, y))
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="best")
+    ax.legend(fontsize=7, loc="best", framealpha=0.75)  # points under it stay visible
     ax.set_title(title, fontsize=9)
     # The footnote under the x-axis label (placed from its drawn box: never over it).
     fig.draw_without_rendering()

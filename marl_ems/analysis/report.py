@@ -134,8 +134,39 @@ def run_sweeps(results: Path, quick: bool, workers: int, backend: str = "local",
                                 seeds=1 if quick else 3, workers=workers, out=sub / "test",
                                 backend=backend, address=address)  # fmt: skip
         out[scen] = {"csv": csv_path, "controllers": controllers, "grid": grid, "cfg": cfg,
-                     "objectives": objectives, "test_csv": test_csv}  # fmt: skip
+                     "objectives": objectives, "test_csv": test_csv,
+                     "search_holds_csv": run_search_holds(scen, sub, quick, workers, backend,
+                                                          address)}  # fmt: skip
     return out
+
+
+# hold:T on the search's figure (every T of the audit; three in --quick)
+SEARCH_HOLDS = (4, 6, 8, 10, 12, 14, 17, 20, 30)
+QUICK_SEARCH_HOLDS = (6, 14, 30)
+
+
+def run_search_holds(scen: str, results: Path, quick: bool, workers: int,
+                     backend: str = "local", address: str | None = None) -> Path | None:  # fmt: skip
+    """The scripted hold:T family, and shockwave as the check that the settings and seeds are
+    the references' (references.csv), on the shipped search's held-out settings and evaluation
+    seeds: the points next to the trials on the Pareto figure. None without a shipped search."""
+    meta_path = search_path(scen) / "search.json"
+    if not meta_path.exists():
+        return None
+    from marl_ems.tune import search_from_dict, trial_train_config
+
+    cfg = search_from_dict(json.loads(meta_path.read_text())["search"])
+    if not Path(cfg.train_config).exists():  # recorded as an absolute path where it ran
+        from dataclasses import replace
+
+        cfg = replace(cfg, train_config=str(_root() / "train" / "configs" /
+                                            Path(cfg.train_config).name))  # fmt: skip
+    tcfg = trial_train_config(cfg, {}, 0)
+    scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
+    holds = QUICK_SEARCH_HOLDS if quick else SEARCH_HOLDS
+    return evaluate(scfg, ["shockwave", *(f"hold:{t}" for t in holds)], grid="held_out",
+                    seeds=tcfg.eval_seeds, workers=workers, out=results / "search_holds",
+                    progress=False, backend=backend, address=address)  # fmt: skip
 
 
 def _baseline_of(info: dict[str, Any]) -> str | None:
@@ -152,17 +183,43 @@ def scenario_claims(scen: str, info: dict[str, Any]) -> list[dict[str, Any]]:
     return paper_claims_table(rows, scen, learned[0] if learned else None)
 
 
-def search_section(scen: str, search_dir: Path, fig_dir: Path,
-                   y: str = "T_cav") -> tuple[list[str], list[Path]]:  # fmt: skip
+def search_holds(holds_csv: Path | None, refs: list[dict[str, Any]]) -> tuple[list[dict], str]:
+    """(hold:T means on the held-out settings, a note): the points, in T's order, only where
+    the sweep's shockwave means are references.csv's (the same settings and seeds)."""
+    from marl_ems.controllers import parse_hold
+    from marl_ems.training import _held_out_means
+
+    if holds_csv is None or not Path(holds_csv).exists():
+        return [], ""
+    rows = read_rows(holds_csv)
+    names = sorted({r["controller"] for r in rows if str(r["controller"]).startswith("hold:")},
+                   key=parse_hold)  # fmt: skip
+    sw = _held_out_means(holds_csv, "shockwave")
+    ref = next((r for r in refs if r["controller"] == "shockwave"), None)
+    if ref is None or not all(math.isclose(sw[k], ref[k], rel_tol=1e-9, abs_tol=1e-9)
+                              for k in ("T_ev", "T_cav")):  # fmt: skip
+        return [], (f"The hold:T points are left out: the held-out settings or seeds of "
+                    f"`{_shown(holds_csv)}` are not the search's (its shockwave means differ "
+                    "from references.csv's).")  # fmt: skip
+    points = [{"controller": n, **_held_out_means(holds_csv, n)} for n in names]
+    return points, (f"hold:T (T = {', '.join(f'{parse_hold(n):g}' for n in names)} s: full "
+                    "braking while the EMS vehicle is in range and upstream, for at most T s) on "
+                    f"the same held-out settings and seeds (`{_shown(holds_csv)}`).")  # fmt: skip
+
+
+def search_section(scen: str, search_dir: Path, fig_dir: Path, y: str = "T_cav",
+                   holds_csv: Path | None = None) -> tuple[list[str], list[Path]]:  # fmt: skip
     """The search's Pareto figure (EMS time against ``y``: the CAV's time, or ``human_tt`` for
-    several CAVs), trial count and best trial, or a line saying none is shipped."""
+    several CAVs) with the hold:T family where ``holds_csv`` holds it (run_search_holds), trial
+    count and best trial, or a line saying none is shipped."""
     lines = ["### Search", ""]
     trials_csv, refs_csv = search_dir / "trials.csv", search_dir / "references.csv"
     if not trials_csv.exists():
         return lines + [f"No search shipped (no `{_shown(trials_csv)}`).", ""], []
     trials = read_trials(trials_csv)
     refs = read_references(refs_csv) if refs_csv.exists() else []
-    data = pareto_data(trials, refs, y=y)
+    holds, holds_note = search_holds(holds_csv, refs)
+    data = pareto_data(trials, refs, y=y, holds=holds)
     what = "CAV travel time" if y == "T_cav" else "humans' mean travel time"
     title = f"{scen}: search trials, EMS vs {what} (held-out settings)"
     paths = plot_pareto(data, title, fig_dir / f"{scen}_pareto")
@@ -191,9 +248,12 @@ def search_section(scen: str, search_dir: Path, fig_dir: Path,
     lines += [f"![{title}](figures/{paths[0].name})", "",
               f"*Each trial of the `marl-ems tune` search: its best held-out evaluation (mean "
               f"over the held-out settings and evaluation seeds), EMS against {what}; the "
-              "non-dominated front, the best-scored trial and the references on the same "
+              "non-dominated front, the best-scored trial and the references"
+              f"{' and the scripted hold:T family' if holds else ''} on the same "
               "settings and seeds. Drawn by `marl-ems reproduce` from the trials file.*", "",
               f"Trials: `{_shown(trials_csv)}`.", ""]  # fmt: skip
+    if holds_note:
+        lines += [holds_note, ""]
     return lines, paths
 
 
@@ -233,7 +293,8 @@ def scenario_section(
     ts_lines, ts_figs = timespace_figures(scen, info, rows, shown, fig_dir)
     lines += heat_lines + ts_lines
     figs += heat_figs + ts_figs
-    search_lines, search_figs = search_section(scen, search_dir or search_path(scen), fig_dir)
+    search_lines, search_figs = search_section(scen, search_dir or search_path(scen), fig_dir,
+                                               holds_csv=info.get("search_holds_csv"))  # fmt: skip
     lines += search_lines
     figs += search_figs
     return lines, figs
