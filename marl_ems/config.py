@@ -156,6 +156,11 @@ class AgentConfig:
     # The time since t0 in the observation (t_elapsed, after SPaT, before the slot one-hot):
     # not the paper's; what a hold-for-T-seconds policy needs to be Markov (marl-ems audit).
     elapsed: bool = field(default=False, metadata=_new())
+    # The CAV's action. "accel": the paper's, a continuous acceleration. "hold_go": Discrete(2),
+    # 1 brakes at agents.max_accel (hold), 0 gives the CAV to SUMO's IDM for the step (go):
+    # exactly the hold:T family's actions, so a policy choosing when to stop holding can
+    # represent every member of it (not the paper's; a labelled option).
+    action: Literal["accel", "hold_go"] = field(default="accel", metadata=_new())
 
 
 NO_EMS_RANGE = 1e6  # m: reward.ems_range that cuts nothing

@@ -38,6 +38,13 @@ name raises ``ActionError`` (a ``ValueError``) naming the agent and the value (t
 slots that hold no vehicle are not read); so does a non-dict. ``step()`` after ``close()``
 raises ``RuntimeError`` (``reset()`` starts SUMO again).
 
+With ``agents.action: hold_go`` (not the paper's; a labelled option) the space is
+``Discrete(2)`` per CAV agent instead: 1 brakes at ``agents.max_accel`` (the action -1 above),
+0 gives the CAV to SUMO's IDM for that step (as ``None`` does). These are exactly the actions of
+the ``hold:T`` controllers, so every member of that family is one such policy. An action is an
+integer 0 or 1 (an integer or float array of shape () or (1,) holding one); anything else
+raises ``ActionError``.
+
 ## Observation space
 
 ``Box(OBS_LOW, OBS_HIGH, (10,), float32)`` per CAV agent; x is the corridor coordinate in m upstream
@@ -226,7 +233,7 @@ class ActionError(ValueError):
     """An action the env cannot apply (not finite, wrong shape, not a number, unknown agent)."""
 
 
-def _action_value(agent: str, act: Any) -> float:
+def _action_value(agent: str, act: Any, space: str = "Box(-1, 1, (1,))") -> float:
     """The float in one agent's action, or ActionError naming the agent and the value (the
     slow path of step(): anything but a float array of shape (1,))."""
     try:
@@ -237,7 +244,7 @@ def _action_value(agent: str, act: Any) -> float:
         raise ActionError(f"action for {agent}: {act!r} is not a number (dtype {arr.dtype})")
     if arr.shape not in ((), (1,)):
         raise ActionError(
-            f"action for {agent}: {act!r} has shape {arr.shape}; the action space is Box(-1, 1, (1,))"
+            f"action for {agent}: {act!r} has shape {arr.shape}; the action space is {space}"
         )
     return float(arr.reshape(-1)[0])
 
@@ -335,7 +342,9 @@ class EmsCorridorEnv(ParallelEnv):
         self._v_free = self.cfg.network.speed_limit
         self._end_on_clear = self.cfg.sim.end_on_clear
         self._horizon = self.cfg.sim.horizon
-        self._act_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self._hold_go = self.cfg.agents.action == "hold_go"
+        self._act_space = (gymnasium.spaces.Discrete(2) if self._hold_go else
+                           gymnasium.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32))  # fmt: skip
         self._agent_set = frozenset(self.possible_agents)
         self.observation_spaces = dict.fromkeys(self.cav_agents, self._obs_space)
         self.action_spaces = dict.fromkeys(self.cav_agents, self._act_space)
@@ -600,6 +609,8 @@ class EmsCorridorEnv(ParallelEnv):
         # plain-float clipping, loops over the slots that hold a vehicle only.
         limit = self._max_accel
         accel: dict[str, float | None] = {}
+        if self._hold_go:
+            return self._hold_go_accelerations(actions)
         isfinite, ndarray = math.isfinite, np.ndarray
         for a, vid in self._assigned:
             act = actions.get(a)
@@ -613,6 +624,17 @@ class EmsCorridorEnv(ParallelEnv):
             if not isfinite(u):
                 raise ActionError(f"action for {a}: {act!r} is not finite")
             accel[vid] = (1.0 if u > 1.0 else (u if u >= -1.0 else -1.0)) * limit
+        return accel
+
+    def _hold_go_accelerations(self, actions: dict) -> dict[str, float | None]:
+        """agents.action hold_go: 1 brakes at max_accel, 0 (or None) leaves the step to IDM."""
+        accel: dict[str, float | None] = {}
+        for a, vid in self._assigned:
+            act = actions.get(a)
+            u = None if act is None else _action_value(a, act, "Discrete(2)")
+            if u is not None and u not in (0.0, 1.0):
+                raise ActionError(f"action for {a}: {act!r} is not 0 (go) or 1 (hold)")
+            accel[vid] = -self._max_accel if u == 1.0 else None
         return accel
 
     def _mark_passed(self, snap: Snapshot) -> None:

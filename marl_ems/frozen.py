@@ -127,12 +127,17 @@ def make_training_env(env_kwargs: dict[str, Any]):
     return FrozenKinds(env, frozen) if frozen else env
 
 
+# policy.json's action text of a CAV policy trained with agents.action hold_go
+HOLD_GO_ACTION = ("argmax of a categorical over Discrete(2) (agents.action hold_go: 1 hold, "
+                  "brake at agents.max_accel; 0 go, SUMO's IDM)")  # fmt: skip
+
+
 def bundle_layout(scfg: Any, kind: str) -> tuple[tuple[list[str], Any, Any] | None, str | None]:
     """(observation override, action text) of a kind's bundle (export_bundle's arguments):
     none for the CAVs (the scenario's CAV observation); the signal observation and a
     categorical over keep/advance for ``tls``."""
     if kind == "cav":
-        return None, None
+        return None, (HOLD_GO_ACTION if scfg.agents.action == "hold_go" else None)
     from marl_ems.ems_corridor_v0 import EmsCorridorEnv
 
     env = EmsCorridorEnv(scfg)  # built, not started: spaces only

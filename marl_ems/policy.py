@@ -271,6 +271,10 @@ def check_bundle_fits(
         space = env.observation_space(env.tls_agents[0])
         low, high = space.low, space.high
     where = Path(folder) / "policy.json"
+    hold_go = "hold_go" in str((meta.get("architecture") or {}).get("action", ""))
+    if kind == "cav" and cfg.agents.action == "hold_go" and not hold_go:
+        raise BundleError(f"{where}: a continuous-acceleration policy; scenario '{cfg.name}' "
+                          "gives its CAVs the hold/go action (agents.action hold_go)")  # fmt: skip
     obs = meta.get("observation", {})
     obs = obs if isinstance(obs, dict) else {}
     theirs = obs.get("features")
@@ -320,6 +324,9 @@ def brings_clock(meta: dict[str, Any], cfg: ScenarioConfig) -> bool:
     return ELAPSED_FEATURES[0] in feats and not cfg.agents.elapsed
 
 
+_HOLD = np.array([-1.0], dtype=np.float32)  # a hold/go policy's hold as an acceleration
+
+
 class LearnedController(Controller):
     """A bundle behind the Controller interface: the deterministic action (the Gaussian's
     mean) for every CAV slot, one batched forward pass per step."""
@@ -339,9 +346,13 @@ class LearnedController(Controller):
         feats = (self.meta.get("observation") or {}).get("features") or []
         self._clock_at = feats.index(ELAPSED_FEATURES[0]) if ELAPSED_FEATURES[0] in feats else -1
         self._dt, self._t = 0.5, 0.0
+        self._hold_as_accel = True
 
     def reset(self, context: EpisodeContext) -> None:
         self._dt, self._t = context.cfg.sim.step_length, 0.0
+        # a hold/go CAV policy in an env with the continuous action: hold is the action -1,
+        # go is None (IDM), exactly what agents.action hold_go makes of 1 and 0
+        self._hold_as_accel = context.cfg.agents.action != "hold_go"
 
     def _with_clock(self, x: np.ndarray, t: float) -> np.ndarray:
         """Insert t_elapsed where the bundle has it (the env's value: s since t0 / scale)."""
@@ -366,6 +377,8 @@ class LearnedController(Controller):
         mean = self.net.mean(x)
         if self.net.log_std is None:  # a categorical policy (a signal's): its likeliest action
             best = mean.argmax(axis=1)
+            if self.meta.get("kind") != "tls" and self._hold_as_accel:  # a hold/go CAV's
+                return {a: (_HOLD if best[i] == 1 else None) for i, a in enumerate(agents)}
             return {a: int(best[i]) for i, a in enumerate(agents)}
         mean = np.clip(mean, -1.0, 1.0).astype(np.float32)
         return {a: mean[i] for i, a in enumerate(agents)}

@@ -91,6 +91,7 @@ def ppo_settings(tcfg: TrainConfig, num_agents: int) -> dict[str, Any]:
         ("ppo.overlap_update", p.overlap_update, False),
         ("ppo.target_kl", p.target_kl, 0.0),
         ("ppo.init_action_mean", p.init_action_mean, 0.0),
+        ("ppo.init_hold_logit", p.init_hold_logit, 0.0),
     ):
         if value != default:
             raise ConfigError(

@@ -69,6 +69,10 @@ class PPOConfig:
     # near 0): 0, SB3's, starts near "keep the speed"; -1 starts every CAV braking, in the
     # hold basin, from where PPO shortens the holds (a labelled variant, not the paper's).
     init_action_mean: float = field(default=0.0, metadata=_rng(-1.0, 1.0))
+    # agents.action hold_go (a Discrete(2) CAV action): the initial logit of hold over go (the
+    # action layer's bias; 0: even odds, 2: hold 88 % of the steps), the start in the hold
+    # basin that init_action_mean -1 gives a continuous CAV.
+    init_hold_logit: float = field(default=0.0, metadata=_rng(-10.0, 10.0))
     net_arch: tuple[int, ...] = (32, 32, 32)  # paper: MLP 3 x 32
     normalize_reward: bool = True  # scale rewards by a running std of the discounted return
     # Several CAVs: samples of a slot without a vehicle in it (not yet taken, or its CAV has
@@ -319,9 +323,19 @@ def make_model(tcfg: TrainConfig, workers, kind: str = "cav"):
         verbose=0,
         seed=None,  # PPO(seed=...) would seed the env through a path SuperSuit lacks: seeded below
     )
+    discrete = hasattr(model.action_space, "n")
+    if kind == "cav" and discrete and p.init_action_mean:
+        raise ValueError("ppo.init_action_mean sets a continuous CAV action's mean; with "
+                         "agents.action hold_go use ppo.init_hold_logit")  # fmt: skip
+    if kind == "cav" and not discrete and p.init_hold_logit:
+        raise ValueError("ppo.init_hold_logit is for agents.action hold_go; a continuous CAV "
+                         "action starts from ppo.init_action_mean")  # fmt: skip
     if kind == "cav" and p.init_action_mean:
         with torch.no_grad():
             model.policy.action_net.bias.fill_(p.init_action_mean)
+    if kind == "cav" and p.init_hold_logit:
+        with torch.no_grad():
+            model.policy.action_net.bias[1] += p.init_hold_logit
     return model
 
 
