@@ -29,7 +29,7 @@ import random
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -1341,9 +1341,13 @@ def export_policies(r: _Run, folder: Path, facts: dict[str, Any] | None = None) 
 
 
 def _references(scfg, tcfg: TrainConfig, run: Path) -> dict[str, dict[str, float]]:
-    """The held-out means the selection compares with: shockwave (and idle for ``penetration``)."""
+    """The held-out means the selection compares with: shockwave (and idle for ``penetration``),
+    with their own continuous action where the CAVs train with agents.action hold_go (the same
+    settings, seeds and traffic)."""
     from marl_ems.evaluate import evaluate
 
+    if scfg.agents.action != "accel":
+        scfg = replace(scfg, agents=replace(scfg.agents, action="accel"))
     if scfg.signals.agents:
         # the CAV reference under the plan (key shockwave) and under preemption (preempt);
         # a frozen signal kind: under its controller

@@ -100,7 +100,7 @@ def test_a_short_training_with_the_hold_go_action(tmp_path):
     from marl_ems.training import default_train_config_path, load_train_config, train
 
     tcfg = load_train_config(default_train_config_path("paper_1x1"), {
-        "total_steps": 2048, "workers": 2, "eval_every": 0, "ppo.n_steps": 512,
+        "total_steps": 2048, "workers": 2, "eval_every": 2048, "eval_seeds": 1, "ppo.n_steps": 512,
         "ppo.batch_size": 256, "ppo.init_hold_logit": 2.0,
         "scenario_overrides.agents.action": "hold_go"})  # fmt: skip
     bundle = train(tcfg, tmp_path / "run", progress=False)
