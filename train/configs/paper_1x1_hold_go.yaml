@@ -4,6 +4,8 @@
 # holding (per setting, from p_ev, p_cav and t_elapsed); it starts holding 88 % of the steps
 # (ppo.init_hold_logit 2, the counterpart of init_action_mean -1). The reward, observation,
 # selection and PPO settings are the travel-time config's.
+# Measured, seeds 0-4: 1 of 5 meets the bar on the default grid and the test set (seed 3),
+# against 2 of 5 with the continuous action (train/policies/paper_1x1_travel_time.notes.md).
 scenario: paper_1x1
 scenario_overrides:
   start.x_a: [1.0, 61.0]     # m: left-lane queue slots 0..8, one per episode
