@@ -822,8 +822,32 @@ def _flush_stdout() -> None:
         raise SystemExit(EXIT_BROKEN_PIPE) from None
 
 
+# Options whose value may start with '-' (a negative x_a): argparse takes "-191,8.5" for an
+# option, so "--grid -191,8.5" is read as "--grid=-191,8.5".
+NEGATIVE_VALUE_OPTIONS = ("--grid", "--x-a", "--d")
+
+
+def _join_negative_values(argv: Sequence[str]) -> list[str]:
+    """``--grid -191,8.5`` as ``--grid=-191,8.5`` (and the same for --x-a and --d)."""
+    out: list[str] = []
+    it = iter(argv)
+    for a in it:
+        if a in NEGATIVE_VALUE_OPTIONS:
+            nxt = next(it, None)
+            if nxt is not None and nxt[:1] == "-" and nxt[1:2].isdigit():
+                out.append(f"{a}={nxt}")
+                continue
+            out.append(a)
+            if nxt is not None:
+                out.append(nxt)
+            continue
+        out.append(a)
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    argv = _join_negative_values(sys.argv[1:] if argv is None else argv)
     try:
         args = parser.parse_args(argv)
     except SystemExit:  # --help, --version, a usage error: printed already

@@ -45,3 +45,16 @@ def test_rollout_bad_arguments_are_clear():
     assert p.returncode == 2 and "'sim.horizon' = -1 is outside" in p.stderr
     p = cli("rollout", "--x-a", "abc")
     assert p.returncode == 2 and "invalid float value" in p.stderr
+
+
+def test_a_grid_that_starts_with_a_negative_x_a_needs_no_equals_sign():
+    from marl_ems.cli import _join_negative_values, build_parser
+
+    argv = ["evaluate", "--scenario", "paper_1x2", "--grid", "-191,8.5;1,16", "--seeds", "1"]
+    joined = _join_negative_values(argv)
+    assert joined == ["evaluate", "--scenario", "paper_1x2", "--grid=-191,8.5;1,16", "--seeds", "1"]
+    assert build_parser().parse_args(joined).grid == "-191,8.5;1,16"
+    assert _join_negative_values(["--grid", "default", "--x-a", "-5"]) == [
+        "--grid", "default", "--x-a=-5"]  # fmt: skip
+    assert _join_negative_values(["--grid"]) == ["--grid"]  # argparse then says what is missing
+    assert _join_negative_values(["--grid", "--seeds", "2"]) == ["--grid", "--seeds", "2"]
