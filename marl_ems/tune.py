@@ -162,10 +162,17 @@ def load_search(path: str | os.PathLike, overrides: dict[str, Any] | None = None
 
 
 def search_from_dict(d: dict[str, Any]) -> SearchConfig:
-    """The resolved search config back from search.json (or a trial's setup)."""
+    """The resolved search config back from search.json (or a trial's setup). A recorded
+    train_config path that is not on this machine (search.json holds the absolute path where
+    the search ran) is taken from the shipped configs by its file name, where one is there."""
+    train_config = str(d.get("train_config", ""))
+    shipped = REPO / "train" / "configs" / Path(train_config).name
+    if train_config and not Path(train_config).exists() and shipped.exists():
+        train_config = str(shipped)
     return SearchConfig(**{
         **d, "trial": TrialSettings(**d["trial"]), "scheduler": SchedulerSettings(**d["scheduler"]),
         "held_out": tuple(tuple(p) for p in d["held_out"]), "points": d.get("points", {}),
+        "train_config": train_config,
     })  # fmt: skip
 
 

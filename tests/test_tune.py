@@ -200,3 +200,15 @@ def test_rerank_scores_every_trials_policy_on_the_held_out_settings_of_now(searc
     first = {r["trial"]: float(r["score"]) for r in _rows(search / "trials.csv")}
     assert all(float(r["score"]) == pytest.approx(first[r["trial"]]) for r in rows)
     assert float(rows[0]["score"]) <= float(rows[1]["score"])
+
+
+def test_a_search_json_from_another_machine_finds_the_shipped_training_config():
+    """search.json records the absolute train_config path where the search ran; on another
+    machine the shipped config of that name is used (reproduce, --rerank)."""
+    from marl_ems.tune import search_from_dict
+
+    meta = json.loads((REPO / "train" / "search" / "paper_1x2" / "search.json").read_text())
+    d = {**meta["search"], "train_config": "/nowhere/train/configs/paper_1x2.yaml"}
+    assert search_from_dict(d).train_config == str(REPO / "train" / "configs" / "paper_1x2.yaml")
+    d["train_config"] = "/nowhere/no_such_config.yaml"  # none shipped: kept, and refused later
+    assert search_from_dict(d).train_config == "/nowhere/no_such_config.yaml"

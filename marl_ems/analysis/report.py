@@ -155,12 +155,7 @@ def run_search_holds(scen: str, results: Path, quick: bool, workers: int,
         return None
     from marl_ems.tune import search_from_dict, trial_train_config
 
-    cfg = search_from_dict(json.loads(meta_path.read_text())["search"])
-    if not Path(cfg.train_config).exists():  # recorded as an absolute path where it ran
-        from dataclasses import replace
-
-        cfg = replace(cfg, train_config=str(_root() / "train" / "configs" /
-                                            Path(cfg.train_config).name))  # fmt: skip
+    cfg = search_from_dict(json.loads(meta_path.read_text())["search"])  # shipped configs
     tcfg = trial_train_config(cfg, {}, 0)
     scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
     holds = QUICK_SEARCH_HOLDS if quick else SEARCH_HOLDS
