@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
+from marl_ems.interrupts import deferred_interrupts
 from marl_ems.worker_loop import Rollout, WorkerError, _worker
 
 __all__ = ["Rollout", "RolloutWorkers", "SpacesVecEnv", "WorkerError", "death_message"]
@@ -128,19 +129,21 @@ class RolloutWorkers(SpacesVecEnv):
         self.rollout_timeout_s = rollout_timeout_s
         ctx = mp.get_context("spawn")
         self._conns, self._procs = [], []
-        for i in range(num_workers):
-            parent, child = ctx.Pipe()
-            p = ctx.Process(
-                target=_worker, args=(child, env_kwargs, seed * 1000 + i, [seed, i]), daemon=True
-            )
-            p.start()
-            child.close()
-            self._conns.append(parent)
-            self._procs.append(p)
         self._closed = False
         self._in_flight = False
-        self._deadline = self._deadline_from_now()  # the envs' start counts as a rollout
         try:
+            # a Ctrl-C or SIGTERM while a worker is spawned waits for its start: cut between
+            # the fork and the hand-over, the child prints multiprocessing's EOFError
+            with deferred_interrupts():
+                for i in range(num_workers):
+                    parent, child = ctx.Pipe()
+                    p = ctx.Process(target=_worker, daemon=True,
+                                    args=(child, env_kwargs, seed * 1000 + i, [seed, i]))  # fmt: skip
+                    p.start()
+                    child.close()
+                    self._conns.append(parent)
+                    self._procs.append(p)
+            self._deadline = self._deadline_from_now()  # the envs' start counts as a rollout
             first = [self._recv(i, "while starting its env") for i in range(num_workers)]
         except BaseException:
             self.close()

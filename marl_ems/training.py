@@ -37,6 +37,7 @@ import numpy as np
 
 from marl_ems.config import _rng, dataclass_from_yaml, load_scenario
 from marl_ems.evaluate import atomic_write_text, read_rows, umask_mode
+from marl_ems.interrupts import deferred_interrupts
 from marl_ems.policy import file_sha256
 from marl_ems.summary import mean_ci
 from marl_ems.versions import command_line, provenance
@@ -951,31 +952,8 @@ def _restore(model, norm: RunningReturnNorm | None, state: dict[str, Any]) -> No
         norm.load(state["reward_norm"])
 
 
-@contextlib.contextmanager
-def _sigint_deferred():
-    """A Ctrl-C (or a SIGTERM, which the CLI handles as one) during the block is delivered
-    when the block has finished: an update interrupted half-way would leave weights no
-    checkpoint should hold."""
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught: list[int] = []
-    sigs = (signal.SIGINT, signal.SIGTERM)
-    old = {s: signal.signal(s, lambda signum, frame: caught.append(signum)) for s in sigs}
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-    if caught:  # now to the handler it was meant for: Python's Ctrl-C (KeyboardInterrupt),
-        handler = old[caught[0]]  # the CLI's SIGTERM (the same, exit 143), or a default
-        if callable(handler):
-            handler(caught[0], None)
-        elif handler == signal.SIG_DFL:
-            signal.raise_signal(caught[0])
+# a Ctrl-C or SIGTERM during an update is delivered when it has finished (marl_ems.interrupts)
+_sigint_deferred = deferred_interrupts
 
 
 def ppo_train(model, update: str = "fast") -> None:
