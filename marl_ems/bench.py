@@ -331,11 +331,7 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
     scenario, measured in the same run: marl-ems's rollout workers (policy in the workers, one
     message per rollout) and, for reference, the straightforward SB3 + SuperSuit per-step setup
     (one process per simulation, a policy call and a pipe round trip per step)."""
-    import csv
-    import tempfile
-    from pathlib import Path
-
-    from marl_ems.training import default_train_config_path, load_train_config, train
+    from marl_ems.training import default_train_config_path, load_train_config
 
     # the env benchmark's episode (the scenario's own start state, 600 steps), for reference
     cfg = load_scenario(scenario, {"sim.end_on_clear": False, "sim.horizon": 600})
@@ -345,11 +341,39 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
         {**(overrides or {}), "scenario": scenario, "total_steps": steps, "workers": workers,
          "eval_every": 0, "checkpoint_every": 10**9},
     )  # fmt: skip
-    # The fair reference: raw stepping of the episodes training runs (its start ranges and
-    # episode length: a queue discharging through both signals, heavier than the env
-    # benchmark's 600-step episode, most of which is light traffic after the queues cleared).
-    # Measured before and after training (the pooled median): this shared machine's speed
-    # drifts over tens of seconds.
+    rows, wall, raw_before, raw_after = _timed_training(tcfg, scenario)
+    train_scfg = load_scenario(scenario, tcfg.scenario_overrides or None)
+    raw_par = _raw_parallel_rate(train_scfg, workers, 10)
+    out = _train_figures(rows, tcfg, workers, raw_before + raw_after, raw_par, wall)
+    out["raw_bench_steps_per_s"] = raw_bench
+    _print_train(out, tcfg, scenario, workers, overrides, len(rows) - 1,
+                 statistics.median(raw_before), statistics.median(raw_after))  # fmt: skip
+    if tcfg.ppo.overlap_update:  # the bounds assume the workers wait for the update
+        for k in ("ceiling_steps_per_s", "ceiling_traffic_steps_per_s",
+                  "overlap_bound_steps_per_s"):  # fmt: skip
+            del out[k]
+    _print_targets(out["update_s"] * 2048 / out["per_rollout"],
+                   out["train_loop_steps_per_s"] / out["raw_steps_per_s"], out["rest_us"])  # fmt: skip
+    if baseline:
+        rate = _supersuit_sb3_rate(scenario, tcfg, min(steps, 20_000), workers)
+        out["supersuit_sb3_steps_per_s"] = rate
+        print(f"  SB3 PPO + SuperSuit, per-step IPC    : {rate:8.0f} steps/s   "
+              f"({rate / out['raw_steps_per_s']:.2f}x raw)")  # fmt: skip
+    return out
+
+
+def _timed_training(tcfg, scenario: str) -> tuple[list[dict[str, str]], float, list[float],
+                                                     list[float]]:  # fmt: skip
+    """(progress.csv rows, wall s, raw rates before, after) of one timed training run. The
+    fair reference is raw stepping of the episodes training runs (its start ranges and episode
+    length: a queue discharging through both signals, heavier than the env benchmark's
+    600-step episode), measured before and after: this shared machine's speed drifts."""
+    import csv
+    import tempfile
+    from pathlib import Path
+
+    from marl_ems.training import train
+
     train_scfg = load_scenario(scenario, tcfg.scenario_overrides or None)
     raw_before = _raw_rates(train_scfg, 10)
     with tempfile.TemporaryDirectory() as tmp:
@@ -358,82 +382,85 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
         wall = time.perf_counter() - t
         with open(Path(tmp) / "run" / "progress.csv", newline="") as fh:
             rows = list(csv.DictReader(fh))
-    raw_after = _raw_rates(train_scfg, 10)
-    raw = statistics.median(raw_before + raw_after)
-    raw_par = _raw_parallel_rate(train_scfg, workers, 10)
+    return rows, wall, raw_before, _raw_rates(train_scfg, 10)
+
+
+def _train_figures(rows: list[dict[str, str]], tcfg, workers: int, raws: list[float],
+                   raw_par: float, wall: float) -> dict[str, float]:  # fmt: skip
+    """The benchmark's figures from a run's progress rows (medians over the rollouts after the
+    first) and the raw rates."""
+    raw = statistics.median(raws)
+
+    def med(key: str) -> float:
+        return statistics.median(float(r[key]) for r in rows[1:])
+
     done = int(rows[-1]["steps"])
-    loop = statistics.median(float(r["steps_per_s"]) for r in rows[1:])
-    update = statistics.median(float(r["update_s"]) for r in rows[1:])
-    collect = statistics.median(float(r["collect_s"]) for r in rows[1:])
-    n_w = tcfg.ppo.n_steps  # env steps per worker per rollout
-    # per worker step (us): the whole rollout, SUMO's own step, resets; medians over rollouts
-    w_us, sumo_us, reset_us = (
-        1e6 * statistics.median(float(r[k]) for r in rows[1:]) / n_w
-        for k in ("worker_s", "worker_sumo_s", "worker_reset_s")
-    )
-    # What sync PPO could reach here if env, policy and resets cost nothing: the workers'
-    # SUMOs at the parallel raw rate, then the measured update while they wait.
-    per_rollout = tcfg.ppo.n_steps * workers  # env steps (one CAV row each in these scenarios)
-    ceiling = per_rollout / (per_rollout / raw_par + update)
-    # The same with SUMO's step at what it cost inside the workers: the traffic a learning
-    # policy makes (a CAV holding its lane back) is heavier than the raw runs' human driving.
-    ceiling_traffic = per_rollout / (n_w * sumo_us / 1e6 + update)
-    # An asynchronous PPO (the update overlapped with the next collection: a policy lag) could
-    # at best spread the workers' and the update's CPU time over all cores.
+    update, n_w = med("update_s"), tcfg.ppo.n_steps  # env steps per worker per rollout
+    # per worker step (us): the whole rollout, SUMO's own step, resets
+    w_us, sumo_us, reset_us = (1e6 * med(k) / n_w
+                               for k in ("worker_s", "worker_sumo_s", "worker_reset_s"))  # fmt: skip
+    per_rollout = n_w * workers  # env steps (one CAV row each in these scenarios)
     cores = os.cpu_count() or 1
-    overlap = per_rollout / ((workers * n_w * w_us / 1e6 + update) / min(cores, workers + 1))
-    rest_us = w_us - sumo_us - reset_us
-    out = {"raw_steps_per_s": raw, "raw_bench_steps_per_s": raw_bench,
-           "raw_parallel_steps_per_s": raw_par, "train_steps_per_s": done / wall,
-           "train_loop_steps_per_s": loop, "update_s": update, "collect_s": collect,
-           "ceiling_steps_per_s": ceiling, "ceiling_traffic_steps_per_s": ceiling_traffic,
-           "worker_step_us": w_us, "worker_sumo_us": sumo_us, "worker_reset_us": reset_us,
-           "raw_parallel_step_us": 1e6 * workers / raw_par,
-           "overlap_bound_steps_per_s": overlap}  # fmt: skip
-    print(f"training benchmark, {scenario}, {workers} workers, {done} steps"
-          + (f", {overrides}" if overrides else ""))  # fmt: skip
-    print(f"  raw libsumo, env benchmark episode   : {raw_bench:8.0f} steps/s   (for reference)")
-    print(
-        f"  raw libsumo, training's episodes, one core: {raw:8.0f} steps/s   (the 1.00x below; "
-        f"before {statistics.median(raw_before):.0f}, after {statistics.median(raw_after):.0f})"
+    return {
+        "raw_steps_per_s": raw, "raw_parallel_steps_per_s": raw_par,
+        "train_steps_per_s": done / wall, "train_loop_steps_per_s": med("steps_per_s"),
+        "update_s": update, "collect_s": med("collect_s"), "steps": done,
+        # sync PPO if env, policy and resets cost nothing: the SUMOs at the parallel raw rate,
+        # then the measured update while they wait
+        "ceiling_steps_per_s": per_rollout / (per_rollout / raw_par + update),
+        # the same with SUMO's step at its in-training cost (a learning policy's traffic)
+        "ceiling_traffic_steps_per_s": per_rollout / (n_w * sumo_us / 1e6 + update),
+        "worker_step_us": w_us, "worker_sumo_us": sumo_us, "worker_reset_us": reset_us,
+        "raw_parallel_step_us": 1e6 * workers / raw_par,
+        # async PPO (a policy lag) at best spreads workers' and update's time over the cores
+        "overlap_bound_steps_per_s": per_rollout / ((workers * n_w * w_us / 1e6 + update)
+                                                    / min(cores, workers + 1)),
+        "rest_us": w_us - sumo_us - reset_us, "per_rollout": per_rollout,
+    }  # fmt: skip
+
+
+def _print_train(f: dict[str, float], tcfg, scenario: str, workers: int, overrides: dict | None,
+                 rollouts: int, raw_before: float, raw_after: float) -> None:  # fmt: skip
+    """bench --train's report of _train_figures."""
+    raw, loop, raw_par = (
+        f["raw_steps_per_s"],
+        f["train_loop_steps_per_s"],
+        f["raw_parallel_steps_per_s"],
     )
+    print(f"training benchmark, {scenario}, {workers} workers, {f['steps']} steps"
+          + (f", {overrides}" if overrides else ""))  # fmt: skip
     print(
-        f"  marl-ems train, end to end           : {done / wall:8.0f} steps/s   ({done / wall / raw:.2f}x raw; start-up included)"
+        f"  raw libsumo, env benchmark episode   : {f['raw_bench_steps_per_s']:8.0f} steps/s   (for reference)"
+    )
+    print(f"  raw libsumo, training's episodes, one core: {raw:8.0f} steps/s   (the 1.00x below; "
+          f"before {raw_before:.0f}, after {raw_after:.0f})")  # fmt: skip
+    e2e = f["train_steps_per_s"]
+    print(
+        f"  marl-ems train, end to end           : {e2e:8.0f} steps/s   ({e2e / raw:.2f}x raw; start-up included)"
     )
     print(f"  marl-ems train, rollout + update loop: {loop:8.0f} steps/s   ({loop / raw:.2f}x raw)")
     kind = "SB3's update" if tcfg.ppo.update == "sb3" else "update (ppo.update fast)"
-    print(f"    per {per_rollout}-step rollout: collect {collect:.3f} s, {kind} {update:.3f} s "
-          f"(medians over {len(rows) - 1} rollouts)")  # fmt: skip
+    print(f"    per {f['per_rollout']}-step rollout: collect {f['collect_s']:.3f} s, {kind} "
+          f"{f['update_s']:.3f} s (medians over {rollouts} rollouts)")  # fmt: skip
     print(f"  raw libsumo, {workers} processes at once   : {raw_par:8.0f} steps/s   "
           f"({raw_par / raw:.2f}x one core)")  # fmt: skip
-    sync = not tcfg.ppo.overlap_update  # the bounds assume the workers wait for the update
+    sync = not tcfg.ppo.overlap_update
     if sync:
-        print(f"  ceiling: those SUMOs + the update    : {ceiling:8.0f} steps/s   ({ceiling / raw:.2f}x raw; "
+        c = f["ceiling_steps_per_s"]
+        print(f"  ceiling: those SUMOs + the update    : {c:8.0f} steps/s   ({c / raw:.2f}x raw; "
               "env, policy and resets free)")  # fmt: skip
-    print(f"  a worker's step while collecting     : {w_us:8.1f} us = SUMO's own step {sumo_us:.1f} "
-          f"(raw, {workers} at once: {1e6 * workers / raw_par:.1f}) + resets {reset_us:.1f} "
-          f"+ env, policy, rest {w_us - sumo_us - reset_us:.1f}")  # fmt: skip
+    print(f"  a worker's step while collecting     : {f['worker_step_us']:8.1f} us = SUMO's own step "
+          f"{f['worker_sumo_us']:.1f} (raw, {workers} at once: {f['raw_parallel_step_us']:.1f}) + resets "
+          f"{f['worker_reset_us']:.1f} + env, policy, rest {f['rest_us']:.1f}")  # fmt: skip
     if not sync:
         print("  (ppo.overlap_update: the update ran during the collection; no bounds printed)")
-        for k in (
-            "ceiling_steps_per_s",
-            "ceiling_traffic_steps_per_s",
-            "overlap_bound_steps_per_s",
-        ):
-            del out[k]
-    else:
-        print(f"  ceiling at SUMO's in-training cost   : {ceiling_traffic:8.0f} steps/s   "
-              f"({ceiling_traffic / raw:.2f}x raw; the policy's traffic, env, policy and resets free)")  # fmt: skip
-        print(f"  bound if the update overlapped       : {overlap:8.0f} steps/s   ({overlap / raw:.2f}x raw; "
-              f"async PPO, a policy lag: workers' and update's time over {min(cores, workers + 1)} cores)")  # fmt: skip
-    _print_targets(update * 2048 / per_rollout, loop / raw, rest_us)
-    if baseline:
-        rate = _supersuit_sb3_rate(scenario, tcfg, min(steps, 20_000), workers)
-        out["supersuit_sb3_steps_per_s"] = rate
-        print(
-            f"  SB3 PPO + SuperSuit, per-step IPC    : {rate:8.0f} steps/s   ({rate / raw:.2f}x raw)"
-        )
-    return out
+        return
+    ct, ob = f["ceiling_traffic_steps_per_s"], f["overlap_bound_steps_per_s"]
+    cores = min(os.cpu_count() or 1, workers + 1)
+    print(f"  ceiling at SUMO's in-training cost   : {ct:8.0f} steps/s   ({ct / raw:.2f}x raw; "
+          "the policy's traffic, env, policy and resets free)")  # fmt: skip
+    print(f"  bound if the update overlapped       : {ob:8.0f} steps/s   ({ob / raw:.2f}x raw; "
+          f"async PPO, a policy lag: workers' and update's time over {cores} cores)")  # fmt: skip
 
 
 # The speed targets of the training loop (issue 21), as bench --train checks them.
