@@ -138,13 +138,42 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
                            grids=grids)  # fmt: skip
     tr = meta["training"]
     run = _run_dir(tr, policy)
-    run_meta: dict[str, Any] = {}
-    if (run / "run.json").exists():
-        run_meta = json.loads((run / "run.json").read_text())
+    run_meta = json.loads((run / "run.json").read_text()) if (run / "run.json").exists() else {}
+    sweep = _card_sweep(policy, scen, tr, seeds, workers, results)
+    rows, rl = sweep["rows"], sweep["rl"]
+    lines = [f"# Model card: `{policy.name}` ({scen})", ""]
+    lines += _training_lines(tr, meta, run_meta)
+    agents_over = sweep["agents_over"]
+    lines += [
+        f"## Evaluation on the default grid ({_count(len({r['setting'] for r in rows}), 'setting')} x "
+        f"{_count(seeds, 'seed')}" + (f", {_settings(agents_over)}" if agents_over else "") + ")",
+        "",
+        f"Command: `marl-ems card --policy {policy} --seeds {seeds}` ({sweep['took']}). "
+        "Means over the grid with 95 % intervals over seeds; travel times censored at the 120 s "
+        "window for a vehicle that never passed.",
+        "",
+        *_evaluation_table(rows, rl, sweep["others"]),
+        *_against_shockwave(rows, rl),
+    ]  # fmt: skip
+    if search:
+        lines += ["## The search that chose the config", "", *search_lines(search), ""]
+    if seed_search:
+        lines += seed_sections(seed_search, scen, seeds, workers)
+    if notes:
+        lines += ["## Notes", "", notes.strip(), ""]
+    lines += [f"Results: `{sweep['csv']}`.", ""]
+    path = policy / "MODEL_CARD.md"
+    atomic_write_text(path, "\n".join(lines))
+    return path
+
+
+def _card_sweep(policy: Path, scen: str, tr: dict[str, Any], seeds: int, workers: int,
+                results: str | os.PathLike | None) -> dict[str, Any]:  # fmt: skip
+    """The bundle and its references on the default grid, where it was trained: the
+    training's agent settings (several CAVs, penetration) under the scenario's own evaluation
+    protocol. A folder already holding every row is reused (``took`` says so)."""
     out_dir = Path(results) if results else policy / "evaluation"
     rl = f"rl:{policy}"
-    # Evaluate where it was trained: the training's agent settings (several CAVs, penetration),
-    # under the scenario's own evaluation protocol.
     agents_over = {k: v for k, v in tr["train_config"].get("scenario_overrides", {}).items()
                    if k.startswith("agents.")}  # fmt: skip
     several = agents_over.get("agents.placement") == "penetration"
@@ -154,13 +183,19 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
                         overrides=agents_over or None, progress=False)  # fmt: skip
     wall_eval = time.perf_counter() - t
     manifest = json.loads((Path(csv_path).parent / "manifest.json").read_text())
-    # A folder already holding every row is reused, not rerun: say so rather than "(0 s)".
     took = (
         f"{wall_eval:.0f} s" if manifest.get("rows_run", 1) else "rows reused from an earlier run"
     )
-    rows = read_rows(csv_path)
-    lines = [f"# Model card: `{policy.name}` ({scen})", ""]
-    lines += [
+    return {"csv": csv_path, "rows": read_rows(csv_path), "rl": rl, "others": others,
+            "agents_over": agents_over, "took": took}  # fmt: skip
+
+
+def _training_lines(
+    tr: dict[str, Any], meta: dict[str, Any], run_meta: dict[str, Any]
+) -> list[str]:
+    """The card's opening paragraph and its Training section."""
+    beat = tr.get("first_beats_shockwave_wall_s") or run_meta.get("first_beats_shockwave_wall_s")
+    return [
         f"Shared-policy PPO ({update_words(tr['train_config'])}, marl-ems rollout workers), "
         "MLP 3 x 32 tanh "
         "for policy and value, trained on the scenario with (x_a, d) sampled per episode from "
@@ -175,21 +210,17 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
         f"- git commit at training: `{meta['git_commit']}`",
         "- time to quality (first held-out evaluation that beat the shockwave controller's mean "
         "CAV travel time at equal EMS travel time): "
-        + (f"{beat / 60:.1f} min" if (beat := tr.get("first_beats_shockwave_wall_s")
-           or run_meta.get("first_beats_shockwave_wall_s")) else "not reached during training"),
+        + (f"{beat / 60:.1f} min" if beat else "not reached during training"),
         f"- this bundle: {tr.get('selected_by', 'the final policy')}",
         f"- PPO settings: {_settings(tr['train_config']['ppo'])}",
         "",
-        f"## Evaluation on the default grid ({_count(len({r['setting'] for r in rows}), 'setting')} x "
-        f"{_count(seeds, 'seed')}" + (f", {_settings(agents_over)}" if agents_over else "") + ")",
-        "",
-        f"Command: `marl-ems card --policy {policy} --seeds {seeds}` ({took}). "
-        "Means over the grid with 95 % intervals over seeds; travel times censored at the 120 s "
-        "window for a vehicle that never passed.",
-        "",
-        "| controller | T_ev (s) | T_cav (s) | q (veh/h/lane) | collisions | EMS not passed | CAV not passed |",
-        "|---|---|---|---|---|---|---|",
     ]  # fmt: skip
+
+
+def _evaluation_table(rows: list[dict[str, Any]], rl: str, others: list[str]) -> list[str]:
+    """Means with 95 % intervals over seeds, collisions and vehicles not passed, a row each."""
+    lines = ["| controller | T_ev (s) | T_cav (s) | q (veh/h/lane) | collisions | EMS not passed | CAV not passed |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
     for c in (rl, *others):
         cells = []
         for m in ("T_ev_c", "T_cav_c", "q"):
@@ -204,8 +235,12 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
             name = ("DRL (this policy; every row equals idle's: it drives as a human)"
                     if same_rows(rows, rl, "idle") else "DRL (this policy)")  # fmt: skip
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {coll} | {ev} | {cv} |")
+    return lines
+
+
+def _against_shockwave(rows: list[dict[str, Any]], rl: str) -> list[str]:
     s = summary_table(rows, rl, "shockwave")
-    lines += [
+    return [
         "",
         "Against the shockwave controller (per-setting % of the seed means, averaged over the grid; "
         "positive = better):",
@@ -220,16 +255,6 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
         "lowering CAV travel time and raising throughput in most settings, with zero collisions.",
         "",
     ]  # fmt: skip
-    if search:
-        lines += ["## The search that chose the config", "", *search_lines(search), ""]
-    if seed_search:
-        lines += seed_sections(seed_search, scen, seeds, workers)
-    if notes:
-        lines += ["## Notes", "", notes.strip(), ""]
-    lines += [f"Results: `{csv_path}`.", ""]
-    path = policy / "MODEL_CARD.md"
-    atomic_write_text(path, "\n".join(lines))
-    return path
 
 
 # --- bundles of scenarios with signal agents ------------------------------------------------
