@@ -514,6 +514,29 @@ def build_parser() -> argparse.ArgumentParser:
                    help="show the traceback of an error (also MARL_EMS_DEBUG=1)")  # fmt: skip
     sub = p.add_subparsers(title="commands", dest="command", required=True, metavar="COMMAND")
 
+    _add_rollout(sub)
+
+    _add_evaluate(sub)
+
+    _add_train(sub)
+
+    _add_tune(sub)
+
+    _add_audit(sub)
+    _add_clone(sub)
+
+    _add_reproduce(sub)
+
+    _add_card(sub)
+
+    _add_timespace(sub)
+
+    _add_bench(sub)
+    return p
+
+
+def _add_rollout(sub) -> None:
+    """The ``rollout`` verb."""
     r = _verb(sub, "rollout", "run one episode and print a summary",
               "Run one episode in SUMO with one controller and print when each tracked vehicle "
               "passes each intersection, the steps, collisions and reward.",
@@ -542,6 +565,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--strict", action="store_true", help=STRICT_HELP)
     r.set_defaults(func=cmd_rollout)
 
+
+def _add_evaluate(sub) -> None:
+    """The ``evaluate`` verb."""
     e = _verb(sub, "evaluate", "sweep (x_a, d) settings x controllers x seeds",
               "Sweep controllers over a grid of (x_a, d) start settings and seeds (in SUMO; the "
               "oracle analytically), write one CSV row per episode and a manifest to "
@@ -578,6 +604,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default fixed); every controller runs with each")  # fmt: skip
     e.set_defaults(func=cmd_evaluate)
 
+
+def _add_train(sub) -> None:
+    """The ``train`` verb."""
     t = _verb(sub, "train", "shared-policy PPO, one policy per agent kind (cav, tls)",
               "Train shared-policy PPO, one policy per agent kind (cav, tls), with checkpoints, "
               "periodic evaluation and policy bundles in the run folder (policy/, best/).",
@@ -616,6 +645,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.set_defaults(func=cmd_train)
 
+
+def _add_tune(sub) -> None:
+    """The ``tune`` verb."""
     tu = _verb(sub, "tune", "search reward weights and PPO settings on Ray Tune",
                "Search reward weights and PPO settings on Ray Tune (the [ray] extra): one training "
                "per trial; the trials and their scores in the search folder's trials.csv.",
@@ -637,9 +669,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override a search key (trial.total_steps=4000)")  # fmt: skip
     tu.set_defaults(func=cmd_tune)
 
-    _add_audit(sub)
-    _add_clone(sub)
 
+def _add_reproduce(sub) -> None:
+    """The ``reproduce`` verb."""
     rp = _verb(sub, "reproduce", "sweeps of both paper scenarios, figures and the report",
                "Run the sweeps of both paper scenarios (baselines, oracle, shipped policies; CAV "
                "penetration; the signal study), draw the figures and write the report "
@@ -653,6 +685,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_backend(rp)
     rp.set_defaults(func=cmd_reproduce)
 
+
+def _add_card(sub) -> None:
+    """The ``card`` verb."""
     cd = _verb(sub, "card", "evaluate a policy bundle and write its MODEL_CARD.md",
                "Evaluate a policy bundle beside the baselines on its scenario's settings, write "
                "MODEL_CARD.md into the bundle and print it.",
@@ -666,6 +701,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a marl-ems tune folder over seeds of the config: each seed on the grid")  # fmt: skip
     cd.set_defaults(func=cmd_card)
 
+
+def _add_timespace(sub) -> None:
+    """The ``timespace`` verb."""
     ts = _verb(sub, "timespace", "time-space diagram of one setting, a panel per controller",
                "Record one episode (seed 0) of one (x_a, d) setting per controller and draw its "
                "time-space diagram, one panel per controller; prints the figure files.",
@@ -682,6 +720,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "(one folder per setting)")  # fmt: skip
     ts.set_defaults(func=cmd_timespace)
 
+
+def _add_bench(sub) -> None:
+    """The ``bench`` verb."""
     b = _verb(sub, "bench",
               "env steps/s vs raw libsumo and reset time (a scenario with "
               "signal agents: with vs without them); or --sweep, --train, --soak",
@@ -719,7 +760,6 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--samplers", type=int, default=1,
                    help="with --train --backend rllib: env runners / rollout workers each")  # fmt: skip
     b.set_defaults(func=cmd_bench)
-    return p
 
 
 def is_user_error(e: BaseException) -> bool:
