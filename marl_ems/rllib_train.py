@@ -461,9 +461,7 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int, lean: b
     """The RLlib PPOConfig of a run (new API stack). ``lean=False``: RLlib's default env-runner
     connectors and torch forward pass (what marl-ems bench compares the lean ones with)."""
     from ray.rllib.algorithms.ppo import PPOConfig
-    from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
     from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
-    from ray.rllib.core.rl_module.rl_module import RLModuleSpec
     from ray.rllib.policy.policy import PolicySpec
 
     r = tcfg.rllib
@@ -471,49 +469,13 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int, lean: b
     mapping = check_rllib_config(tcfg, list(spaces))
     policy_spaces = _policy_spaces(spaces, mapping)
 
-    def model(box: bool) -> DefaultModelConfig:
-        return DefaultModelConfig(
-            fcnet_hiddens=list(tcfg.ppo.net_arch),
-            fcnet_activation="tanh",
-            vf_share_layers=False,
-            head_fcnet_hiddens=[],
-            free_log_std=box,  # a Gaussian's state-independent log-std (SB3's layout)
-        )
-
-    if lean:
-        module_cls = _module_class()
-    else:
-        from ray.rllib.algorithms.ppo.torch.default_ppo_torch_rl_module import (
-            DefaultPPOTorchRLModule as module_cls,
-        )
-    import gymnasium
-
-    specs = {
-        pid: RLModuleSpec(
-            module_class=module_cls,
-            observation_space=obs,
-            action_space=act,
-            model_config={
-                **asdict(model(isinstance(act, gymnasium.spaces.Box))),
-                "log_std_init": tcfg.ppo.log_std_init,
-            },
-        )
-        for pid, (obs, act) in policy_spaces.items()
-    }
+    specs = _module_specs(tcfg, policy_spaces, lean)
     prefixes = dict(r.policy_mapping)
 
     def mapping_fn(agent_id: str, episode: Any = None, **kwargs: Any) -> str:
         return policy_for(agent_id, prefixes)
 
-    to_module, to_env = _connector_classes()
-    connectors: dict[str, Any] = {}
-    if lean:
-        connectors = {
-            "env_to_module_connector": lambda env=None, spaces=None, device=None: to_module(),
-            "module_to_env_connector": lambda env=None, spaces=None: to_env(env),
-            "add_default_connectors_to_env_to_module_pipeline": False,
-            "add_default_connectors_to_module_to_env_pipeline": False,
-        }
+    connectors = _lean_connectors() if lean else {}
     env_config = {
         "scenario": scfg,
         "backend": r.env_backend,
@@ -549,6 +511,54 @@ def algorithm_config(tcfg: TrainConfig, scfg: ScenarioConfig, seed: int, lean: b
         .reporting(metrics_num_episodes_for_smoothing=1)
         .debugging(seed=seed, log_level="ERROR")
     )
+
+
+def _module_specs(tcfg: TrainConfig, policy_spaces: dict[str, tuple[Any, Any]],
+                  lean: bool) -> dict[str, Any]:  # fmt: skip
+    """policy id -> RLModuleSpec: SB3's MlpPolicy layout (separate tanh MLPs, a free log-std
+    for a Box action); the lean module (numpy sampling) or RLlib's default one."""
+    import gymnasium
+    from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
+    from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+
+    def model(box: bool) -> DefaultModelConfig:
+        return DefaultModelConfig(
+            fcnet_hiddens=list(tcfg.ppo.net_arch),
+            fcnet_activation="tanh",
+            vf_share_layers=False,
+            head_fcnet_hiddens=[],
+            free_log_std=box,  # a Gaussian's state-independent log-std (SB3's layout)
+        )
+
+    if lean:
+        module_cls = _module_class()
+    else:
+        from ray.rllib.algorithms.ppo.torch.default_ppo_torch_rl_module import (
+            DefaultPPOTorchRLModule as module_cls,
+        )
+    return {
+        pid: RLModuleSpec(
+            module_class=module_cls,
+            observation_space=obs,
+            action_space=act,
+            model_config={
+                **asdict(model(isinstance(act, gymnasium.spaces.Box))),
+                "log_std_init": tcfg.ppo.log_std_init,
+            },
+        )
+        for pid, (obs, act) in policy_spaces.items()
+    }
+
+
+def _lean_connectors() -> dict[str, Any]:
+    """The env runners' lean connector pipelines in place of RLlib's defaults."""
+    to_module, to_env = _connector_classes()
+    return {
+        "env_to_module_connector": lambda env=None, spaces=None, device=None: to_module(),
+        "module_to_env_connector": lambda env=None, spaces=None: to_env(env),
+        "add_default_connectors_to_env_to_module_pipeline": False,
+        "add_default_connectors_to_module_to_env_pipeline": False,
+    }
 
 
 def agent_spaces(
@@ -743,21 +753,10 @@ def _init_ray(address: str | None, num_env_runners: int) -> bool:
     return True
 
 
-def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
-           address: str | None) -> _RllibRun:  # fmt: skip
-    """Run folder and run.json, Ray, the algorithm (new, or restored from the last checkpoint),
-    logs and the progress bar."""
-    import csv
-
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        raise ValueError("--backend rllib needs Ray: pip install -e '.[ray]'") from None
-    if address:  # before anything is written: ray.init retries a dead address for ever
-        from marl_ems.evaluate_ray import _probe, check_ray
-
-        check_ray(address)
-        _probe(address)
+def _run_json(tcfg: TrainConfig | None, run: Path, resume: bool):
+    """(run.json's content, the training config, the checkpoint to restore and its state): a
+    new run's, or the resumed run's with a ``resumes`` entry (a run stopped before its first
+    checkpoint starts over, with its own config)."""
     state: dict[str, Any] | None = None
     ckpt: Path | None = None
     if resume:
@@ -782,14 +781,12 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
                 f"{run} already holds a run: pass --resume {run} or choose another --out"
             )
         meta = {"train_config": asdict(tcfg), "resumed": False, "command": command_line()}
-    scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
-    agents = list(agent_spaces(scfg, tcfg.frozen))
-    mapping = check_rllib_config(tcfg, agents)
-    ppo_settings(tcfg, len(agents))  # refuse untranslatable settings before Ray starts
-    seed = tcfg.seed + 7919 * len(meta.get("resumes", []))
-    meta.update(scenario_config=scfg.to_dict(), **provenance(), status="running", backend="rllib")
-    meta.pop("failure", None)
-    meta["policy_mapping"] = mapping
+    return meta, tcfg, ckpt, state
+
+
+def _record_seeds(meta: dict[str, Any], tcfg: TrainConfig, mapping: dict[str, str],
+                  seed: int) -> None:  # fmt: skip
+    """The run's seeds, hash seed and resume semantics into run.json's ``meta``."""
     meta["seeds"] = {
         "rllib_seed": seed,
         "env_runner_first_reset": "rllib_seed + env runner index (RLlib), later episodes from "
@@ -814,10 +811,12 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
         "; with --backend rllib: RLlib's checkpoint (modules, optimizer, counters); the env "
         "runners' reward scaling starts over"
     )
-    run.mkdir(parents=True, exist_ok=True)
-    import torch
 
-    torch.set_num_threads(tcfg.torch_threads)  # the update runs here (as the SB3 path's)
+
+def _start_algo(meta: dict[str, Any], run: Path, tcfg: TrainConfig, scfg: ScenarioConfig,
+                seed: int, ckpt: Path | None, address: str | None):  # fmt: skip
+    """Ray (started here unless connected), the algorithm (restored from ``ckpt``), run.json
+    written before and after the env runners exist; (algo, whether Ray was started here)."""
     started = _init_ray(address, tcfg.rllib.num_env_runners)
     try:
         import ray
@@ -840,14 +839,52 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
 
             ray.shutdown()
         raise
+    return algo, started
+
+
+def _kept_logs(run: Path, steps: int) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """progress.csv's and evals.csv's rows up to the restored checkpoint's step."""
+    import csv
+
     progress_rows: list[dict[str, Any]] = []
     eval_rows: list[dict[str, Any]] = []
+    for name, rows in (("progress.csv", progress_rows), ("evals.csv", eval_rows)):
+        if (run / name).exists():
+            with open(run / name, newline="") as fh:
+                rows.extend(r for r in csv.DictReader(fh) if int(r["steps"]) <= steps)
+    return progress_rows, eval_rows
+
+
+def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
+           address: str | None) -> _RllibRun:  # fmt: skip
+    """Run folder and run.json, Ray, the algorithm (new, or restored from the last checkpoint),
+    logs and the progress bar."""
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise ValueError("--backend rllib needs Ray: pip install -e '.[ray]'") from None
+    if address:  # before anything is written: ray.init retries a dead address for ever
+        from marl_ems.evaluate_ray import _probe, check_ray
+
+        check_ray(address)
+        _probe(address)
+    meta, tcfg, ckpt, state = _run_json(tcfg, run, resume)
+    scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
+    agents = list(agent_spaces(scfg, tcfg.frozen))
+    mapping = check_rllib_config(tcfg, agents)
+    ppo_settings(tcfg, len(agents))  # refuse untranslatable settings before Ray starts
+    seed = tcfg.seed + 7919 * len(meta.get("resumes", []))
+    meta.update(scenario_config=scfg.to_dict(), **provenance(), status="running", backend="rllib")
+    meta.pop("failure", None)
+    meta["policy_mapping"] = mapping
+    _record_seeds(meta, tcfg, mapping, seed)
+    run.mkdir(parents=True, exist_ok=True)
+    import torch
+
+    torch.set_num_threads(tcfg.torch_threads)  # the update runs here (as the SB3 path's)
+    algo, started = _start_algo(meta, run, tcfg, scfg, seed, ckpt, address)
     steps = int(state["steps"]) if state else 0
-    if state is not None:
-        for name, rows in (("progress.csv", progress_rows), ("evals.csv", eval_rows)):
-            if (run / name).exists():
-                with open(run / name, newline="") as fh:
-                    rows.extend(r for r in csv.DictReader(fh) if int(r["steps"]) <= steps)
+    progress_rows, eval_rows = _kept_logs(run, steps) if state is not None else ([], [])
     from tqdm import tqdm
 
     bar = tqdm(total=tcfg.total_steps, initial=steps, unit="step", disable=not progress,
