@@ -640,45 +640,59 @@ def merged_grid(
             i < len(pairs) or i in known]  # fmt: skip
 
 
-def _evaluate_locked(
-    cfg: ScenarioConfig,
-    names: list[str],
-    pairs: list[tuple[float, float]],
-    seeds: int,
-    workers: int,
-    out_dir: Path,
-    rec_settings: set[int],
-    progress: bool,
-    strict: bool,
-    backend: str = "local",
-    address: str | None = None,
-    signal_names: list[str] | None = None,
-) -> Path:
+def _earlier_results(out_dir: Path, chash: str,
+                     keys: Sequence[str]) -> tuple[dict[str, Any], dict[tuple, dict[str, Any]]]:  # fmt: skip
+    """(the folder's manifest, its rows by key) from an earlier run into ``out_dir``, read under
+    the lock (rows another run wrote before this one started are kept); a corrupt manifest or
+    another configuration's folder is refused."""
     csv_path, manifest_path = out_dir / "episodes.csv", out_dir / "manifest.json"
-    chash = config_hash(cfg)
-    keys = key_columns(cfg)
-    done: dict[tuple, dict[str, Any]] = {}
-    old: dict[str, Any] = {}
-    # Read under the lock: rows another run wrote before this one started are kept.
-    if manifest_path.exists() and csv_path.exists():
-        try:
-            old = json.loads(manifest_path.read_text(encoding="utf-8"))
-            if not isinstance(old, dict):
-                raise ValueError("not a JSON object")
-        except (ValueError, UnicodeDecodeError) as e:
-            raise ResultsError(
-                f"{manifest_path} is corrupt ({e}): delete it to start {out_dir} over, or "
-                "choose another --out"
-            ) from None
-        if old.get("config_hash") != chash:
-            raise ValueError(
-                f"{out_dir} holds results of a different configuration (hash "
-                f"{old.get('config_hash')} vs {chash}); choose another --out or delete it"
-            )
-        for r in read_rows(csv_path):
-            done[tuple(r[k] for k in keys)] = r
-    grid = merged_grid(out_dir, old, done.values(), pairs)
+    if not (manifest_path.exists() and csv_path.exists()):
+        return {}, {}
+    try:
+        old = json.loads(manifest_path.read_text(encoding="utf-8"))
+        if not isinstance(old, dict):
+            raise ValueError("not a JSON object")
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ResultsError(
+            f"{manifest_path} is corrupt ({e}): delete it to start {out_dir} over, or "
+            "choose another --out"
+        ) from None
+    if old.get("config_hash") != chash:
+        raise ValueError(
+            f"{out_dir} holds results of a different configuration (hash "
+            f"{old.get('config_hash')} vs {chash}); choose another --out or delete it"
+        )
+    return old, {tuple(r[k] for k in keys): r for r in read_rows(csv_path)}
 
+
+def _bundles(
+    cfg: ScenarioConfig, sim_names: set[str], strict: bool
+) -> dict[str, tuple[dict, dict]]:
+    """The bundles of the ``rl:`` names, read (hash-checked, torch.load weights_only) once here
+    and sent to the workers as numpy arrays, so a worker starts without importing torch."""
+    policies: dict[str, tuple[dict, dict]] = {}
+    if any(n.startswith("rl:") for n in sim_names):
+        from marl_ems.policy import check_bundle_fits, load_bundle
+
+        for n in sorted(n for n in sim_names if n.startswith("rl:")):
+            policies[n] = load_bundle(n[3:])
+            check_bundle_fits(policies[n][1], cfg, n[3:], strict=strict)
+    return policies
+
+
+def _with_kept_rows(e: Exception, kept: int, total: int, csv_path: Path) -> Exception:
+    """The error as one line (a worker's traceback after it): what failed, then what is kept."""
+    head, sep, tb = str(e).partition("\nTraceback (most recent call last):")
+    note = (f"; {kept} of {total} rows are kept in {csv_path}: run the same command again to "
+            "resume (only the missing rows run)")  # fmt: skip
+    return type(e)(head.rstrip() + note + sep + tb)
+
+
+def _sweep_tasks(cfg: ScenarioConfig, names: list[str], pairs: list[tuple[float, float]],
+                 seeds: int, rec_settings: set[int], signal_names: list[str] | None,
+                 done: dict[tuple, dict[str, Any]], out_dir: Path) -> tuple[list[Task], list[Task]]:  # fmt: skip
+    """(every task of the sweep, those still to run): the rows not in ``done``, and recorded
+    episodes whose trajectory file is missing."""
     tasks = [
         Task(
             i,
@@ -702,17 +716,13 @@ def _evaluate_locked(
         if t.key(cfg.name) in done and t.record and t.controller not in ANALYTIC
         and not trajectory_path(out_dir, t.pair, t.setting, t.seed).exists()
     ]  # fmt: skip
-    sim_names = {t.controller for t in todo if t.controller not in ANALYTIC}
-    sim_names |= {t.signal_controller for t in todo if t.signal_controller.startswith("rl:")}
-    # Bundles are read (hash-checked, torch.load weights_only) once here and sent to the
-    # workers as numpy arrays, so a worker starts without importing torch.
-    policies: dict[str, tuple[dict, dict]] = {}
-    if any(n.startswith("rl:") for n in sim_names):
-        from marl_ems.policy import check_bundle_fits, load_bundle
+    return tasks, todo
 
-        for n in sorted(n for n in sim_names if n.startswith("rl:")):
-            policies[n] = load_bundle(n[3:])
-            check_bundle_fits(policies[n][1], cfg, n[3:], strict=strict)
+
+def _sweep_manifest(cfg: ScenarioConfig, chash: str, old: dict[str, Any], names: list[str],
+                    signal_names: list[str] | None, grid: Any, seeds: int, workers: int,
+                    backend: str, rows_total: int, rows_run: int) -> dict[str, Any]:  # fmt: skip
+    """manifest.json of a sweep (before its status, counts and times are added)."""
     earlier = [c for c in old.get("controllers", []) if c not in names]
     manifest: dict[str, Any] = {
         "scenario": cfg.name,
@@ -726,10 +736,53 @@ def _evaluate_locked(
         "workers": workers,
         "backend": backend,
         "command": command_line(),
-        "rows_total": len({t.key(cfg.name) for t in tasks} | set(done)),
-        "rows_run": len(todo),  # the rest were complete from an earlier run
+        "rows_total": rows_total,
+        "rows_run": rows_run,  # the rest were complete from an earlier run
         **provenance(),
     }
+    return manifest
+
+
+def _sim_results(cfg: ScenarioConfig, tasks: list[Task], workers: int, policies: dict,
+                 backend: str, address: str | None, manifest: dict[str, Any]) -> Iterator[Any]:  # fmt: skip
+    """The simulated tasks' (row, trajectories) as they finish: Ray tasks (the cluster's
+    address, resources and tasks per node into the manifest) or the local pool."""
+    if backend == "ray":
+        from marl_ems.evaluate_ray import run_ray
+
+        manifest["ray"] = {}
+        return run_ray(cfg, tasks, workers, policies, address, manifest["ray"])
+    return _run_pool(cfg, tasks, workers, policies)
+
+
+def _evaluate_locked(
+    cfg: ScenarioConfig,
+    names: list[str],
+    pairs: list[tuple[float, float]],
+    seeds: int,
+    workers: int,
+    out_dir: Path,
+    rec_settings: set[int],
+    progress: bool,
+    strict: bool,
+    backend: str = "local",
+    address: str | None = None,
+    signal_names: list[str] | None = None,
+) -> Path:
+    csv_path, manifest_path = out_dir / "episodes.csv", out_dir / "manifest.json"
+    chash = config_hash(cfg)
+    keys = key_columns(cfg)
+    old, done = _earlier_results(out_dir, chash, keys)
+    grid = merged_grid(out_dir, old, done.values(), pairs)
+
+    tasks, todo = _sweep_tasks(cfg, names, pairs, seeds, rec_settings, signal_names, done,
+                               out_dir)  # fmt: skip
+    sim_names = {t.controller for t in todo if t.controller not in ANALYTIC}
+    sim_names |= {t.signal_controller for t in todo if t.signal_controller.startswith("rl:")}
+    policies = _bundles(cfg, sim_names, strict)
+    manifest = _sweep_manifest(cfg, chash, old, names, signal_names, grid, seeds, workers,
+                               backend, len({t.key(cfg.name) for t in tasks} | set(done)),
+                               len(todo))  # fmt: skip
     t_start = time.perf_counter()
     rows = dict(done)
     last_flush = [time.perf_counter()]
@@ -760,14 +813,7 @@ def _evaluate_locked(
 
         from marl_ems.rollout import ControllerError
 
-        if backend == "ray":
-            from marl_ems.evaluate_ray import run_ray
-
-            # the cluster's address and resources, tasks per node: in the manifest
-            manifest["ray"] = {}
-            results = run_ray(cfg, sim_tasks, workers, policies, address, manifest["ray"])
-        else:
-            results = _run_pool(cfg, sim_tasks, workers, policies)
+        results = _sim_results(cfg, sim_tasks, workers, policies, backend, address, manifest)
         bar = tqdm(
             total=len(sim_tasks), desc=f"{cfg.name} episodes", unit="ep", disable=not progress
         )
@@ -784,11 +830,7 @@ def _evaluate_locked(
                 "same command again to resume (only the missing rows run)"
             ) from None
         except (ControllerError, SweepError) as e:
-            # one line (a worker's traceback after it): what failed, then what is kept
-            head, sep, tb = str(e).partition("\nTraceback (most recent call last):")
-            kept = (f"; {len(rows)} of {manifest['rows_total']} rows are kept in {csv_path}: "
-                    "run the same command again to resume (only the missing rows run)")  # fmt: skip
-            raise type(e)(head.rstrip() + kept + sep + tb) from None
+            raise _with_kept_rows(e, len(rows), manifest["rows_total"], csv_path) from None
         finally:
             bar.close()
             flush("incomplete")
