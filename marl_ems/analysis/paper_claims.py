@@ -239,6 +239,15 @@ def paper_claims_table(
         out.append(row)
     if not two:
         return out
+    return out + _named_setting_claims(rows, drl, reference, have, why_drl, why_ref)
+
+
+def _named_setting_claims(rows: list[dict[str, Any]], drl: str | None, reference: str,
+                          have: set[str], why_drl: str,
+                          why_ref: str) -> list[dict[str, Any]]:  # fmt: skip
+    """The claims at the paper's named settings (1x2 only), one dict each as
+    paper_claims_table gives them."""
+    out: list[dict[str, Any]] = []
 
     # Named settings (1x2 only).
     def at_setting(row: dict[str, Any], named: tuple[float, float], metric: str, op: str,
