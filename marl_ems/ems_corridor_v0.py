@@ -607,10 +607,10 @@ class EmsCorridorEnv(ParallelEnv):
             )
         # Hot path (the env's cost next to SUMO's step): constants bound at construction,
         # plain-float clipping, loops over the slots that hold a vehicle only.
-        limit = self._max_accel
-        accel: dict[str, float | None] = {}
         if self._hold_go:
             return self._hold_go_accelerations(actions)
+        limit = self._max_accel
+        accel: dict[str, float | None] = {}
         isfinite, ndarray = math.isfinite, np.ndarray
         for a, vid in self._assigned:
             act = actions.get(a)
