@@ -8,7 +8,7 @@ callable, and calling it calls :func:`evaluate` below, so::
     rows = evaluate("paper_1x1", ["idle", "shockwave"], grid="1,16", seeds=2)
 
     import marl_ems.evaluate as ev                  # the same module, as before
-    from marl_ems.evaluate import read_rows         # its functions, as before
+    from marl_ems.results import read_rows  # its functions, as before
 """
 
 from __future__ import annotations
@@ -82,17 +82,19 @@ def evaluate(
         ValueError: a bad scenario, controller, grid or option (before any simulation).
         marl_ems.rollout.ControllerError: a controller failed (the rows done are kept in
             ``out``).
-        marl_ems.evaluate.SweepError: a simulation failed.
+        marl_ems.pool.SweepError: a simulation failed.
     """
     import marl_ems.evaluate as ev  # the sweep module
+    from marl_ems.episodes import parse_grid, validate_signal_controllers
+    from marl_ems.results import read_rows
 
     options = {"progress": False, **options}
     names, instances = _split(controllers)
     if options.get("record", "none") != "none" and out is None:
         raise ValueError("record saves trajectory files: give out, the folder to keep them in")
     cfg = load_scenario(scenario, options.get("overrides"))
-    pairs = ev.parse_grid(cfg, grid)
-    signal_names = ev.validate_signal_controllers(cfg, options.get("signal_controllers"))
+    pairs = parse_grid(cfg, grid)
+    signal_names = validate_signal_controllers(cfg, options.get("signal_controllers"))
     local = options.get("backend", "local") == "local"
     if instances and not local:
         raise ValueError(
@@ -109,7 +111,7 @@ def evaluate(
         if here:
             stack.enter_context(_in_process(instances))
         csv_path = ev.evaluate(scenario, names, grid=pairs, seeds=seeds, out=out, **options)
-        rows = ev.read_rows(csv_path)
+        rows = read_rows(csv_path)
     # the folder may hold rows of earlier sweeps: this sweep's only
     canon = _canonical(names, instances)
     sig = set(signal_names)
@@ -198,18 +200,18 @@ def _validate(names: Sequence[str]) -> list[str]:
 def _run_here(cfg, tasks, workers, policies) -> Iterator[tuple[dict[str, Any], dict | None]]:
     instances = _INSTANCES.get()
     if instances is None:
-        yield from _ORIGINAL["_run_pool"](cfg, tasks, workers, policies)
+        yield from _ORIGINAL["_run_local"](cfg, tasks, workers, policies)
         return
-    import marl_ems.evaluate as ev  # the sweep module
+    import marl_ems.episodes as ep  # one sweep episode
     from marl_ems.controllers import JointController, make_controller, make_signal_controller
 
     cache: dict[Any, Any] = {}
-    env = ev.eval_env(cfg)
+    env = ep.eval_env(cfg)
     try:
         for task in tasks:
             ctl = instances.get(task.controller)
             if ctl is None:
-                ctl = ev.cached_controller(cache, task.controller, policies,
+                ctl = ep.cached_controller(cache, task.controller, policies,
                                            task.signal_controller)  # fmt: skip
             elif task.signal_controller:
                 s = task.signal_controller
@@ -219,7 +221,7 @@ def _run_here(cfg, tasks, workers, policies) -> Iterator[tuple[dict[str, Any], d
                            else make_signal_controller(s))  # fmt: skip
                     cache[key] = JointController(ctl, tls)
                 ctl = cache[key]
-            yield ev.episode_row(cfg, env, ctl, task)
+            yield ep.episode_row(cfg, env, ctl, task)
     finally:
         env.close()
 
@@ -233,8 +235,8 @@ def _in_process(instances: dict[str, Controller]):
     with _SWAP_LOCK:
         if _swaps == 0:
             _ORIGINAL.update(validate_controllers=ev.validate_controllers,
-                             _run_pool=ev._run_pool)  # fmt: skip
-            ev.validate_controllers, ev._run_pool = _validate, _run_here
+                             _run_local=ev._run_local)  # fmt: skip
+            ev.validate_controllers, ev._run_local = _validate, _run_here
         _swaps += 1
     try:
         yield
@@ -243,7 +245,7 @@ def _in_process(instances: dict[str, Controller]):
             _swaps -= 1
             if _swaps == 0:
                 ev.validate_controllers = _ORIGINAL["validate_controllers"]
-                ev._run_pool = _ORIGINAL["_run_pool"]
+                ev._run_local = _ORIGINAL["_run_local"]
         _INSTANCES.reset(token)
 
 

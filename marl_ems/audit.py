@@ -135,7 +135,7 @@ def audit_seed(base_seed: int, x_a: float, d: float, seed: int) -> int:
 
 def audit_controllers(holds: Iterable[float], extra: Iterable[str] = ()) -> list[str]:
     from marl_ems.controllers import hold_name
-    from marl_ems.evaluate import validate_controllers
+    from marl_ems.episodes import validate_controllers
 
     names = [*BASE_CONTROLLERS, *(hold_name(t) for t in holds), *extra]
     return validate_controllers(list(dict.fromkeys(names)))
@@ -144,7 +144,7 @@ def audit_controllers(holds: Iterable[float], extra: Iterable[str] = ()) -> list
 def audit_settings(cfg: ScenarioConfig, settings: str) -> list[tuple[float, float]]:
     """``default`` (evaluation.grid; ``grid`` too), ``held_out``, ``test``, ``train`` (every
     queue-slot pair in the config's start ranges), or the evaluate verb's 'x_a,d;x_a,d'."""
-    from marl_ems.evaluate import parse_grid
+    from marl_ems.episodes import parse_grid
 
     if settings == "train":
 
@@ -173,7 +173,7 @@ _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(cfg: ScenarioConfig, policies: dict, gammas: tuple[float, ...] = ()) -> None:
-    from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+    from marl_ems.env.corridor import EmsCorridorEnv
 
     _WORKER.update(
         cfg=cfg, gammas=gammas, policies=policies, controllers={},
@@ -196,7 +196,7 @@ def describe_task(cfg: ScenarioConfig, task: AuditTask) -> str:
 def audit_row(cfg: ScenarioConfig, env, task: AuditTask, gammas: Sequence[float],
               cache: dict, policies: dict) -> dict[str, Any]:  # fmt: skip
     """One episode: its metrics and the discounted components of every reward kind."""
-    from marl_ems.evaluate import cached_controller
+    from marl_ems.episodes import cached_controller
     from marl_ems.metrics import episode_metrics
     from marl_ems.rollout import run_episode
 
@@ -235,7 +235,7 @@ def run_audit(
 ) -> list[dict[str, Any]]:
     """Run the episodes not yet in ``out_dir/audit.csv`` and return every row. A folder made
     for another scenario config or other gammas is refused (``AuditError``)."""
-    from marl_ems.evaluate import atomic_write_text, config_hash, read_rows, rows_to_csv
+    from marl_ems.results import atomic_write_text, config_hash, read_rows, rows_to_csv
 
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path, man_path = out_dir / "audit.csv", out_dir / "manifest.json"
@@ -260,7 +260,7 @@ def run_audit(
 
     tty = sys.stdout.isatty()
     if todo:
-        from marl_ems.evaluate import PoolWork, _run_pool
+        from marl_ems.pool import PoolWork, run_pool
 
         # evaluate's pool: a dead worker's episode reruns once in a fresh worker, errors are
         # one line naming the episode, Ctrl-C stops the workers (multiprocessing.Pool hangs on
@@ -268,7 +268,7 @@ def run_audit(
         work = PoolWork(init=partial(_worker_init, gammas=tuple(gammas)), run=_run_task,
                         describe=describe_task, name="audit")  # fmt: skip
         try:
-            results = _run_pool(cfg, todo, workers, _read_policies(controllers), work)
+            results = run_pool(cfg, todo, workers, _read_policies(controllers), work)
             for i, row in enumerate(results, 1):
                 rows.append(row)
                 if progress and (i == len(todo) or i % 25 == 0 or tty):
@@ -525,7 +525,7 @@ def audit(
 def write_outputs(out_dir: Path, tab: Table, summaries: list[dict[str, Any]],
                   found: list[dict[str, Any]], tolerance: float, cav_gain: float,
                   title: str) -> None:  # fmt: skip
-    from marl_ems.evaluate import atomic_write_text, rows_to_csv
+    from marl_ems.results import atomic_write_text, rows_to_csv
 
     atomic_write_text(
         out_dir / "summary.json",
@@ -586,7 +586,7 @@ def audit_figure(path: Path, summary: dict[str, Any], title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from marl_ems.evaluate import umask_mode
+    from marl_ems.results import umask_mode
 
     pen = summary.get("criterion") == "penetration"
     xk, yk = ("human_tt", "T_ev_vs_idle") if pen else ("T_cav", "T_ev")

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from marl_ems.config import load_scenario
-from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+from marl_ems.env.corridor import EmsCorridorEnv
 from marl_ems.start_state import EMS_ID
 
 
@@ -239,7 +239,8 @@ def _steady_episode_s(scenario: str, seeds: int, workers: int, backend: str,
     spawn nor Ray's worker start-up is counted."""
     import contextlib
 
-    from marl_ems.evaluate import Task, _run_pool, parse_grid, sumo_seed_for
+    from marl_ems.episodes import SWEEP_WORK, Task, parse_grid, sumo_seed_for
+    from marl_ems.pool import run_pool
 
     cfg = load_scenario(scenario)
     tasks = [Task(i, a, d, c, s, sumo_seed_for(cfg.evaluation.base_seed, i, s), False)
@@ -250,7 +251,7 @@ def _steady_episode_s(scenario: str, seeds: int, workers: int, backend: str,
 
         rows = run_ray(cfg, tasks, workers, {}, address, {})
     else:
-        rows = _run_pool(cfg, tasks, workers, {})
+        rows = run_pool(cfg, tasks, workers, {}, SWEEP_WORK)
     k = min(workers, len(tasks) - 1)  # the first row of each worker: start-up behind it
     marks: dict[int, tuple[float, float]] = {}
     with contextlib.closing(rows):  # sampled before closing: the pool's workers exit then
@@ -661,7 +662,8 @@ def _soak_pool(cfg, n: int, workers: int) -> dict[str, Any]:
     import threading
     from pathlib import Path
 
-    from marl_ems.evaluate import evaluate, parse_grid
+    from marl_ems.episodes import parse_grid
+    from marl_ems.evaluate import evaluate
 
     grid = parse_grid(cfg, "default")
     pairs = [grid[i % len(grid)] for i in range(n)]  # n rows: the grid cycled, seed 0 each
@@ -744,7 +746,7 @@ def bench_soak(scenario: str = "paper_1x2", n: int = 1000, workers: int = 2) -> 
         raise ValueError(f"workers must be >= 1, got {workers}")
     from multiprocessing import resource_tracker
 
-    from marl_ems.evaluate import parse_grid
+    from marl_ems.episodes import parse_grid
 
     # multiprocessing's resource tracker (a child kept until this process exits) starts now,
     # so that it is counted before as well as after and is not mistaken for a leak.

@@ -16,7 +16,7 @@ import time
 
 from marl_ems.bench import check_rounds
 from marl_ems.config import load_scenario
-from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+from marl_ems.env.corridor import EmsCorridorEnv
 
 TARGET_OVERHEAD_PCT = 15.0
 

@@ -57,8 +57,8 @@ def _placement_note(args: argparse.Namespace, cfg) -> str:
 
 def cmd_rollout(args: argparse.Namespace) -> int:
     from marl_ems.controllers import make_controller
-    from marl_ems.ems_corridor_v0 import EmsCorridorEnv
-    from marl_ems.evaluate import ANALYTIC
+    from marl_ems.env.corridor import EmsCorridorEnv
+    from marl_ems.episodes import ANALYTIC
     from marl_ems.metrics import passage_times
     from marl_ems.rollout import run_episode
 
@@ -105,7 +105,8 @@ def cmd_rollout(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import time
 
-    from marl_ems.evaluate import backend_session, sweep_summary
+    from marl_ems.evaluate import backend_session
+    from marl_ems.results import sweep_summary
 
     record: str | list[int] = args.record
     if args.record not in ("none", "all"):

@@ -15,7 +15,8 @@ from collections.abc import Iterator
 from typing import Any
 
 from marl_ems.config import ScenarioConfig
-from marl_ems.evaluate import Task, cached_controller, config_hash, episode_row, eval_env
+from marl_ems.episodes import Task, cached_controller, episode_row, eval_env
+from marl_ems.results import config_hash
 
 INSTALL = "pip install -e '.[ray]'"
 

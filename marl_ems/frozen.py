@@ -119,7 +119,7 @@ class FrozenKinds:
 def make_training_env(env_kwargs: dict[str, Any]):
     """The env a trainer's worker steps: EmsCorridorEnv(**env_kwargs) without the key
     ``frozen``, wrapped in FrozenKinds when that key names any kind."""
-    from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+    from marl_ems.env.corridor import EmsCorridorEnv
 
     kwargs = dict(env_kwargs)
     frozen = kwargs.pop("frozen", None) or {}
@@ -138,7 +138,7 @@ def bundle_layout(scfg: Any, kind: str) -> tuple[tuple[list[str], Any, Any] | No
     categorical over keep/advance for ``tls``."""
     if kind == "cav":
         return None, (HOLD_GO_ACTION if scfg.agents.action == "hold_go" else None)
-    from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+    from marl_ems.env.corridor import EmsCorridorEnv
 
     env = EmsCorridorEnv(scfg)  # built, not started: spaces only
     agent = next(a for a in env.possible_agents if a.startswith(KINDS[kind]))

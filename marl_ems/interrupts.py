@@ -1,11 +1,15 @@
-"""Ctrl-C and SIGTERM deferred to the end of a block that must not be cut half-way: a PPO
-update (weights no checkpoint should hold) or a worker's start (a spawned process whose
-parent stops while it starts prints a traceback from multiprocessing's bootstrap)."""
+"""Signals and worker processes: Ctrl-C and SIGTERM deferred to the end of a block that must not
+be cut half-way (a PPO update, whose weights no checkpoint should hold, or a worker's start: a
+spawned process whose parent stops while it starts prints a traceback from multiprocessing's
+bootstrap), workers started with Ctrl-C ignored, and workers that die with their parent."""
 
 from __future__ import annotations
 
 import contextlib
+import multiprocessing as mp
+import os
 import signal
+import sys
 import threading
 from collections.abc import Iterator
 
@@ -31,3 +35,33 @@ def deferred_interrupts() -> Iterator[None]:
             handler(caught[0], None)
         elif handler == signal.SIG_DFL:
             signal.raise_signal(caught[0])
+
+
+@contextlib.contextmanager
+def sigint_ignored():
+    """Processes started in the block begin with SIGINT ignored (an ignored signal stays so
+    across exec), so a Ctrl-C while a worker imports cannot print a traceback from it."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # only the main thread may set handlers (and receives SIGINT)
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+def die_with_parent() -> None:
+    """Linux: the kernel SIGKILLs this worker when the process that started it dies, even by
+    SIGKILL (which gives it no chance to close its workers); otherwise a worker would step on
+    until its next message to the dead parent, and a hung one for ever. The signal follows
+    the parent *thread* that started the worker: RolloutWorkers must live in one thread."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    pr_set_pdeathsig = 1  # <linux/prctl.h>
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGKILL), 0, 0, 0)
+    parent = mp.parent_process()
+    if parent is not None and os.getppid() != parent.pid:
+        os._exit(1)  # the parent died before the prctl: nobody is left to work for

@@ -24,7 +24,6 @@ import numpy as np
 
 from marl_ems.config import ScenarioConfig
 from marl_ems.controllers.base import Actions, Controller, EpisodeContext
-from marl_ems.evaluate import umask_mode
 from marl_ems.observations import (
     ELAPSED_FEATURES,
     OBS_FEATURES,
@@ -35,6 +34,7 @@ from marl_ems.observations import (
     observation_bounds,
     observation_features,
 )
+from marl_ems.results import umask_mode
 
 BUNDLE_FORMAT = 1
 PI = "mlp_extractor.policy_net"
@@ -261,7 +261,7 @@ def check_bundle_fits(
     features = observation_features(cfg)
     low, high = observation_bounds(cfg)
     if kind == "tls":  # a signal policy takes the signal agents' observation
-        from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+        from marl_ems.env.corridor import EmsCorridorEnv
 
         if not cfg.signals.agents:
             raise BundleError(f"{folder} is a signal policy; scenario '{cfg.name}' has no "

@@ -40,8 +40,8 @@ from typing import Any
 import numpy as np
 
 from marl_ems.config import ConfigError, ScenarioConfig, load_scenario
-from marl_ems.evaluate import atomic_write_text, umask_mode
 from marl_ems.policy import file_sha256
+from marl_ems.results import atomic_write_text, umask_mode
 from marl_ems.training import (
     RESUME_NOTE,
     Backend,

@@ -6,7 +6,7 @@ import time
 from dataclasses import dataclass
 
 from marl_ems.controllers import Controller, EpisodeContext
-from marl_ems.ems_corridor_v0 import ActionError, EmsCorridorEnv
+from marl_ems.env.corridor import ActionError, EmsCorridorEnv
 from marl_ems.records import EpisodeRecord, record_from_snapshots
 from marl_ems.start_state import EMS_ID
 

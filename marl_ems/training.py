@@ -36,9 +36,9 @@ from typing import Any, Literal
 import numpy as np
 
 from marl_ems.config import _rng, dataclass_from_yaml, load_scenario
-from marl_ems.evaluate import atomic_write_text, read_rows, umask_mode
 from marl_ems.interrupts import deferred_interrupts
 from marl_ems.policy import file_sha256
+from marl_ems.results import atomic_write_text, read_rows, umask_mode
 from marl_ems.summary import mean_ci
 from marl_ems.versions import command_line, provenance
 
@@ -191,7 +191,7 @@ def load_train_config(
 
     check_frozen(cfg.frozen)
     from marl_ems.config import ConfigError
-    from marl_ems.evaluate import parse_grid
+    from marl_ems.episodes import parse_grid
 
     try:
         parse_grid(load_scenario(cfg.scenario, cfg.scenario_overrides or None), cfg.eval_grid)
@@ -712,8 +712,8 @@ def selection_beats(
 
 
 def _bundle_meta(tcfg: TrainConfig, scfg, steps: int, wall: float, run: Path) -> dict[str, Any]:
-    from marl_ems.evaluate import config_hash
     from marl_ems.network import build_hash
+    from marl_ems.results import config_hash
 
     return {
         "scenario": {

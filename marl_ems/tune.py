@@ -40,8 +40,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 from marl_ems.config import ConfigError, _rng, dataclass_from_yaml, load_scenario
-from marl_ems.evaluate import atomic_write_text, read_rows, rows_to_csv
 from marl_ems.resources import data_root
+from marl_ems.results import atomic_write_text, read_rows, rows_to_csv
 from marl_ems.training import TrainConfig, load_train_config
 from marl_ems.versions import command_line, portable_path, provenance, recorded_command
 

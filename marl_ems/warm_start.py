@@ -32,7 +32,7 @@ def collect(cfg: ScenarioConfig, controller: str, settings: list[tuple[float, fl
     """cav_0's observations and the controller's actions (None as DRIVE) in one episode of
     each setting, over the config's horizon."""
     from marl_ems.controllers import make_controller
-    from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+    from marl_ems.env.corridor import EmsCorridorEnv
     from marl_ems.rollout import episode_context
 
     ctrl = make_controller(controller)
@@ -87,10 +87,10 @@ def clone(config: str | os.PathLike, controller: str, out: str | os.PathLike,
     import gymnasium
 
     from marl_ems.audit import audit_settings
-    from marl_ems.evaluate import config_hash
     from marl_ems.network import build_hash
     from marl_ems.observations import observation_bounds
     from marl_ems.policy import export_bundle
+    from marl_ems.results import config_hash
     from marl_ems.training import load_train_config
     from marl_ems.versions import command_line, provenance
 

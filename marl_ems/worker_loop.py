@@ -8,16 +8,16 @@ spawned worker imports numpy, the env and the numpy policy, not torch and stable
 from __future__ import annotations
 
 import contextlib
-import multiprocessing as mp
 import os
 import signal
-import sys
 import time
 import traceback
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from marl_ems.interrupts import die_with_parent
 
 
 class WorkerError(RuntimeError):
@@ -43,22 +43,6 @@ class Rollout:
     worker_s: float = 0.0
     sumo_s: float = 0.0
     reset_s: float = 0.0
-
-
-def _die_with_parent() -> None:
-    """Linux: the kernel SIGKILLs this worker when the process that started it dies, even by
-    SIGKILL (which gives it no chance to close its workers); otherwise a worker would step on
-    until its next message to the dead parent, and a hung one for ever. The signal follows
-    the parent *thread* that started the worker: RolloutWorkers must live in one thread."""
-    if not sys.platform.startswith("linux"):
-        return
-    import ctypes
-
-    pr_set_pdeathsig = 1  # <linux/prctl.h>
-    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGKILL), 0, 0, 0)
-    parent = mp.parent_process()
-    if parent is not None and os.getppid() != parent.pid:
-        os._exit(1)  # the parent died before the prctl: nobody is left to work for
 
 
 def _kinds_of(env) -> dict[str, list[str]]:
@@ -142,7 +126,7 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
     # Its own process group (with any SUMO it starts over traci), so that RolloutWorkers can
     # kill a hung worker and everything it started at once (os.killpg).
     os.setpgrp()
-    _die_with_parent()
+    die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     env = None
     try:

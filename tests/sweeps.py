@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from marl_ems.evaluate import read_rows
+from marl_ems.results import read_rows
 
 
 def assert_interrupted_sweep(returncode: int, err: str, out_dir: Path, max_rows: int) -> int:

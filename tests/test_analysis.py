@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from marl_ems.analysis.figures import heatmap_data, plot_heatmap
-from marl_ems.evaluate import read_rows, rows_to_csv
+from marl_ems.results import read_rows, rows_to_csv
 from marl_ems.summary import compare, mean_ci, pct_better, summary_table
 
 

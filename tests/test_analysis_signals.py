@@ -20,7 +20,7 @@ from marl_ems.analysis.signals import (
     signals_paragraph,
     signals_table,
 )
-from marl_ems.evaluate import read_rows, rows_to_csv
+from marl_ems.results import read_rows, rows_to_csv
 
 T = 4.303  # Student-t 97.5 % quantile, 2 degrees of freedom (3 seeds)
 

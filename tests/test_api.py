@@ -15,7 +15,7 @@ import pytest
 import marl_ems
 from marl_ems import evaluate
 from marl_ems.controllers import Controller, IdleController, ShockwaveController
-from marl_ems.evaluate import read_rows
+from marl_ems.results import read_rows
 
 ROOT = Path(__file__).resolve().parent.parent
 GRID = "1,16;38.5,61"
@@ -113,7 +113,7 @@ def test_the_sweep_module_is_left_as_it_was_after_an_instance_sweep():
     import marl_ems.evaluate as ev
     from marl_ems import api
 
-    assert ev._run_pool is not api._run_here and ev.validate_controllers is not api._validate
+    assert ev._run_local is not api._run_here and ev.validate_controllers is not api._validate
 
 
 _IMPORTS = {
@@ -129,7 +129,9 @@ _IMPORTS = {
 def test_every_import_form_in_a_fresh_interpreter(order):
     checks = """
 import inspect, pickle, types, sys
-from marl_ems.evaluate import read_rows, evaluate as sweep, SweepError
+from marl_ems.results import read_rows
+from marl_ems.evaluate import evaluate as sweep
+from marl_ems.pool import SweepError
 from marl_ems.api import evaluate as api_evaluate
 assert f is m is sys.modules["marl_ems.evaluate"] and isinstance(m, types.ModuleType)
 assert callable(f) and sweep is m.evaluate and sweep.__module__ == "marl_ems.evaluate"

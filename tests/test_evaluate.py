@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from marl_ems.evaluate import evaluate, read_rows
+from marl_ems.evaluate import evaluate
+from marl_ems.results import read_rows
 
 GRID = "1,16;16,46;-187.3,8.5"
 

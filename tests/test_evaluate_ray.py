@@ -21,7 +21,9 @@ if os.environ.get("CI"):
 else:
     ray = pytest.importorskip("ray", reason="the [ray] extra is not installed")
 
-from marl_ems.evaluate import Task, evaluate, read_rows, sumo_seed_for, trajectory_path  # noqa: E402
+from marl_ems.episodes import Task, sumo_seed_for  # noqa: E402
+from marl_ems.evaluate import evaluate
+from marl_ems.results import read_rows, trajectory_path
 
 GRID = "1,16;16,46"  # 2 settings of paper_1x1
 POLICY = f"rl:{ROOT / 'train' / 'policies' / 'paper_1x1'}"  # the shipped bundle: via ray.put

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-from marl_ems.evaluate import evaluate, read_rows
+from marl_ems.evaluate import evaluate
+from marl_ems.results import read_rows
 
 
 def test_every_pair_a_row_with_the_signals_columns(tmp_path):

@@ -173,7 +173,7 @@ def test_time_space_figure_of_a_real_sweep(drawn, tmp_path):
     from marl_ems import evaluate
     from marl_ems.analysis.figures import plot_time_space, time_space_data
     from marl_ems.config import load_scenario
-    from marl_ems.evaluate import trajectory_path
+    from marl_ems.results import trajectory_path
 
     cfg = load_scenario("paper_1x2")
     controllers = ["idle", "shockwave"]

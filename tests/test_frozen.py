@@ -84,7 +84,7 @@ def test_frozen_signals_act_as_their_controller_in_evaluate():
 
 def test_eval_grid_expands_named_items_and_is_checked():
     from marl_ems.config import load_scenario
-    from marl_ems.evaluate import parse_grid
+    from marl_ems.episodes import parse_grid
 
     cfg = load_scenario("paper_1x2_signals")
     held = [tuple(p) for p in cfg.evaluation.held_out]

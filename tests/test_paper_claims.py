@@ -7,7 +7,7 @@ import math
 import pytest
 
 from marl_ems.analysis.paper_claims import claims_overview, paper_claims_table, verdict
-from marl_ems.evaluate import read_rows, rows_to_csv
+from marl_ems.results import read_rows, rows_to_csv
 
 RL = "rl:train/policies/paper_1x2"
 

@@ -19,7 +19,8 @@ from proctable import alive, descendants
 from sweeps import assert_interrupted_sweep
 
 from marl_ems.errors import MarlEmsWarning
-from marl_ems.evaluate import ResultsError, evaluate, read_rows
+from marl_ems.evaluate import evaluate
+from marl_ems.results import ResultsError, read_rows
 
 ORACLE = dict(
     controllers=["oracle"], grid="1,16;16,46;-187.3,8.5", seeds=2, workers=1, progress=False

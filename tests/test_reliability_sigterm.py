@@ -14,7 +14,7 @@ import pytest
 from conftest import start_cli, wait_for
 from proctable import alive, descendants
 
-from marl_ems.evaluate import read_rows
+from marl_ems.results import read_rows
 
 EXIT_SIGTERM = 128 + signal.SIGTERM
 

@@ -30,7 +30,7 @@ def test_a_grid_naming_a_setting_twice_is_one_line_naming_it(tmp_path):
 
 
 def test_a_named_grid_and_one_of_its_settings_is_a_duplicate_too():
-    from marl_ems.evaluate import parse_grid
+    from marl_ems.episodes import parse_grid
 
     cfg = load_scenario("paper_1x1")
     a, d = cfg.evaluation.held_out[0]

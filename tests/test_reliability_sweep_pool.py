@@ -16,7 +16,8 @@ from pathlib import Path
 import pytest
 from conftest import ROOT
 
-from marl_ems.evaluate import evaluate, read_rows
+from marl_ems.evaluate import evaluate
+from marl_ems.results import read_rows
 from marl_ems.rollout import ControllerError
 
 USER = '''

@@ -106,7 +106,7 @@ def test_the_reports_page_has_no_markdown_left(tmp_path: Path):
 
     from marl_ems.analysis.report import write_report
     from marl_ems.config import load_scenario
-    from marl_ems.evaluate import rows_to_csv
+    from marl_ems.results import rows_to_csv
 
     rs = []
     grid = [(1.0, 16.0), (-191.0, 8.5)]

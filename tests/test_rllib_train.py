@@ -239,7 +239,8 @@ def test_bundle_acts_as_the_rllib_module(trained):
 
 
 def test_bundle_evaluates_like_an_sb3_one(trained, tmp_path):
-    from marl_ems.evaluate import evaluate, read_rows
+    from marl_ems.evaluate import evaluate
+    from marl_ems.results import read_rows
 
     name = f"rl:{trained / 'policy'}"
     path = evaluate("paper_1x1", [name, "idle"], grid="1,16", seeds=1, workers=1,

@@ -228,7 +228,7 @@ def test_bad_signal_settings_are_refused_naming_the_key(overrides, needle):
 
 
 def test_defaults_leave_the_paper_scenarios_and_their_hashes_as_they_were():
-    from marl_ems.evaluate import config_hash
+    from marl_ems.results import config_hash
 
     for name in ("paper_1x1", "paper_1x2"):
         manifest = ROOT / "train" / "policies" / name / "evaluation" / name / "manifest.json"

@@ -42,7 +42,8 @@ def joint(tmp_path_factory):
 
 
 def test_joint_run_exports_a_bundle_per_kind_that_evaluate_takes(joint, tmp_path):
-    from marl_ems.evaluate import evaluate, read_rows
+    from marl_ems.evaluate import evaluate
+    from marl_ems.results import read_rows
 
     run, bundle = joint
     assert bundle == run / "policy" and (run / "policy_tls" / "SHA256SUMS").exists()

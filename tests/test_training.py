@@ -79,7 +79,8 @@ def test_short_run_produces_checkpoints_bundle_and_logs(short_run):
 
 
 def test_bundle_loads_and_evaluates(short_run, tmp_path):
-    from marl_ems.evaluate import evaluate, read_rows
+    from marl_ems.evaluate import evaluate
+    from marl_ems.results import read_rows
 
     _, bundle = short_run
     params, meta = load_bundle(bundle)

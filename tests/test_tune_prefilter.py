@@ -11,7 +11,7 @@ import numpy as np
 
 from marl_ems.audit import CLAIM_CAV_GAIN, meets, point, returns, table
 from marl_ems.config import RewardConfig
-from marl_ems.evaluate import read_rows
+from marl_ems.results import read_rows
 from marl_ems.rewards import reward_weights
 
 REPO = Path(__file__).resolve().parents[1]

@@ -10,7 +10,9 @@ import pytest
 from conftest import ROOT
 
 from marl_ems.controllers import load_controller_class, make_controller
-from marl_ems.evaluate import evaluate, read_rows, validate_controllers
+from marl_ems.episodes import validate_controllers
+from marl_ems.evaluate import evaluate
+from marl_ems.results import read_rows
 
 HOLD = '''
 import numpy as np

@@ -14,8 +14,9 @@ from pathlib import Path
 from typing import Any
 
 from marl_ems.config import load_scenario
-from marl_ems.evaluate import atomic_write_text, evaluate, read_rows
+from marl_ems.evaluate import evaluate
 from marl_ems.policy import load_bundle
+from marl_ems.results import atomic_write_text, read_rows
 from marl_ems.summary import controller_means, fmt, same_rows, summary_table
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from marl_ems.analysis.figures import _plt, save, short_name
-from marl_ems.evaluate import read_rows
+from marl_ems.results import read_rows
 from marl_ems.summary import controller_means
 
 PEN_METRICS = (("T_ev_c", "EMS travel time (s)"), ("human_tt", "mean human travel time (s)"),

@@ -47,7 +47,8 @@ from marl_ems.analysis.pareto import (
     read_trials,
 )
 from marl_ems.config import load_scenario
-from marl_ems.evaluate import atomic_write_text, evaluate, read_rows, trajectory_path
+from marl_ems.evaluate import evaluate
+from marl_ems.results import atomic_write_text, read_rows, trajectory_path
 from marl_ems.summary import TIME_METRICS, controller_means, fmt, same_rows, summary_table
 from marl_ems.versions import command_line, provenance
 

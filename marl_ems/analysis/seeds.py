@@ -11,7 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from marl_ems.analysis.pareto import read_trials
-from marl_ems.evaluate import evaluate, read_rows
+from marl_ems.evaluate import evaluate
+from marl_ems.results import read_rows
 from marl_ems.summary import TARGET_CAV_CUT, TARGET_EMS_TOLERANCE, target_check
 
 

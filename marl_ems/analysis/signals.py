@@ -393,7 +393,7 @@ def selection_settings(train_config: dict[str, Any]) -> set[tuple[float, float]]
     """The (x_a, d) settings a training's held-out selection evaluated (its ``eval_grid`` on
     this scenario); None when that grid does not parse here."""
     from marl_ems.config import load_scenario
-    from marl_ems.evaluate import parse_grid
+    from marl_ems.episodes import parse_grid
 
     try:
         grid = parse_grid(load_scenario(SCENARIO), train_config.get("eval_grid", "held_out"))
@@ -406,7 +406,7 @@ def selection_notes(bundles: list[str], grids: dict[str, list[tuple[float, float
     """A note per learned policy whose training selected (``eval_grid``) on settings of the
     study's grids: its rows there are not independent of its selection."""
     from marl_ems.config import load_scenario
-    from marl_ems.evaluate import parse_grid
+    from marl_ems.episodes import parse_grid
 
     cfg = load_scenario(SCENARIO)
     study = {name: {tuple(map(float, p)) for p in parse_grid(cfg, g)} for name, g in grids.items()}
@@ -425,7 +425,7 @@ def selection_notes(bundles: list[str], grids: dict[str, list[tuple[float, float
 
 def study_rows(csv_path: Path, cavs: list[str], signals: list[str]) -> list[dict[str, Any]]:
     """The rows of the pairs asked for (a folder can also hold earlier runs' controllers)."""
-    from marl_ems.evaluate import read_rows
+    from marl_ems.results import read_rows
 
     return [r for r in read_rows(csv_path)
             if r["controller"] in cavs and r["signal_controller"] in signals]  # fmt: skip

@@ -60,7 +60,7 @@ class EmsCorridorGymEnv(gymnasium.Env):
         render_mode: str | None = None,
         **kwargs: Any,
     ) -> None:
-        from marl_ems.ems_corridor_v0 import EmsCorridorEnv  # that module re-exports gym_env
+        from marl_ems.env.corridor import EmsCorridorEnv
 
         self.parallel = EmsCorridorEnv(scenario, render_mode=render_mode, **kwargs)
         cfg = self.parallel.cfg
