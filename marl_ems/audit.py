@@ -487,7 +487,7 @@ def audit(
     """Audit the reward of the training config at ``config``: run (or resume) the family's
     episodes into ``out``, score the config's reward at each gamma (default: its ppo.gamma),
     and with ``search`` every weight vector of ``SEARCH_LEVELS[search_kind]``."""
-    from marl_ems.training import load_train_config
+    from marl_ems.trainers.config import load_train_config
     from marl_ems.versions import provenance
 
     tcfg = load_train_config(config, overrides)

@@ -332,7 +332,7 @@ def bench_train(scenario: str = "paper_1x2", steps: int = 40_000, workers: int =
     scenario, measured in the same run: marl-ems's rollout workers (policy in the workers, one
     message per rollout) and, for reference, the straightforward SB3 + SuperSuit per-step setup
     (one process per simulation, a policy call and a pipe round trip per step)."""
-    from marl_ems.training import default_train_config_path, load_train_config
+    from marl_ems.trainers.config import default_train_config_path, load_train_config
 
     # the env benchmark's episode (the scenario's own start state, 600 steps), for reference
     cfg = load_scenario(scenario, {"sim.end_on_clear": False, "sim.horizon": 600})
@@ -373,7 +373,7 @@ def _timed_training(tcfg, scenario: str) -> tuple[list[dict[str, str]], float, l
     import tempfile
     from pathlib import Path
 
-    from marl_ems.training import train
+    from marl_ems.trainers.sb3 import train
 
     train_scfg = load_scenario(scenario, tcfg.scenario_overrides or None)
     raw_before = _raw_rates(train_scfg, 10)

@@ -11,7 +11,7 @@ Three measurements on one scenario, the same training config and the same cores:
    forward pass) and the rest (episode bookkeeping and per-step metrics), with the project's
    lean connectors and numpy forward pass, and with RLlib's defaults.
 
-Ray is imported through marl_ems.rllib_train only.
+Ray is imported through marl_ems.trainers.rllib only.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def _rows(run: Path) -> list[dict[str, str]]:
 
 
 def _training_config(scenario: str, steps: int, samplers: int, overrides: dict | None):
-    from marl_ems.training import default_train_config_path, load_train_config
+    from marl_ems.trainers.config import default_train_config_path, load_train_config
 
     return load_train_config(
         default_train_config_path(scenario),
@@ -44,7 +44,7 @@ def _training_config(scenario: str, steps: int, samplers: int, overrides: dict |
 
 def bench_sb3(tcfg) -> dict[str, float]:
     """The project's rollout workers: per-worker sampling rate and end to end."""
-    from marl_ems.training import train
+    from marl_ems.trainers.sb3 import train
 
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
@@ -59,7 +59,7 @@ def bench_sb3(tcfg) -> dict[str, float]:
 def bench_rllib_train(tcfg) -> dict[str, float]:
     """RLlib with ``rllib.num_env_runners`` env runners: per-runner sampling rate, end to end
     (Ray's start and the algorithm's build included: they are part of a run)."""
-    from marl_ems.rllib_train import train_rllib
+    from marl_ems.trainers.rllib import train_rllib
 
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
@@ -78,7 +78,7 @@ def step_breakdown(tcfg, lean: bool, seconds: float = 8.0) -> dict[str, float]:
     the sampling), and its env steps per second."""
     from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
 
-    from marl_ems.rllib_train import algorithm_config
+    from marl_ems.trainers.rllib import algorithm_config
 
     scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
     runner = MultiAgentEnvRunner(config=algorithm_config(tcfg, scfg, 0, lean=lean), worker_index=1)

@@ -183,13 +183,9 @@ def _check_resume_flags(args: argparse.Namespace) -> None:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from marl_ems.config import check_value
-    from marl_ems.training import (
-        RunComplete,
-        TrainConfig,
-        default_train_config_path,
-        load_train_config,
-        train,
-    )
+    from marl_ems.trainers.run import RunComplete
+    from marl_ems.trainers.config import TrainConfig, default_train_config_path, load_train_config
+    from marl_ems.trainers.sb3 import train
 
     backend = args.backend or "sb3"
     if args.resume:
@@ -199,8 +195,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             raise ValueError(f"{args.resume} was trained with --backend {backend}: a resumed run "
                              f"keeps its backend; drop --backend {args.backend}")  # fmt: skip
     if backend == "rllib":
-        from marl_ems.rllib_train import HASH_SEED  # noqa: F811
-        from marl_ems.rllib_train import train_rllib as train
+        from marl_ems.trainers.rllib import HASH_SEED  # noqa: F811
+        from marl_ems.trainers.rllib import train_rllib as train
 
         if os.environ.get("PYTHONHASHSEED") != HASH_SEED:
             # RLlib iterates sets of module ids, whose order follows the string hash seed: with
@@ -213,7 +209,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         train = functools.partial(train, address=args.address)
     if args.resume:
         if args.total_steps is not None:  # the run extended (or shortened) to N steps
-            from marl_ems.training import set_total_steps
+            from marl_ems.trainers.run import set_total_steps
 
             set_total_steps(args.resume, check_value(TrainConfig, "total_steps",
                                                      args.total_steps, "--total-steps"))  # fmt: skip
@@ -299,7 +295,7 @@ def cmd_audit(args: argparse.Namespace) -> int:
 
 
 def cmd_clone(args: argparse.Namespace) -> int:
-    from marl_ems.warm_start import clone
+    from marl_ems.trainers.warm_start import clone
 
     path = clone(args.config, args.controller, args.out, overrides=_overrides(args.set),
                  seed=args.seed)  # fmt: skip
@@ -361,7 +357,7 @@ def _add_audit(sub) -> None:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    from marl_ems.tune import collect, rerank, run_search
+    from marl_ems.trainers.tune import collect, rerank, run_search
 
     if args.collect:
         if not args.out:

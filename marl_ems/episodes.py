@@ -168,7 +168,7 @@ _WORKER: dict[str, Any] = {}
 
 def eval_env(cfg: ScenarioConfig):
     """The env a sweep worker runs every episode in (one libsumo per process, reused)."""
-    from marl_ems.ems_corridor_v0 import EmsCorridorEnv
+    from marl_ems.env.corridor import EmsCorridorEnv
 
     return EmsCorridorEnv(
         cfg,

@@ -473,7 +473,7 @@ def scenario_keys_markdown() -> str:
 
 
 def training_keys_markdown() -> str:
-    from marl_ems.training import TrainConfig
+    from marl_ems.trainers.config import TrainConfig
 
     return keys_markdown(TrainConfig, TRAINING_UNITS, MEANING_NOTES)
 

@@ -208,7 +208,8 @@ def _random_bundle(folder, kind, partner_cfg_name="paper_1x2_signals", seed=0):
     from marl_ems.ems_corridor_v0 import EmsCorridorEnv
     from marl_ems.observations import observation_features
     from marl_ems.policy import export_bundle
-    from marl_ems.training import _bundle_meta, load_train_config
+    from marl_ems.trainers.config import load_train_config
+    from marl_ems.trainers.run import bundle_meta
 
     scfg = load_scenario(partner_cfg_name)
     tcfg = load_train_config("train/configs/paper_1x2_signals.yaml")
@@ -230,7 +231,7 @@ def _random_bundle(folder, kind, partner_cfg_name="paper_1x2_signals", seed=0):
     state["value_net.bias"] = torch.zeros(1)
     if kind == "cav":
         state["log_std"] = torch.zeros(1)
-    meta = _bundle_meta(tcfg, scfg, 1000, 12.0, folder.parent / "run")
+    meta = bundle_meta(tcfg, scfg, 1000, 12.0, folder.parent / "run")
     meta["training"].update(backend="rllib")
     action = "argmax of a categorical over Discrete(2) (signals: 0 keep, 1 advance)"
     return export_bundle(state, folder, {**meta, "policy_id": kind, "kind": kind}, scfg,

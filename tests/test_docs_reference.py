@@ -25,7 +25,7 @@ import yaml
 from marl_ems import reference as ref
 from marl_ems.cli import build_parser
 from marl_ems.config import ScenarioConfig, _rng, load_scenario
-from marl_ems.training import TrainConfig
+from marl_ems.trainers.config import TrainConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from marl_ems.config import ConfigError
-from marl_ems.frozen import FrozenKinds, check_frozen, make_training_env
-from marl_ems.training import check_sb3_kinds, load_train_config
+from marl_ems.trainers.config import load_train_config
+from marl_ems.trainers.frozen import FrozenKinds, check_frozen, make_training_env
+from marl_ems.trainers.sb3 import check_sb3_kinds
 
 
 def test_check_frozen_names_kind_and_controller(tmp_path):

@@ -67,8 +67,8 @@ def test_a_hold_go_bundle_acts_the_same_in_either_env(tmp_path):
     continuous env its controller brakes (-1) for the same steps, so the episodes agree."""
     import torch
 
-    from marl_ems.frozen import HOLD_GO_ACTION
     from marl_ems.policy import BundleError, LearnedController, check_bundle_fits, export_bundle
+    from marl_ems.trainers.frozen import HOLD_GO_ACTION
 
     cfg = load_scenario("paper_1x1", {"agents.action": "hold_go"})
     torch.manual_seed(0)
@@ -97,7 +97,8 @@ def test_a_hold_go_bundle_acts_the_same_in_either_env(tmp_path):
 
 def test_a_short_training_with_the_hold_go_action(tmp_path):
     from marl_ems.policy import load_bundle
-    from marl_ems.training import default_train_config_path, load_train_config, train
+    from marl_ems.trainers.config import default_train_config_path, load_train_config
+    from marl_ems.trainers.sb3 import train
 
     tcfg = load_train_config(default_train_config_path("paper_1x1"), {
         "total_steps": 2048, "workers": 2, "eval_every": 2048, "eval_seeds": 1, "ppo.n_steps": 512,

@@ -14,7 +14,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from marl_ems import ppo_update
+from marl_ems.trainers import ppo_update
 
 OBS = 13
 
@@ -34,7 +34,7 @@ class _Spaces(gym.Env):
 
 
 def model(discrete: bool = False, activation=torch.nn.Tanh, **kw) -> PPO:
-    """A PPO built as marl_ems.training.make_model builds it (3 x 32, SB3's Adam eps, foreach)."""
+    """A PPO built as marl_ems.trainers.sb3.make_model builds it (3 x 32, SB3's Adam eps, foreach)."""
     torch.manual_seed(0)
     args = {"n_steps": 256, "batch_size": 128, "n_epochs": 10, "learning_rate": 3e-4, **kw}
     m = PPO("MlpPolicy", DummyVecEnv([lambda: _Spaces(discrete)] * 2), device="cpu",
@@ -163,7 +163,8 @@ def test_an_unsupported_policy_runs_sb3s_update():
 def test_a_real_training_has_the_same_weights_on_both_updates(tmp_path):
     """paper_1x1 on real SUMO, two workers, 3 rollouts: ppo.update fast and sb3 give the same
     policy.pt bit for bit (and so the same held-out evaluations)."""
-    from marl_ems.training import default_train_config_path, load_train_config, train
+    from marl_ems.trainers.config import default_train_config_path, load_train_config
+    from marl_ems.trainers.sb3 import train
 
     def cfg(update: str):
         return load_train_config(default_train_config_path("paper_1x1"), {

@@ -46,7 +46,7 @@ def test_number_hint_only_for_strings_that_look_like_numbers():
 
 
 def test_check_value_names_its_source():
-    from marl_ems.training import TrainConfig
+    from marl_ems.trainers.config import TrainConfig
 
     assert check_value(TrainConfig, "total_steps", 5, "--total-steps") == 5
     assert check_value(TrainConfig, "ppo.n_steps", 64, "x") == 64
@@ -57,7 +57,7 @@ def test_check_value_names_its_source():
 
 
 def test_train_overrides_are_not_blamed_on_the_file(tmp_path):
-    from marl_ems.training import load_train_config
+    from marl_ems.trainers.config import load_train_config
 
     good = tmp_path / "t.yaml"
     good.write_text("scenario: paper_1x1\nworkers: 1\n")
@@ -92,9 +92,9 @@ def test_cli_errors_name_the_flag_or_file(tmp_path):
 def test_every_project_error_is_one_line_and_exit_2(monkeypatch, capsys):
     """CheckpointError and WorkerError are RuntimeErrors main() let through as tracebacks."""
     import marl_ems.cli as cli_mod
-    from marl_ems.rollout_workers import WorkerError
     from marl_ems.sim.adapter import SimulationError
-    from marl_ems.training import CheckpointError
+    from marl_ems.trainers.rollout_workers import WorkerError
+    from marl_ems.trainers.run import CheckpointError
 
     for exc in (
         CheckpointError("runs/x/checkpoints/ckpt.pt is truncated"),

@@ -21,7 +21,7 @@ from proctable import alive, children, in_session
 
 from marl_ems.config import load_scenario
 from marl_ems.policy import load_bundle
-from marl_ems.rollout_workers import RolloutWorkers, WorkerError
+from marl_ems.trainers.rollout_workers import RolloutWorkers, WorkerError
 
 pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
 
@@ -125,7 +125,7 @@ PARENT = r"""
 import sys
 from marl_ems.config import load_scenario
 from marl_ems.policy import load_bundle
-from marl_ems.rollout_workers import RolloutWorkers
+from marl_ems.trainers.rollout_workers import RolloutWorkers
 
 params = load_bundle(sys.argv[1])[0]
 cfg = load_scenario("paper_1x1", {"sim.horizon": 200, "sim.end_on_clear": False})

@@ -12,7 +12,7 @@ from conftest import ROOT
 
 from marl_ems.config import load_scenario
 from marl_ems.policy import load_bundle
-from marl_ems.rollout_workers import RolloutWorkers, WorkerError
+from marl_ems.trainers.rollout_workers import RolloutWorkers, WorkerError
 
 
 @pytest.fixture

@@ -23,7 +23,8 @@ else:
     pytest.importorskip("ray.rllib")
 
 from marl_ems.config import ConfigError  # noqa: E402
-from marl_ems.rllib_train import (  # noqa: E402
+from marl_ems.trainers.config import PPOConfig, RllibConfig, TrainConfig, load_train_config  # noqa: E402
+from marl_ems.trainers.rllib import (
     _ReturnScale,
     check_checkpoint,
     check_rllib_config,
@@ -31,7 +32,6 @@ from marl_ems.rllib_train import (  # noqa: E402
     ppo_settings,
     sb3_state_dict,
 )
-from marl_ems.training import PPOConfig, RllibConfig, TrainConfig, load_train_config  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -261,7 +261,7 @@ def test_resume_of_a_complete_run_changes_nothing(trained):
 def test_a_flipped_checkpoint_is_refused(trained, tmp_path):
     import shutil
 
-    from marl_ems.training import CheckpointError
+    from marl_ems.trainers.run import CheckpointError
 
     ckpt = sorted((trained / "checkpoints").glob("iter_*"))[-1]
     copy = tmp_path / ckpt.name
@@ -319,7 +319,7 @@ def test_lean_sampling_log_probs_are_the_distributions():
     give them for the sampled actions (PPO's ratio is taken against these)."""
     import torch
 
-    from marl_ems.rllib_train import _categorical, _gaussian
+    from marl_ems.trainers.rllib import _categorical, _gaussian
 
     np.random.seed(3)
     inputs = np.array([[0.2, -1.0], [-0.5, 0.3], [1.5, -2.0]], dtype=np.float32)
@@ -348,7 +348,7 @@ def test_lean_sampling_log_probs_are_the_distributions():
 
 
 def test_signals_observe_only_at_their_decision_steps():
-    from marl_ems.rllib_train import _env_class
+    from marl_ems.trainers.rllib import _env_class
 
     deciding = _env_class()._deciding
     obs = {"cav_0": 1, "tls_0": 2, "tls_1": 3}

@@ -14,7 +14,9 @@ import torch
 
 from marl_ems.config import load_scenario
 from marl_ems.policy import load_bundle
-from marl_ems.training import RunComplete, load_train_config, train
+from marl_ems.trainers.config import load_train_config
+from marl_ems.trainers.run import RunComplete
+from marl_ems.trainers.sb3 import train
 
 HORIZON = {"sim.horizon": 200}
 SHORT = {
@@ -87,8 +89,8 @@ def test_signal_samples_count_at_decision_steps_only_and_match_sb3s_policy():
     """The workers' categorical samples: actions in {0, 1}, log-probabilities and values as
     SB3's torch policy computes them; samples between a signal's decisions get no advantage
     (the others are normalized among themselves)."""
-    from marl_ems.rollout_workers import RolloutWorkers
-    from marl_ems.training import _fill_buffer, all_params, make_model
+    from marl_ems.trainers.rollout_workers import RolloutWorkers
+    from marl_ems.trainers.sb3 import _fill_buffer, all_params, make_model
 
     tcfg = joint_cfg()
     workers = RolloutWorkers({"scenario": load_scenario("paper_1x2_signals", HORIZON)}, 1, seed=0)

@@ -18,15 +18,10 @@ from conftest import ROOT, sigint_default
 from proctable import in_group
 
 from marl_ems.policy import BundleError, LearnedController, export_bundle, load_bundle
-from marl_ems.training import (
-    CheckpointError,
-    RunningReturnNorm,
-    beats_shockwave,
-    default_train_config_path,
-    gae_advantages,
-    load_train_config,
-    train,
-)
+from marl_ems.trainers.config import default_train_config_path, load_train_config
+from marl_ems.trainers.run import CheckpointError
+from marl_ems.trainers.sb3 import RunningReturnNorm, gae_advantages, train
+from marl_ems.trainers.selection import beats_shockwave
 
 SHORT = {
     "scenario": "paper_1x1",
@@ -319,8 +314,8 @@ def test_mask_inactive_zeroes_the_advantage_of_empty_slots():
     """Penetration slots without a CAV carry no decision: with ppo.mask_inactive their
     advantages are 0 and the active ones are normalized among themselves."""
     from marl_ems.config import load_scenario
-    from marl_ems.rollout_workers import RolloutWorkers
-    from marl_ems.training import collect, make_model
+    from marl_ems.trainers.rollout_workers import RolloutWorkers
+    from marl_ems.trainers.sb3 import collect, make_model
 
     tcfg = load_train_config(
         default_train_config_path("paper_1x2"),
@@ -361,8 +356,8 @@ def test_overlapped_update_is_deterministic_and_trains_on_one_update_old_rollout
 
 def test_rollout_workers_start_finish_and_close_with_a_rollout_in_flight():
     from marl_ems.config import load_scenario
-    from marl_ems.rollout_workers import RolloutWorkers
-    from marl_ems.training import make_model, policy_params
+    from marl_ems.trainers.rollout_workers import RolloutWorkers
+    from marl_ems.trainers.sb3 import make_model, policy_params
 
     tcfg = short_cfg()
     workers = RolloutWorkers({"scenario": load_scenario("paper_1x1")}, 1, seed=0)

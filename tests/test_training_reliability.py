@@ -21,14 +21,9 @@ import pytest
 import torch
 from proctable import children
 
-from marl_ems.training import (
-    CheckpointError,
-    RunComplete,
-    default_train_config_path,
-    load_train_config,
-    non_finite_tensors,
-    train,
-)
+from marl_ems.trainers.config import default_train_config_path, load_train_config
+from marl_ems.trainers.run import CheckpointError, RunComplete, non_finite_tensors
+from marl_ems.trainers.sb3 import train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -214,7 +209,7 @@ def test_a_killed_worker_fails_the_run_without_a_final_policy_and_resume_continu
 
 
 def test_penetration_selection_on_hand_values():
-    from marl_ems.training import selection_beats, selection_score
+    from marl_ems.trainers.selection import selection_beats, selection_score
 
     tcfg = short_cfg(selection="penetration")
     refs = {"shockwave": {"T_ev": 28.5, "human_tt": 64.0}, "idle": {"T_ev": 35.2, "human_tt": 61.8}}

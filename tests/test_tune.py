@@ -20,7 +20,7 @@ ray = pytest.importorskip("ray", reason="the [ray] extra is not installed")
 import torch  # noqa: E402
 
 from marl_ems.config import ConfigError  # noqa: E402
-from marl_ems.tune import load_search, train_key, trial_overrides  # noqa: E402
+from marl_ems.trainers.tune import load_search, train_key, trial_overrides  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "train" / "tune" / "smoke.yaml"
@@ -61,7 +61,7 @@ def test_the_console_carries_the_projects_lines_not_tunes_tables(search: Path):
 
 
 def test_a_trial_line_by_hand():
-    from marl_ems.tune import trial_line
+    from marl_ems.trainers.tune import trial_line
 
     assert trial_line("ab_00001", "started", {"reward.nu1": 0.5, "ppo.n_steps": 256}) == (
         "trial ab_00001 started: ppo.n_steps=256, reward.nu1=0.5"
@@ -192,7 +192,7 @@ def test_search_and_seed_sections_of_a_model_card(search: Path, tmp_path: Path):
 
 
 def test_rerank_scores_every_trials_policy_on_the_held_out_settings_of_now(search: Path):
-    from marl_ems.tune import rerank
+    from marl_ems.trainers.tune import rerank
 
     rows = _rows(rerank(search, workers=1))
     assert {r["trial"] for r in rows} == {r["trial"] for r in _rows(search / "trials.csv")}
@@ -205,7 +205,7 @@ def test_rerank_scores_every_trials_policy_on_the_held_out_settings_of_now(searc
 def test_a_search_json_from_another_machine_finds_the_shipped_training_config():
     """search.json records the absolute train_config path where the search ran; on another
     machine the shipped config of that name is used (reproduce, --rerank)."""
-    from marl_ems.tune import search_from_dict
+    from marl_ems.trainers.tune import search_from_dict
 
     meta = json.loads((REPO / "train" / "search" / "paper_1x2" / "search.json").read_text())
     d = {**meta["search"], "train_config": "/nowhere/train/configs/paper_1x2.yaml"}

@@ -18,7 +18,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def test_the_prefilter_keeps_the_vectors_whose_audited_optimum_meets_the_criterion(tmp_path):
-    from marl_ems.tune import AUDITED, set_up
+    from marl_ems.trainers.tune import AUDITED, set_up
 
     search = tmp_path / "s.yaml"
     search.write_text(f"""

@@ -111,7 +111,7 @@ def test_rollout_cli_takes_it_and_a_bad_one_is_one_line(user_file):
 
 def test_a_frozen_kind_takes_it(user_file):
     from marl_ems.config import ConfigError
-    from marl_ems.frozen import check_frozen, make_frozen_controller
+    from marl_ems.trainers.frozen import check_frozen, make_frozen_controller
 
     assert check_frozen({"cav": f"py:{user_file}:Hold"}) == {"cav": f"py:{user_file}:Hold"}
     assert type(make_frozen_controller("cav", f"py:{user_file}:Hold")).__name__ == "Hold"
@@ -131,6 +131,6 @@ def test_a_file_signal_controller_sweeps_like_the_built_in(user_file, tmp_path):
     assert [tuple(r[k] for k in key) for r in by[mine]] == [
         tuple(r[k] for k in key) for r in by["fixed"]
     ]
-    from marl_ems.frozen import check_frozen
+    from marl_ems.trainers.frozen import check_frozen
 
     assert check_frozen({"tls": mine}) == {"tls": mine}

@@ -154,7 +154,7 @@ def run_search_holds(scen: str, results: Path, quick: bool, workers: int,
     meta_path = search_path(scen) / "search.json"
     if not meta_path.exists():
         return None
-    from marl_ems.tune import search_from_dict, trial_train_config
+    from marl_ems.trainers.tune import search_from_dict, trial_train_config
 
     cfg = search_from_dict(json.loads(meta_path.read_text())["search"])  # shipped configs
     tcfg = trial_train_config(cfg, {}, 0)
@@ -183,21 +183,21 @@ def search_holds(holds_csv: Path | None, refs: list[dict[str, Any]]) -> tuple[li
     """(hold:T means on the held-out settings, a note): the points, in T's order, only where
     the sweep's shockwave means are references.csv's (the same settings and seeds)."""
     from marl_ems.controllers import parse_hold
-    from marl_ems.training import _held_out_means
+    from marl_ems.trainers.selection import held_out_means
 
     if holds_csv is None or not Path(holds_csv).exists():
         return [], ""
     rows = read_rows(holds_csv)
     names = sorted({r["controller"] for r in rows if str(r["controller"]).startswith("hold:")},
                    key=parse_hold)  # fmt: skip
-    sw = _held_out_means(holds_csv, "shockwave")
+    sw = held_out_means(holds_csv, "shockwave")
     ref = next((r for r in refs if r["controller"] == "shockwave"), None)
     if ref is None or not all(math.isclose(sw[k], ref[k], rel_tol=1e-9, abs_tol=1e-9)
                               for k in ("T_ev", "T_cav")):  # fmt: skip
         return [], (f"The hold:T points are left out: the held-out settings or seeds of "
                     f"`{_shown(holds_csv)}` are not the search's (its shockwave means differ "
                     "from references.csv's).")  # fmt: skip
-    points = [{"controller": n, **_held_out_means(holds_csv, n)} for n in names]
+    points = [{"controller": n, **held_out_means(holds_csv, n)} for n in names]
     return points, (f"hold:T (T = {', '.join(f'{parse_hold(n):g}' for n in names)} s: full "
                     "braking while the EMS vehicle is in range and upstream, for at most T s) on "
                     f"the same held-out settings and seeds (`{_shown(holds_csv)}`).")  # fmt: skip

@@ -768,4 +768,3 @@ class EmsCorridorEnv(ParallelEnv):
         if self._sim is not None:
             self._sim.close()
             self._sim = None
-

@@ -1,6 +1,6 @@
 """The rollout worker's loop: what each worker process of ``RolloutWorkers`` runs.
 
-Kept apart from ``marl_ems.rollout_workers`` (which subclasses stable-baselines3's VecEnv) so a
+Kept apart from ``marl_ems.trainers.rollout_workers`` (which subclasses stable-baselines3's VecEnv) so a
 spawned worker imports numpy, the env and the numpy policy, not torch and stable-baselines3
 (about a second per worker at start-up).
 """
@@ -47,7 +47,7 @@ class Rollout:
 
 def _kinds_of(env) -> dict[str, list[str]]:
     """The learning agents grouped by kind (cav, then tls), in the env's agent order."""
-    from marl_ems.frozen import KINDS
+    from marl_ems.trainers.frozen import KINDS
 
     out = {k: [a for a in env.possible_agents if a.startswith(p)] for k, p in KINDS.items()}
     return {k: v for k, v in out.items() if v}
@@ -130,7 +130,7 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     env = None
     try:
-        from marl_ems.frozen import make_training_env
+        from marl_ems.trainers.frozen import make_training_env
 
         env = make_training_env(env_kwargs)  # frozen kinds' agents act inside it
         kinds = {

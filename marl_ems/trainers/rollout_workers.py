@@ -5,7 +5,7 @@ than SUMO's own step), and SB3's rollout loop adds a torch forward pass per step
 holds a numpy copy of the policy (a 3x32 MLP: microseconds per forward pass), collects a whole
 rollout of ``n_steps`` on its own, and sends it back in one message: one round trip per rollout
 instead of one per step. This is the rollout-worker design of RLlib; the PPO update itself stays
-stable-baselines3's (its ``PPO.train()``, called by ``marl_ems.training``).
+stable-baselines3's (its ``PPO.train()``, called by ``marl_ems.trainers.sb3``).
 
 Every worker runs one env: every learning agent one row, grouped by kind (``cav`` slots, then
 ``tls`` signals when the scenario has signal agents), each kind's rows sampled by its own shared
@@ -36,7 +36,7 @@ import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from marl_ems.interrupts import deferred_interrupts
-from marl_ems.worker_loop import Rollout, WorkerError, _worker
+from marl_ems.trainers.worker_loop import Rollout, WorkerError, _worker
 
 __all__ = ["Rollout", "RolloutWorkers", "SpacesVecEnv", "WorkerError", "death_message"]
 

@@ -42,7 +42,7 @@ from typing import Any, Literal
 from marl_ems.config import ConfigError, _rng, dataclass_from_yaml, load_scenario
 from marl_ems.resources import data_root
 from marl_ems.results import atomic_write_text, read_rows, rows_to_csv
-from marl_ems.training import TrainConfig, load_train_config
+from marl_ems.trainers.config import TrainConfig, load_train_config
 from marl_ems.versions import command_line, portable_path, provenance, recorded_command
 
 REPO = data_root()
@@ -247,7 +247,7 @@ def run_trial(config: dict[str, Any], setup: dict[str, Any]) -> None:
     """One trial: a ``marl-ems train`` run in ``trials/<trial id>``, its evaluations reported."""
     from ray import tune
 
-    from marl_ems.training import train
+    from marl_ems.trainers.sb3 import train
 
     cfg = search_from_dict(setup["search"])
     trial_id = tune.get_context().get_trial_id()
@@ -386,7 +386,7 @@ def audit_prefilter(cfg: SearchConfig, out: Path) -> tuple[SearchConfig, dict[st
 def references(cfg: SearchConfig, out: Path) -> Path:
     """idle, shockwave and the oracle on the trials' held-out settings and evaluation seeds."""
     from marl_ems.evaluate import evaluate
-    from marl_ems.training import _held_out_means
+    from marl_ems.trainers.selection import held_out_means
 
     tcfg = trial_train_config(cfg, {}, 0)
     scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
@@ -397,7 +397,7 @@ def references(cfg: SearchConfig, out: Path) -> Path:
     )
     csv_path = evaluate(scfg, controllers, grid="held_out", seeds=tcfg.eval_seeds,
                         workers=cfg.trial.eval_workers, out=out / "references", progress=False)  # fmt: skip
-    rows = [{"controller": c, **_held_out_means(csv_path, c)} for c in controllers]
+    rows = [{"controller": c, **held_out_means(csv_path, c)} for c in controllers]
     path = out / "references.csv"
     atomic_write_text(path, _csv(rows))
     return path
@@ -723,7 +723,7 @@ def rerank(out: str | os.PathLike, workers: int = 2) -> Path:
     references, scored by the search's own selection: ``reranked.csv``, best first. The search
     and its trials are not changed; a rerun reuses the evaluated rows."""
     from marl_ems.evaluate import evaluate
-    from marl_ems.training import _held_out_means, selection_beats, selection_score
+    from marl_ems.trainers.selection import held_out_means, selection_beats, selection_score
 
     out = Path(out).resolve()
     meta = json.loads((out / "search.json").read_text())
@@ -745,8 +745,8 @@ def rerank(out: str | os.PathLike, workers: int = 2) -> Path:
         rl = f"rl:{bundle}"
         path = evaluate(scfg, [rl, *refs_names], grid="held_out", seeds=tcfg.eval_seeds,
                         workers=workers, out=out / "rerank" / t["trial"], progress=False)  # fmt: skip
-        means = _held_out_means(path, rl)
-        refs = {c: _held_out_means(path, c) for c in refs_names}
+        means = held_out_means(path, rl)
+        refs = {c: held_out_means(path, c) for c in refs_names}
         rows.append({"trial": t["trial"], "status": t["status"], "seed": t["seed"],
                      **{k: v for k, v in t.items() if k.startswith("param:")},
                      **means, "score": selection_score(tcfg, means, refs),

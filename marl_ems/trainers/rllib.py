@@ -20,7 +20,7 @@ names and ``rl:RUN/policy`` evaluates exactly like an SB3-trained policy.
   pickles (RLlib's format): resume only runs of your own; share the bundles.
 * Ctrl-C during an iteration is deferred to its end (then a checkpoint, status ``interrupted``).
 
-Ray is imported only here (and in marl_ems.tune / marl_ems.evaluate_ray).
+Ray is imported only here (and in marl_ems.trainers.tune / marl_ems.evaluate_ray).
 """
 
 from __future__ import annotations
@@ -33,34 +33,35 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from marl_ems.agents import kind_folder
 from marl_ems.config import ConfigError, ScenarioConfig, load_scenario
+from marl_ems.interrupts import deferred_interrupts
 from marl_ems.policy import file_sha256
 from marl_ems.results import atomic_write_text, umask_mode
-from marl_ems.training import (
+from marl_ems.trainers.config import TrainConfig
+from marl_ems.trainers.run import (
     RESUME_NOTE,
-    Backend,
     CheckpointError,
     CsvLog,
-    RunComplete,
-    TrainConfig,
+    RunState,
     TrainingFailed,
-    _bundle_meta,
-    _held_out_means,
-    _sigint_deferred,
+    bundle_meta,
     drive,
-    held_out_pair,
-    kind_folder,
-    load_train_config_from_dict,
+    has_tensorboard,
+    kept_logs,
+    mark_interrupted_in_set_up,
     non_finite_tensors,
-    score_evaluation,
+    refuse_complete,
+    start_meta,
+    write_run_json,
 )
-from marl_ems.versions import command_line, provenance
+from marl_ems.versions import provenance
 
 CKPT_STATE = "marl_ems_state.json"  # the project's part of an RLlib checkpoint
 # The string hash seed of a run's processes: RLlib iterates sets of module ids, so with several
@@ -194,7 +195,7 @@ def _env_class():
 
         def __init__(self, config: dict[str, Any] | None = None):
             super().__init__()
-            from marl_ems.frozen import make_training_env
+            from marl_ems.trainers.frozen import make_training_env
 
             config = dict(config or {})
             self.env = make_training_env({"scenario": config["scenario"],
@@ -566,7 +567,7 @@ def agent_spaces(
 ) -> dict[str, tuple[Any, Any]]:
     """{agent: (observation space, action space)} of the learning agents of the scenario's env
     (built, not started; ``frozen`` kinds' agents left out)."""
-    from marl_ems.frozen import make_training_env
+    from marl_ems.trainers.frozen import make_training_env
 
     env = make_training_env({"scenario": scfg, "frozen": frozen})
     return {a: (env.observation_space(a), env.action_space(a)) for a in env.possible_agents}
@@ -605,44 +606,74 @@ def sb3_state_dict(module_state: dict[str, Any]) -> dict[str, Any]:
 # --- the run -----------------------------------------------------------------------------
 
 
-@dataclass
-class _RllibRun:
-    path: Path
-    tcfg: TrainConfig
-    scfg: ScenarioConfig
-    meta: dict[str, Any]
+@dataclass(kw_only=True)
+class RllibRun(RunState):
+    """An RLlib run while it runs: the algorithm, its policies, and whether Ray was started
+    here (then stopped at the end)."""
+
     algo: Any
     policies: list[str]
-    progress_log: CsvLog
-    eval_log: CsvLog
-    bar: Any
     started_ray: bool
     tb: Any = None  # TensorBoard writer of the progress columns (tb/), as the SB3 path's
-    steps: int = 0
+    step_count: int = 0
     iteration: int = 0
-    wall_before: float = 0.0
-    t0: float = 0.0
-    best_score: float = math.inf
-    first_beat: float | None = None
-    next_ckpt: float = math.inf
-    next_eval: float = math.inf
-    next_ckpt_wall: float = math.inf
-    refs: dict[str, dict[str, float]] = field(default_factory=dict)
-    phase: str = "set-up"
+    unsafe_phase: str = "iteration"
 
-    def wall(self) -> float:
-        return self.wall_before + time.perf_counter() - self.t0
+    def steps(self) -> int:
+        return self.step_count
+
+    def learning_kinds(self) -> list[str]:
+        return list(self.policies)
 
     def state(self) -> dict[str, Any]:
-        return {"steps": self.steps, "iteration": self.iteration, "wall_s": self.wall(),
+        return {"steps": self.step_count, "iteration": self.iteration, "wall_s": self.wall(),
                 "best_score": self.best_score, "first_beat_wall_s": self.first_beat}  # fmt: skip
 
     def module_state(self, pid: str) -> dict[str, Any]:
         return self.algo.get_module(pid).state_dict()
 
+    def iterate(self) -> None:
+        train_iteration(self)
+
+    def save_checkpoint(self) -> None:
+        save_checkpoint(self)
+
+    def has_checkpoint(self, steps: int) -> bool:
+        return (_ckpt_dir(self.path) / f"iter_{steps:012d}").exists()
+
+    def export_policies(self, folder: Path, facts: dict[str, Any] | None = None) -> Path:
+        return export_policies(self, folder, facts)
+
+    def saves_at_start(self) -> bool:
+        return False  # an RLlib run before its first iteration has nothing to checkpoint
+
+    def final_facts(self) -> dict[str, Any]:
+        return {"iterations": self.iteration}
+
+    def run_error(self, e: BaseException) -> bool:
+        return _is_ray_error(e)
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+        with contextlib.suppress(Exception):
+            self.algo.stop()
+        if self.started_ray:
+            import ray
+
+            ray.shutdown()
+
 
 def _ckpt_dir(run: Path) -> Path:
     return run / "checkpoints"
+
+
+def _checkpoint_or_none(run: Path) -> Path | None:
+    """A resumed run's last checkpoint; None for a run stopped before its first (it starts
+    over, with its own config)."""
+    return (
+        latest_checkpoint(run) if any(p.is_dir() for p in _ckpt_dir(run).glob("iter_*")) else None
+    )
 
 
 def latest_checkpoint(run: Path) -> Path:
@@ -659,12 +690,12 @@ def _tree_sums(folder: Path) -> str:
     return "".join(lines)
 
 
-def save_checkpoint(r: _RllibRun) -> Path:
+def save_checkpoint(r: RllibRun) -> Path:
     """RLlib's checkpoint of the algorithm, the project's state beside it and a SHA256SUMS,
     written into a temp folder that is renamed into place; the oldest beyond keep removed."""
     ckdir = _ckpt_dir(r.path)
     ckdir.mkdir(parents=True, exist_ok=True)
-    final = ckdir / f"iter_{r.steps:012d}"
+    final = ckdir / f"iter_{r.steps():012d}"
     tmp = Path(tempfile.mkdtemp(prefix=".iter.", dir=ckdir))
     try:
         os.chmod(tmp, umask_mode(directory=True))
@@ -703,12 +734,6 @@ def check_checkpoint(path: Path) -> dict[str, Any]:
     if CKPT_STATE not in listed:
         raise CheckpointError(f"{path}: {CKPT_STATE} is missing")
     return json.loads((path / CKPT_STATE).read_text())
-
-
-def _write_meta(r: _RllibRun) -> None:
-    atomic_write_text(
-        r.path / "run.json", json.dumps(r.meta, indent=1, sort_keys=True, default=str) + "\n"
-    )
 
 
 def _env_runner_nodes(algo: Any) -> dict[str, int]:
@@ -753,37 +778,6 @@ def _init_ray(address: str | None, num_env_runners: int) -> bool:
     return True
 
 
-def _run_json(tcfg: TrainConfig | None, run: Path, resume: bool):
-    """(run.json's content, the training config, the checkpoint to restore and its state): a
-    new run's, or the resumed run's with a ``resumes`` entry (a run stopped before its first
-    checkpoint starts over, with its own config)."""
-    state: dict[str, Any] | None = None
-    ckpt: Path | None = None
-    if resume:
-        meta = json.loads((run / "run.json").read_text())
-        if meta.get("backend") != "rllib":
-            raise CheckpointError(f"{run} was not trained with --backend rllib")
-        tcfg = load_train_config_from_dict(meta["train_config"])
-        # a run stopped before its first checkpoint starts over (with its own config)
-        has = any(p.is_dir() for p in _ckpt_dir(run).glob("iter_*"))
-        ckpt = latest_checkpoint(run) if has else None
-        state = check_checkpoint(ckpt) if ckpt is not None else None
-        meta.setdefault("resumes", []).append(
-            {"from_checkpoint": ckpt.name if ckpt else None,
-             "at_steps": state["steps"] if state else 0,
-             "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "command": command_line()}
-        )  # fmt: skip
-        meta["resumed"] = True
-    else:
-        assert tcfg is not None
-        if (run / "run.json").exists():
-            raise ValueError(
-                f"{run} already holds a run: pass --resume {run} or choose another --out"
-            )
-        meta = {"train_config": asdict(tcfg), "resumed": False, "command": command_line()}
-    return meta, tcfg, ckpt, state
-
-
 def _record_seeds(meta: dict[str, Any], tcfg: TrainConfig, mapping: dict[str, str],
                   seed: int) -> None:  # fmt: skip
     """The run's seeds, hash seed and resume semantics into run.json's ``meta``."""
@@ -823,14 +817,10 @@ def _start_algo(meta: dict[str, Any], run: Path, tcfg: TrainConfig, scfg: Scenar
 
         meta["ray"] = {"address": address or "local",
                        "cluster_cpus": ray.cluster_resources().get("CPU")}  # fmt: skip
-        atomic_write_text(
-            run / "run.json", json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n"
-        )
+        write_run_json(run, meta)
         algo = algorithm_config(tcfg, scfg, seed).build_algo()
         meta["ray"]["env_runner_nodes"] = _env_runner_nodes(algo)
-        atomic_write_text(
-            run / "run.json", json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n"
-        )
+        write_run_json(run, meta)
         if ckpt is not None:
             algo.restore_from_path(str(Path(ckpt).absolute()))
     except BaseException:
@@ -842,21 +832,8 @@ def _start_algo(meta: dict[str, Any], run: Path, tcfg: TrainConfig, scfg: Scenar
     return algo, started
 
 
-def _kept_logs(run: Path, steps: int) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    """progress.csv's and evals.csv's rows up to the restored checkpoint's step."""
-    import csv
-
-    progress_rows: list[dict[str, Any]] = []
-    eval_rows: list[dict[str, Any]] = []
-    for name, rows in (("progress.csv", progress_rows), ("evals.csv", eval_rows)):
-        if (run / name).exists():
-            with open(run / name, newline="") as fh:
-                rows.extend(r for r in csv.DictReader(fh) if int(r["steps"]) <= steps)
-    return progress_rows, eval_rows
-
-
 def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
-           address: str | None) -> _RllibRun:  # fmt: skip
+           address: str | None) -> RllibRun:  # fmt: skip
     """Run folder and run.json, Ray, the algorithm (new, or restored from the last checkpoint),
     logs and the progress bar."""
     try:
@@ -868,7 +845,8 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
 
         check_ray(address)
         _probe(address)
-    meta, tcfg, ckpt, state = _run_json(tcfg, run, resume)
+    tcfg, meta, ckpt, state = start_meta(tcfg, run, resume, "rllib", _checkpoint_or_none,
+                                         check_checkpoint)  # fmt: skip
     scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
     agents = list(agent_spaces(scfg, tcfg.frozen))
     mapping = check_rllib_config(tcfg, agents)
@@ -884,30 +862,25 @@ def set_up(tcfg: TrainConfig | None, run: Path, resume: bool, progress: bool,
     torch.set_num_threads(tcfg.torch_threads)  # the update runs here (as the SB3 path's)
     algo, started = _start_algo(meta, run, tcfg, scfg, seed, ckpt, address)
     steps = int(state["steps"]) if state else 0
-    progress_rows, eval_rows = _kept_logs(run, steps) if state is not None else ([], [])
+    progress_rows, eval_rows = kept_logs(run, steps) if state is not None else ([], [])
     from tqdm import tqdm
 
     bar = tqdm(total=tcfg.total_steps, initial=steps, unit="step", disable=not progress,
                desc=f"train {scfg.name} (rllib)", smoothing=0.1)  # fmt: skip
-    r = _RllibRun(run, tcfg, scfg, meta, algo, sorted(set(mapping.values())),
-                  CsvLog(run / "progress.csv", progress_rows), CsvLog(run / "evals.csv", eval_rows),
-                  bar, started, steps=steps)  # fmt: skip
-    from marl_ems.training import _has_tensorboard
+    r = RllibRun(path=run, tcfg=tcfg, scfg=scfg, meta=meta, algo=algo,
+                 policies=sorted(set(mapping.values())),
+                 progress_log=CsvLog(run / "progress.csv", progress_rows),
+                 eval_log=CsvLog(run / "evals.csv", eval_rows), bar=bar, started_ray=started,
+                 step_count=steps)  # fmt: skip
 
-    if _has_tensorboard():
+    if has_tensorboard():
         from torch.utils.tensorboard import SummaryWriter
 
         r.tb = SummaryWriter(str(run / "tb"))
     if state is not None:
         r.iteration = int(state.get("iteration", 0))
-        r.wall_before = float(state.get("wall_s", 0.0))
-        r.best_score = float(state.get("best_score", math.inf))
-        r.first_beat = state.get("first_beat_wall_s")
-    r.t0 = time.perf_counter()
-    te, tc = tcfg.eval_every, tcfg.checkpoint_every
-    r.next_ckpt = (steps // tc + 1) * tc
-    r.next_eval = (steps // te + 1) * te if te else math.inf
-    r.next_ckpt_wall = r.wall() + (tcfg.checkpoint_every_s or math.inf)
+        r.restore_counters(state)
+    r.start_schedule()
     return r
 
 
@@ -929,31 +902,32 @@ def _get(result: dict[str, Any], *keys: str, default: float = math.nan) -> Any:
     return cur
 
 
-def train_iteration(r: _RllibRun) -> None:
+def train_iteration(r: RllibRun) -> None:
     """One RLlib iteration (sample, then the PPO update) and its progress row."""
     r.phase = "iteration"
     t = time.perf_counter()
-    with _sigint_deferred():
+    with deferred_interrupts():
         result = r.algo.train()
     dt = time.perf_counter() - t
     r.iteration += 1
-    before = r.steps
+    before = r.step_count
     # agent steps, summed over agents (the SB3 path counts every learning agent every step)
     per_agent = _get(result, "env_runners", "num_agent_steps_sampled_lifetime", default={})
-    r.steps = int(sum(per_agent.values())) if isinstance(per_agent, dict) else r.steps
+    if isinstance(per_agent, dict):
+        r.step_count = int(sum(per_agent.values()))
     for pid in r.policies:
         bad = non_finite_tensors(r.module_state(pid))
         if bad:
-            raise TrainingFailed(f"policy '{pid}' became non-finite at {r.steps} steps "
+            raise TrainingFailed(f"policy '{pid}' became non-finite at {r.step_count} steps "
                                  f"({', '.join(bad[:3])}); nothing of this update is saved")  # fmt: skip
     r.phase = "logging"
     sample_s = _get(result, "timers", "env_runner_sampling_timer")
     update_s = _get(result, "timers", "learner_update_timer")
-    n_new = r.steps - before
+    n_new = r.step_count - before
     mm = _get(result, "env_runners", "marl_ems", default={})
     mm = mm if isinstance(mm, dict) else {}
     row = {
-        "steps": r.steps,
+        "steps": r.step_count,
         "wall_s": round(r.wall(), 2),
         "steps_per_s": round(n_new / dt, 1) if dt > 0 else math.nan,
         "collect_s": round(float(sample_s), 3) if not math.isnan(sample_s) else math.nan,
@@ -972,18 +946,18 @@ def train_iteration(r: _RllibRun) -> None:
     if r.tb is not None:
         for k in ("ep_reward", "T_ev", "T_cav", "q", "collisions", "steps_per_s"):
             if not math.isnan(float(row[k])):
-                r.tb.add_scalar(f"marl_ems/{k}", float(row[k]), r.steps)
+                r.tb.add_scalar(f"marl_ems/{k}", float(row[k]), r.step_count)
         r.tb.flush()
     r.bar.update(n_new)
     r.bar.set_postfix(steps_s=f"{row['steps_per_s']:.0f}", T_cav=f"{row['T_cav']:.1f}",
                       T_ev=f"{row['T_ev']:.1f}")  # fmt: skip
 
 
-def export_policies(r: _RllibRun, folder: Path, facts: dict[str, Any] | None = None) -> Path:
+def export_policies(r: RllibRun, folder: Path, facts: dict[str, Any] | None = None) -> Path:
     """Each policy as a bundle: ``folder`` for ``cav``, ``folder_<id>`` for any other."""
     from marl_ems.policy import export_bundle
 
-    meta = _bundle_meta(r.tcfg, r.scfg, r.steps, r.wall(), r.path)
+    meta = bundle_meta(r.tcfg, r.scfg, r.steps(), r.wall(), r.path)
     meta["training"].update(backend="rllib", **(facts or {}))
     out: Path | None = None
     for pid in r.policies:
@@ -1001,66 +975,11 @@ def export_policies(r: _RllibRun, folder: Path, facts: dict[str, Any] | None = N
 def _policy_kind(scfg: ScenarioConfig, pid: str, mapping: dict[str, str]):
     """(kind, observation override, action text) of a policy's bundle: ``cav`` (the scenario's
     CAV observation) or ``tls`` (the signal observation, a categorical over keep/advance)."""
-    from marl_ems.frozen import bundle_layout
+    from marl_ems.trainers.frozen import bundle_layout
 
     agents = sorted(a for a, p in mapping.items() if p == pid)
     kind = "cav" if all(a.startswith("cav_") for a in agents) else "tls"
     return (kind, *bundle_layout(scfg, kind))
-
-
-def evaluate_held_out(r: _RllibRun, on_eval: Callable[[dict[str, Any]], None] | None) -> None:
-    """The held-out settings against the shockwave controller; a better score exports best/."""
-    from marl_ems.evaluate import evaluate
-
-    r.phase = "evaluate"
-    r.next_eval += r.tcfg.eval_every
-    export_policies(r, r.path / "evals" / "current_policy")
-    folder = r.path / "evals" / "current_policy"
-    bundles = {kind: f"rl:{kind_folder(folder, kind)}" for kind in r.policies}
-    name, signals = held_out_pair(r.tcfg, r.scfg, bundles)
-    path = evaluate(r.scfg, [name], grid=r.tcfg.eval_grid, seeds=r.tcfg.eval_seeds,
-                    workers=r.tcfg.eval_workers, out=r.path / "evals" / f"step_{r.steps:012d}",
-                    progress=False, signal_controllers=signals)  # fmt: skip
-    rl = _held_out_means(path, name)
-    score_evaluation(r, r.steps, rl, lambda facts: export_policies(r, r.path / "best", facts),
-                     on_eval)  # fmt: skip
-
-
-def checkpoint(r: _RllibRun) -> None:
-    r.phase = "checkpoint"
-    while r.next_ckpt <= r.steps:
-        r.next_ckpt += r.tcfg.checkpoint_every
-    r.next_ckpt_wall = r.wall() + (r.tcfg.checkpoint_every_s or math.inf)
-    save_checkpoint(r)
-
-
-def finish(r: _RllibRun, status: str, reason: str = "") -> Path | None:
-    """A last checkpoint (unless the update may be half-done), policy/ for a complete run,
-    run.json, then the algorithm and (if this run started it) Ray stopped."""
-    r.bar.close()
-    bundle = None
-    try:
-        consistent = not (status == "failed" and r.phase == "iteration")
-        if consistent and r.steps and not (_ckpt_dir(r.path) / f"iter_{r.steps:012d}").exists():
-            save_checkpoint(r)
-        if status == "complete":
-            bundle = export_policies(r, r.path / "policy", {
-                "command": r.meta["command"], "first_beats_shockwave_wall_s": r.first_beat})  # fmt: skip
-    finally:
-        r.meta.update(status=status, steps=r.steps, iterations=r.iteration,
-                      wall_s=round(r.wall(), 1), first_beats_shockwave_wall_s=r.first_beat)  # fmt: skip
-        if reason:
-            r.meta["failure"] = {"reason": reason, "phase": r.phase, "at_steps": r.steps}
-        _write_meta(r)
-        if r.tb is not None:
-            r.tb.close()
-        with contextlib.suppress(Exception):
-            r.algo.stop()
-        if r.started_ray:
-            import ray
-
-            ray.shutdown()
-    return bundle
 
 
 def train_rllib(
@@ -1072,32 +991,18 @@ def train_rllib(
     address: str | None = None,
 ) -> Path:
     """Train (or resume) with RLlib into run folder ``out``; returns the ``cav`` policy's
-    bundle. The same contract as marl_ems.training.train (statuses, errors, RunComplete)."""
+    bundle. The same contract as marl_ems.trainers.sb3.train (statuses, errors, RunComplete)."""
     run = Path(out)
     if resume:
         if not (run / "run.json").exists():
             raise CheckpointError(f"{run} is not a training run (no run.json) to resume")
-        meta = json.loads((run / "run.json").read_text())
-        if meta.get("status") == "complete" and any(run.glob("policy*/SHA256SUMS")):
-            raise RunComplete(run)
+        refuse_complete(run)
     try:
         r = set_up(tcfg, run, resume, progress, address)
     except KeyboardInterrupt:
-        _mark_interrupted_in_set_up(run)
+        mark_interrupted_in_set_up(run)
         raise
-    rllib = Backend(lambda r: r.steps, train_iteration, evaluate_held_out, checkpoint, finish,
-                    run_error=_is_ray_error)  # fmt: skip
-    return drive(r, rllib, on_eval)
-
-
-def _mark_interrupted_in_set_up(run: Path) -> None:
-    """Ctrl-C before the first iteration: run.json says so (``--resume`` starts it over)."""
-    path = run / "run.json"
-    with contextlib.suppress(OSError, ValueError):
-        meta = json.loads(path.read_text())
-        meta.update(status="interrupted", steps=meta.get("steps", 0))
-        meta["failure"] = {"reason": "interrupted during set-up", "phase": "set-up"}
-        atomic_write_text(path, json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n")
+    return drive(r, on_eval)
 
 
 def _is_ray_error(e: BaseException) -> bool:

@@ -91,7 +91,7 @@ def clone(config: str | os.PathLike, controller: str, out: str | os.PathLike,
     from marl_ems.observations import observation_bounds
     from marl_ems.policy import export_bundle
     from marl_ems.results import config_hash
-    from marl_ems.training import load_train_config
+    from marl_ems.trainers.config import load_train_config
     from marl_ems.versions import command_line, provenance
 
     tcfg = load_train_config(config, overrides)
