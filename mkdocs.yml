@@ -1,6 +1,6 @@
 # The docs site: `mkdocs build --strict` (CI does it; the site/ it writes is not committed).
 # The reference pages' tables are generated at build time from the code (docs/hooks.py,
-# marl_ems/reference.py); the API pages come from the docstrings (mkdocstrings); each notebook
+# docs/reference_gen.py); the API pages come from the docstrings (mkdocstrings); each notebook
 # of docs/notebooks/ gets a page generated from its cells (docs/hooks.py, on_files).
 site_name: marl-ems
 site_description: >-
@@ -10,6 +10,8 @@ docs_dir: docs
 use_directory_urls: false
 exclude_docs: |
   hooks.py
+  reference_gen.py
+  __pycache__/
 hooks:
   - docs/hooks.py
 

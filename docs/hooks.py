@@ -1,8 +1,9 @@
 """MkDocs hooks (mkdocs.yml ``hooks:``).
 
 The reference pages hold placeholders such as ``<!-- marl-ems-reference: cli -->`` that are
-replaced at build time by text generated from the code (marl_ems.reference), so the CLI, key and
-column tables cannot drift from it.
+replaced at build time by text generated from the code (docs/reference_gen.py, which reads the
+CLI parser, the config dataclasses' field metadata and marl_ems.results.COLUMNS), so the CLI, key
+and column tables cannot drift from it.
 
 The notebooks in docs/notebooks/ become pages of the site without a notebook plugin: for each
 ``<name>.ipynb`` a page ``notebooks/<name>.md`` is generated at build time (markdown cells as
@@ -17,12 +18,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
-# The repository's package, also when mkdocs runs from a checkout that is not installed.
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+# The repository's package, also when mkdocs runs from a checkout that is not installed, and the
+# reference pages' generator beside this file.
+DOCS = Path(__file__).resolve().parent
+ROOT = DOCS.parent
+for _path in (ROOT, DOCS):
+    if str(_path) not in sys.path:
+        sys.path.insert(0, str(_path))
 
-from marl_ems.reference import fill_placeholders  # noqa: E402
+from reference_gen import fill_placeholders  # noqa: E402
 
 NOTEBOOKS = "notebooks"  # under docs_dir
 
@@ -61,7 +65,7 @@ def notebook_markdown(nb: dict[str, Any], ipynb_name: str, repo_path: str = "") 
             blocks.append(fence(src, "text"))
     where = f" (`{repo_path}` in the repository)" if repo_path else ""
     note = (
-        f"!!! note \"A Jupyter notebook\"\n"
+        f'!!! note "A Jupyter notebook"\n'
         f"    This page is the notebook [`{ipynb_name}`]({ipynb_name}){where}, its code cells "
         f"without their outputs (none are committed): download it and run it in Jupyter, or "
         f"run the blocks in order in one Python session."

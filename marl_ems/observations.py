@@ -10,6 +10,7 @@ or gone.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -75,25 +76,17 @@ ZERO_OBS.flags.writeable = False
 
 
 def observation_features(cfg: ScenarioConfig) -> tuple[str, ...]:
-    """The env's CAV observation features in order: the ten above, with ``agents.spat`` the
-    two SPaT features, with ``agents.elapsed`` t_elapsed, then with ``agents.slot_indicator`` a one-hot of the agent slot
+    """The env's CAV observation features in order: ``agents.observation``'s (the paper's ten
+    above by default), with ``agents.spat`` the two SPaT features, with ``agents.elapsed``
+    t_elapsed, then with ``agents.slot_indicator`` a one-hot of the agent slot
     (``slot_0 .. slot_{n-1}``)."""
-    n = cfg.agents.num_cavs
-    return (
-        OBS_FEATURES
-        + (SPAT_FEATURES if cfg.agents.spat else ())
-        + (ELAPSED_FEATURES if cfg.agents.elapsed else ())
-        + (tuple(f"slot_{i}" for i in range(n)) if cfg.agents.slot_indicator else ())
-    )
+    return make_cav_observation(cfg).features
 
 
 def observation_bounds(cfg: ScenarioConfig) -> tuple[np.ndarray, np.ndarray]:
     """Low and high of each feature of ``observation_features(cfg)`` (SPaT, one-hot: 0, 1)."""
-    extra = len(observation_features(cfg)) - len(OBS_FEATURES)
-    return (
-        np.concatenate((OBS_LOW, np.zeros(extra, np.float32))),
-        np.concatenate((OBS_HIGH, np.ones(extra, np.float32))),
-    )
+    obs = make_cav_observation(cfg)
+    return obs.low, obs.high
 
 
 def make_observer(cfg: ScenarioConfig) -> Callable[[Snapshot, str], np.ndarray]:
@@ -149,3 +142,69 @@ def make_observer(cfg: ScenarioConfig) -> Callable[[Snapshot, str], np.ndarray]:
 def observe(snapshot: Snapshot, agent: str, cfg: ScenarioConfig) -> np.ndarray:
     """Observation of CAV ``agent``; all zeros when it is not in the network."""
     return make_observer(cfg)(snapshot, agent)
+
+
+# --- the CAV kind's observation registry (agents.observation) -----------------------------
+#
+# An observation kind is a function of the scenario config returning (features, low, high,
+# observe): the names and bounds of its features and ``observe(snapshot, vehicle) ->
+# float32 array`` (ZERO-free: the kind gives absent slots zeros). The SPaT, t_elapsed and
+# slot one-hot features of agents.spat / elapsed / slot_indicator follow it, whichever it is.
+# ``agents.observation: py:MODULE:FUNC`` (or ``py:FILE.py:FUNC``) names one's own.
+
+
+def paper_observation(cfg: ScenarioConfig):
+    """The paper's nine features and the EMS-in-range flag (the table of the MDP spec)."""
+    return OBS_FEATURES, OBS_LOW, OBS_HIGH, make_observer(cfg)
+
+
+OBSERVATIONS: dict[str, Callable] = {"paper": paper_observation}
+
+
+@dataclass(frozen=True)
+class CavObservation:
+    """A scenario's CAV observation: every feature (the observation kind's, then the extras),
+    their bounds, the kind's per-vehicle function and the read-only zero observation."""
+
+    features: tuple[str, ...]
+    low: np.ndarray
+    high: np.ndarray
+    observe: Callable[[Snapshot, str], np.ndarray]
+    zero: np.ndarray
+    spat: bool
+    elapsed: bool
+
+
+def base_observation(cfg: ScenarioConfig):
+    """(features, low, high, observe) of ``agents.observation``."""
+    name = cfg.agents.observation
+    if name.startswith("py:"):
+        from marl_ems.plugins import load_object
+
+        make = load_object(name, "agents.observation")
+        if not callable(make):
+            raise ValueError(f"agents.observation '{name}': names no function")
+    else:
+        make = OBSERVATIONS[name]
+    features, low, high, observe = make(cfg)
+    return (tuple(features), np.asarray(low, dtype=np.float32), np.asarray(high, dtype=np.float32),
+            observe)  # fmt: skip
+
+
+def make_cav_observation(cfg: ScenarioConfig) -> CavObservation:
+    """The CAV observation of a scenario (what the CAV kind and bundles use)."""
+    features, low, high, observe = base_observation(cfg)
+    n = cfg.agents.num_cavs
+    extra = ((SPAT_FEATURES if cfg.agents.spat else ())
+             + (ELAPSED_FEATURES if cfg.agents.elapsed else ())
+             + (tuple(f"slot_{i}" for i in range(n)) if cfg.agents.slot_indicator else ()))  # fmt: skip
+    zero = ZERO_OBS
+    if len(features) + len(extra) != len(ZERO_OBS) or features != OBS_FEATURES:
+        zero = np.zeros(len(features) + len(extra), dtype=np.float32)
+        zero.flags.writeable = False
+    return CavObservation(
+        features=features + extra,
+        low=np.concatenate((low, np.zeros(len(extra), np.float32))),
+        high=np.concatenate((high, np.ones(len(extra), np.float32))),
+        observe=observe, zero=zero, spat=cfg.agents.spat, elapsed=cfg.agents.elapsed,
+    )  # fmt: skip

@@ -50,6 +50,8 @@ def observation_scaling(cfg: ScenarioConfig, kind: str = "cav") -> dict[str, flo
     recorded in a bundle, so that a scenario scaling the same features otherwise (another
     ``vehicles.ems_speed``, ``agents.sensor_range``, ...) is refused, not fed numbers that
     mean something else."""
+    if kind not in ("cav", "tls"):
+        return {}  # a kind of one's own: its observation is its own (features and bounds)
     if kind == "tls":
         return {"signals.max_green": float(cfg.signals.max_green),
                 "signals.v2i_range": float(cfg.signals.v2i_range),
@@ -59,6 +61,13 @@ def observation_scaling(cfg: ScenarioConfig, kind: str = "cav") -> dict[str, flo
             "agents.v2v_range": float(cfg.agents.v2v_range),
             "network.lanes": float(cfg.network.lanes),
             "position_scale_m": float(POSITION_SCALE_M)}  # fmt: skip
+
+
+_SCALING = {  # policy.json's words for how each built-in kind scales its observation
+    "tls": "t_phase / signals.max_green, queues / lane capacity, occupancy / 100 %, "
+    "ems_dist / signals.v2i_range, ems_lane / (network.lanes - 1)",
+    "cav": f"speeds / vehicles.ems_speed, gaps / agents.sensor_range, x / {POSITION_SCALE_M} m",
+}
 
 
 def _layers(params: dict[str, np.ndarray], prefix: str) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -158,13 +167,7 @@ def export_bundle(
             "features": list(features),
             "low": low.tolist(),
             "high": high.tolist(),
-            "scaling": (
-                "t_phase / signals.max_green, queues / lane capacity, occupancy / 100 %, "
-                "ems_dist / signals.v2i_range, ems_lane / (network.lanes - 1)"
-                if kind == "tls"
-                else f"speeds / vehicles.ems_speed, gaps / agents.sensor_range, x / "
-                f"{POSITION_SCALE_M} m"
-            ),
+            "scaling": _SCALING.get(kind, f"agent kind {kind}'s own (marl_ems.agents)"),
             "normalization": "none beyond the env's fixed scaling",
         },
         **meta,
@@ -255,21 +258,13 @@ def check_bundle_fits(
     scenario is warned about with both names, or refused with ``strict``."""
     from marl_ems.errors import warn
 
-    kind = "tls" if meta.get("kind") == "tls" else "cav"
+    kind = str(meta.get("kind") or "cav")
     if kind == "cav" and brings_clock(meta, cfg):  # it adds t_elapsed itself (LearnedController)
         cfg = dataclasses.replace(cfg, agents=dataclasses.replace(cfg.agents, elapsed=True))
     features = observation_features(cfg)
     low, high = observation_bounds(cfg)
-    if kind == "tls":  # a signal policy takes the signal agents' observation
-        from marl_ems.env.corridor import EmsCorridorEnv
-
-        if not cfg.signals.agents:
-            raise BundleError(f"{folder} is a signal policy; scenario '{cfg.name}' has no "
-                              "signal agents (signals.agents: false)")  # fmt: skip
-        env = EmsCorridorEnv(cfg)
-        features = tuple(env.signal_observation_features)
-        space = env.observation_space(env.tls_agents[0])
-        low, high = space.low, space.high
+    if kind != "cav":  # a signal (or another kind's) policy takes its own agents' observation
+        features, low, high = _kind_observation(cfg, kind, folder)
     where = Path(folder) / "policy.json"
     hold_go = "hold_go" in str((meta.get("architecture") or {}).get("action", ""))
     if kind == "cav" and cfg.agents.action == "hold_go" and not hold_go:
@@ -315,6 +310,26 @@ def check_bundle_fits(
         if strict:
             raise BundleError(f"{msg} (refused with --strict)")
         warn(f"{msg}; its results there may mean little")
+
+
+def _kind_observation(cfg: ScenarioConfig, kind: str, folder: Any) -> tuple[tuple, Any, Any]:
+    """(features, low, high) of a non-CAV kind's agents in the scenario's env (spaces only);
+    BundleError if the scenario has none of them."""
+    from marl_ems.agents import KINDS, load_scenario_kinds
+    from marl_ems.env.corridor import EmsCorridorEnv
+
+    load_scenario_kinds(cfg)
+    if kind == "tls" and not cfg.signals.agents:
+        raise BundleError(f"{folder} is a signal policy; scenario '{cfg.name}' has no "
+                          "signal agents (signals.agents: false)")  # fmt: skip
+    env = EmsCorridorEnv(cfg)
+    prefix = KINDS[kind].prefix if kind in KINDS else None
+    agents = [a for a in env.possible_agents if prefix is not None and a.startswith(prefix)]
+    if not agents:
+        raise BundleError(f"{folder} is a policy of agent kind '{kind}'; scenario '{cfg.name}' "
+                          "has no agents of that kind")  # fmt: skip
+    space = env.observation_space(agents[0])
+    return tuple(env.kind_observation_features[kind]), space.low, space.high
 
 
 def brings_clock(meta: dict[str, Any], cfg: ScenarioConfig) -> bool:

@@ -16,11 +16,12 @@ import io
 import json
 import math
 import os
+import re
 import sys
 import tempfile
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -239,3 +240,167 @@ def sweep_summary(csv_path: Path) -> str:
             line += f" {mean([r.get('cross_delay', math.nan) for r in rs]):20.0f}"
         lines.append(line)
     return "\n".join(lines)
+
+
+# --- the columns' registry ---------------------------------------------------------------
+
+
+class Column(NamedTuple):
+    """What an episodes.csv column holds: its unit ("" for none), its meaning, and the group
+    (a key of COLUMN_GROUPS) the reference page lists it under."""
+
+    unit: str
+    meaning: str
+    group: str
+
+
+# group -> its title on the reference page, in episodes.csv's order: the key, then what the
+# episode was, then the metrics (marl_ems.metrics.episode_metrics, the oracle's analytic rows a
+# subset), the signal columns of scenarios with signal agents, and the penetration sweep's.
+COLUMN_GROUPS: dict[str, str] = {
+    "key": "Key (one row per scenario x controller x setting x seed)",
+    "info": "What ran",
+    "metrics": "Metrics",
+    "signals": "Signal agents (scenarios with signals.agents, all signals added up)",
+    "penetration": "Penetration sweeps (marl-ems evaluate --penetration)",
+}
+
+# Every column a sweep writes (a test checks real sweeps against it), grouped and ordered as
+# the reference page lists them. "{k}" stands for an intersection's number (1 .. intersections).
+COLUMNS: dict[str, Column] = {
+    "scenario": Column("", "the scenario's name", "key"),
+    "controller": Column(
+        "", "the CAVs' controller: idle, shockwave, platoon_split, oracle or rl:PATH", "key"
+    ),
+    "signal_controller": Column(
+        "",
+        "scenarios with signal agents only: the tls_* agents' controller (fixed, preempt, "
+        "max_pressure or rl:PATH)",
+        "key",
+    ),
+    "setting": Column("", "index of the (x_a, d) setting in the sweep's grid, from 0", "key"),
+    "x_a_req": Column(
+        "m", "x_a as requested by the grid (CAV, left lane, upstream of stop line 1)", "key"
+    ),
+    "d_req": Column("m", "d as requested by the grid (EMS vehicle, right lane)", "key"),
+    "seed": Column("", "seed index 0 .. seeds-1 (the SUMO seed derives from it)", "key"),
+    "x_a": Column(
+        "m", "x_a as placed (equal to the request; a placed CAV's lane queue shifts)", "info"
+    ),
+    "d": Column("m", "d as placed", "info"),
+    "sumo_seed": Column(
+        "",
+        "SUMO's --seed, from evaluation.base_seed, setting and seed index (-1: the analytic "
+        "oracle)",
+        "info",
+    ),
+    "steps": Column("steps", "env steps run (evaluation.episode_steps; 0: the oracle)", "info"),
+    "T_ev": Column(
+        "s",
+        "EMS travel time: t0 to entering the road after the last corridor intersection; nan if "
+        "it did not within the window",
+        "metrics",
+    ),
+    "T_cav": Column("s", "the same for cav_0", "metrics"),
+    "ems_passed": Column(
+        "", "True if the EMS vehicle passed the last intersection in the window", "metrics"
+    ),
+    "cav_passed": Column("", "True if cav_0 did", "metrics"),
+    "T_ev_c": Column(
+        "s",
+        "T_ev censored: the window's end where the EMS vehicle did not pass (a lower bound, so "
+        "averages cannot gain from a stuck vehicle)",
+        "metrics",
+    ),
+    "T_cav_c": Column("s", "T_cav censored the same way", "metrics"),
+    "T_ev_{k}": Column(
+        "s", "t0 to the EMS vehicle entering the road after intersection k", "metrics"
+    ),
+    "T_cav_{k}": Column(
+        "s", "the same for cav_0 (nan if it started past intersection k)", "metrics"
+    ),
+    "q_{k}": Column(
+        "veh/h per lane",
+        "throughput q = N / sum(h_i) at intersection k (paper Eq. 3): vehicles crossing its "
+        "stop line after the EMS vehicle in the same green, from the stop-line loops",
+        "metrics",
+    ),
+    "N_{k}": Column(
+        "veh", "N of q_k: vehicles that crossed after the EMS vehicle in that green", "metrics"
+    ),
+    "q": Column(
+        "veh/h per lane", "q_k at the corridor's last intersection (the headline)", "metrics"
+    ),
+    "human_tt": Column(
+        "s",
+        "mean travel time of the human vehicles that entered and left within the window",
+        "metrics",
+    ),
+    "human_delay": Column(
+        "s", "their mean delay: travel time minus route length / speed limit", "metrics"
+    ),
+    "humans_done": Column(
+        "veh", "human vehicles that entered and left within the window", "metrics"
+    ),
+    "humans_open": Column(
+        "veh", "human vehicles still in the network at the window's end", "metrics"
+    ),
+    "ems_stops": Column(
+        "", "times the EMS vehicle came to a stop (below 0.1 m/s) after moving", "metrics"
+    ),
+    "ems_lane_changes": Column("", "lane changes of the EMS vehicle", "metrics"),
+    "collisions": Column("", "collisions reported by SUMO, each pair of vehicles once", "metrics"),
+    "hard_brakes": Column(
+        "steps",
+        "steps in which the EMS vehicle or a CAV braked harder than the vTypes' decel (SUMO's "
+        "emergency braking)",
+        "metrics",
+    ),
+    "teleports": Column("", "SUMO teleports (teleporting is off: 0)", "metrics"),
+    "cross_delay": Column(
+        "veh s",
+        "the cross street's stopped delay: time its vehicles spend below 5 km/h (step length x "
+        "cross_queue)",
+        "signals",
+    ),
+    "cross_queue": Column(
+        "veh steps",
+        "halting vehicles on the cross street's approaches, summed over steps",
+        "signals",
+    ),
+    "queue": Column(
+        "veh steps", "halting vehicles on every approach, summed over steps", "signals"
+    ),
+    "preemptions": Column("", "early_greens + green_extensions", "signals"),
+    "early_greens": Column(
+        "",
+        "advances out of the other street's green before its plan end with the EMS vehicle in "
+        "range",
+        "signals",
+    ),
+    "green_extensions": Column(
+        "", "corridor greens kept past the plan's with the EMS vehicle in range", "signals"
+    ),
+    "advances": Column("", "phase advances applied", "signals"),
+    "refused_advances": Column("", "advances refused during a minimum green", "signals"),
+    "forced_advances": Column("", "greens the env ended at signals.max_green", "signals"),
+    "penetration": Column("", "the CAV penetration rate p of the row's sweep", "penetration"),
+    "cav_overflow": Column(
+        "veh",
+        "vehicles drawn as CAVs that found no free agent slot and drove as humans",
+        "penetration",
+    ),
+}
+
+
+def column_spec(column: str) -> Column | None:
+    """The registry's entry of an episodes.csv column (``T_ev_2`` is ``T_ev_{k}``'s), or None
+    where it has none."""
+    if column in COLUMNS:
+        return COLUMNS[column]
+    for pattern, spec in COLUMNS.items():
+        if "{k}" in pattern:
+            rx = re.escape(pattern).replace(re.escape("{k}"), r"[1-9][0-9]*")
+            if re.fullmatch(rx, column):
+                return spec
+    return None

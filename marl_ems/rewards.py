@@ -179,3 +179,103 @@ def paper_components(snapshot: Snapshot, agent: str, nu: RewardConfig, free_spee
     if ems.lane != lane:
         return (ems.speed, v, 0.0, 0.0, 0.0)
     return (0.0, 0.0, 0.0, 0.0, v)
+
+
+# --- the CAV kind's reward registry (reward.kind) -----------------------------------------
+#
+# A reward kind is a class built once per env from the scenario config: ``reset(episode)`` at
+# each episode's start, then per step ``(episode, assigned, rewards)`` fills ``rewards[slot]``
+# for every (slot, SUMO id) in ``assigned`` (the slots holding a vehicle; the others keep 0).
+# ``counts_humans`` asks the adapter for the corridor's human count, ``needs_pending_before``
+# for the vehicles not yet past the last signal at the step's start. ``reward.kind:
+# py:MODULE:CLASS`` (or ``py:FILE.py:CLASS``) names one's own (marl_ems.plugins.load_object).
+
+
+class PaperReward:
+    """reward.kind paper: Eq. 7 per CAV (cav_reward); ``after_exit: zero`` gives a CAV that
+    has left 0."""
+
+    counts_humans = False
+    needs_pending_before = False
+
+    def __init__(self, cfg) -> None:
+        self._nu, self._v_free = cfg.reward, cfg.network.speed_limit
+        self._skip_absent = cfg.reward.after_exit == "zero"
+
+    def reset(self, episode) -> None:
+        pass
+
+    def __call__(self, episode, assigned, rewards: dict[str, float]) -> None:
+        snap = episode.snapshot
+        nu, v_free, skip_absent, vehicles = self._nu, self._v_free, self._skip_absent, snap.vehicles
+        for a, vid in assigned:
+            if not (skip_absent and vid not in vehicles):
+                rewards[a] = cav_reward(snap, vid, nu, v_free)
+
+
+class ForkReward:
+    """reward.kind fork: the authors' code reward per CAV (fork_reward), with the vehicles that
+    have stood still once and the EMS vehicle's start lane."""
+
+    counts_humans = False
+    needs_pending_before = False
+
+    def __init__(self, cfg) -> None:
+        self._nu, self._v_free = cfg.reward, cfg.network.speed_limit
+
+    def reset(self, episode) -> None:
+        first = episode.snapshot.vehicles
+        self._stood = {v for v, st in first.items() if st.speed < STOOD_SPEED}
+        self._ev_start_lane = first[EMS_ID].lane if EMS_ID in first else 0
+
+    def __call__(self, episode, assigned, rewards: dict[str, float]) -> None:
+        vehicles, stood = episode.snapshot.vehicles, self._stood
+        for vid, st in vehicles.items():  # tracked vehicles only: EMS and CAVs
+            if vid not in stood and st.speed < STOOD_SPEED:
+                stood.add(vid)
+        ems = vehicles.get(EMS_ID)
+        for a, vid in assigned:
+            me = vehicles.get(vid)
+            if me is None or ems is None:
+                rewards[a] = 0.0
+                continue
+            rewards[a] = fork_reward(me.speed, me.x, ems.speed, ems.x, ems.lane,
+                                     self._ev_start_lane, EMS_ID in stood and vid in stood,
+                                     self._nu, self._v_free)  # fmt: skip
+
+
+class TravelTimeReward:
+    """reward.kind travel_time: -(w_ev, w_cav, w_humans) seconds in the corridor per step
+    (travel_time_reward), "in the corridor" as at the step's start."""
+
+    needs_pending_before = True
+
+    def __init__(self, cfg) -> None:
+        self._nu, self._dt = cfg.reward, cfg.sim.step_length
+        self.counts_humans = cfg.reward.w_humans > 0
+
+    def reset(self, episode) -> None:
+        pass
+
+    def __call__(self, episode, assigned, rewards: dict[str, float]) -> None:
+        before = episode.pending_before
+        ems_in, humans = EMS_ID in before, episode.snapshot.corridor_humans
+        for a, vid in assigned:
+            rewards[a] = travel_time_reward(ems_in, vid in before, humans, self._dt, self._nu)
+
+
+REWARDS: dict[str, type] = {"paper": PaperReward, "fork": ForkReward,
+                            "travel_time": TravelTimeReward}  # fmt: skip
+
+
+def make_cav_reward(cfg):
+    """The CAV reward of ``reward.kind``: a registered kind or ``py:MODULE:CLASS``."""
+    kind = cfg.reward.kind
+    if kind.startswith("py:"):
+        from marl_ems.plugins import load_object
+
+        cls = load_object(kind, "reward.kind")
+        if not callable(cls):
+            raise ValueError(f"reward.kind '{kind}': names no class")
+        return cls(cfg)
+    return REWARDS[kind](cfg)

@@ -1,9 +1,10 @@
-"""The docs site's generated reference (marl_ems.reference) and its build.
+"""The docs site's generated reference (docs/reference_gen.py) and its build.
 
 The reference pages are generated from the code: these tests walk the CLI parser and the config
-dataclasses on their own and check that every verb, option and key is in the generated text;
-they run real sweeps and check that every column written is in the CSV registry; and they
-build the site with ``mkdocs build --strict`` (broken links and references fail it)."""
+dataclasses on their own and check that every verb, option and key is in the generated text and
+that every key's field metadata says its unit; they run real sweeps and check that every column
+written is in the CSV registry (marl_ems.results.COLUMNS); and they build the site with
+``mkdocs build --strict`` (broken links and references fail it)."""
 
 from __future__ import annotations
 
@@ -22,16 +23,18 @@ from typing import Literal
 import pytest
 import yaml
 
-from marl_ems import reference as ref
+from marl_ems import results
 from marl_ems.cli import build_parser
-from marl_ems.config import ScenarioConfig, _rng, load_scenario
+from marl_ems.config import ScenarioConfig, _meta, load_scenario
 from marl_ems.trainers.config import TrainConfig
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "docs"))  # the generator lives beside docs/hooks.py
+import reference_gen as ref  # noqa: E402
 
 
 def leaf_keys(cls: type, prefix: str = "") -> list[str]:
-    """Dotted keys of a nested config dataclass, walked independently of marl_ems.reference."""
+    """Dotted keys of a nested config dataclass, walked independently of reference_gen."""
     hints = typing.get_type_hints(cls)
     out = []
     for f in dataclasses.fields(cls):
@@ -153,46 +156,73 @@ def test_every_training_key_is_in_the_training_reference():
             assert k in keys, (path.name, k)
 
 
-@pytest.mark.parametrize(
-    ("cls", "units"),
-    [(ScenarioConfig, ref.SCENARIO_UNITS), (TrainConfig, ref.TRAINING_UNITS)],
-    ids=["scenario", "training"],
-)
-def test_every_key_has_a_unit_entry_and_a_meaning(cls, units):
-    keys = leaf_keys(cls)
-    assert sorted(units) == sorted(keys)  # a unit (or "" for unitless) for each, none stale
-    assert set(ref.MEANING_NOTES) <= set(leaf_keys(ScenarioConfig)) | set(leaf_keys(TrainConfig))
-    for k in ref.config_keys(cls, units, ref.MEANING_NOTES):
-        assert k.meaning, f"{k.key} has neither a comment in the code nor a note"
+def leaf_fields(cls: type, prefix: str = "") -> dict[str, dataclasses.Field]:
+    """Dotted key -> its dataclass field, walked like ``leaf_keys``."""
+    hints = typing.get_type_hints(cls)
+    out: dict[str, dataclasses.Field] = {}
+    for f in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(hints[f.name]):
+            out |= leaf_fields(hints[f.name], f"{prefix}{f.name}.")
+        else:
+            out[f"{prefix}{f.name}"] = f
+    return out
+
+
+@pytest.mark.parametrize("cls", [ScenarioConfig, TrainConfig], ids=["scenario", "training"])
+def test_every_key_has_a_unit_and_a_meaning(cls):
+    fields = leaf_fields(cls)
+    assert sorted(fields) == sorted(leaf_keys(cls))
+    for key, f in fields.items():  # a unit (or "" for unitless) in each field's metadata
+        assert isinstance(f.metadata.get("unit"), str), f"{key} has no unit in its metadata"
+        assert f.metadata.get("meaning", "x"), f"{key} has an empty meaning note"
+    keys = list(ref.config_keys(cls))
+    assert [k.key for k in keys] == list(fields)
+    for k in keys:
+        assert k.unit == fields[k.key].metadata["unit"], k
+        assert k.meaning, f"{k.key} has neither a comment in the code nor a meaning note"
+        assert fields[k.key].metadata.get("meaning", "") in k.meaning, k
         assert "typing." not in k.type and "<class" not in k.type, k
-    for k in ref.config_keys(ScenarioConfig, ref.SCENARIO_UNITS):
-        if k.key.endswith(("approach_length", "_range", "min_gap")) or k.key.startswith("start."):
-            assert ref.SCENARIO_UNITS[k.key] == "m", k.key
+    if cls is ScenarioConfig:
+        for key, f in fields.items():
+            if key.endswith(("approach_length", "_range", "min_gap")) or key.startswith("start."):
+                assert f.metadata["unit"] == "m", key
+
+
+def test_every_section_has_an_intro():
+    for cls in (ScenarioConfig, TrainConfig):
+        for name, (_, doc) in ref.section_docs(cls).items():
+            assert doc, f"section {name} of {cls.__name__} has no docstring"
 
 
 @dataclass(frozen=True)
 class _Inner:
-    speed: float = field(default=2.5, metadata=_rng(0.0, 10.0, lo_open=True))  # m/s, cruise
+    """The inner part."""
+
+    speed: float = field(default=2.5, metadata=_meta("m/s", 0.0, 10.0, lo_open=True))  # m/s, cruise
     # how the thing is
     # named
-    label: Literal["x", "y"] = "x"
+    label: Literal["x", "y"] = field(default="x", metadata=_meta(""))
 
 
 @dataclass(frozen=True)
 class _Outer:
-    count: int = field(default=4, metadata=_rng(1, 8))  # parts
+    count: int = field(default=4, metadata=_meta("", 1, 8, meaning="at most 8"))  # parts
     inner: _Inner = field(default_factory=_Inner)
-    pairs: tuple[tuple[float, float], ...] = ()
-    start: float | tuple[float, float] = 1.5  # m upstream
-    weights: dict[str, str] = field(default_factory=lambda: {"a_": "a"})
+    pairs: tuple[tuple[float, float], ...] = field(
+        default=(), metadata=_meta("m", meaning="pairs of things")
+    )
+    start: float | tuple[float, float] = field(default=1.5, metadata=_meta("m"))  # m upstream
+    weights: dict[str, str] = field(default_factory=lambda: {"a_": "a"}, metadata=_meta(""))
 
 
-UNITS = {"count": "", "inner.speed": "m/s", "inner.label": "", "pairs": "m", "start": "m",
-         "weights": ""}  # fmt: skip
+@dataclass(frozen=True)
+class _NoUnit:
+    inner: _Inner = field(default_factory=_Inner)
+    speed: float = 1.0  # m/s
 
 
 def test_keys_markdown_of_a_small_dataclass():
-    md = ref.keys_markdown(_Outer, UNITS, {"pairs": "pairs of things", "count": "at most 8"})
+    md = ref.keys_markdown(_Outer)
     lines = md.splitlines()
     expected = [
         "## Top level",
@@ -202,6 +232,7 @@ def test_keys_markdown_of_a_small_dataclass():
         "| `start` | number or [low, high] | `1.5` |  | m | m upstream |",
         "| `weights` | mapping of string to string | `{a_: a}` |  |  |  |",
         "## `inner`",
+        "The inner part.",
         "| `inner.speed` | number | `2.5` | (0, 10] | m/s | cruise |",
         "| `inner.label` | one of x, y | `x` |  |  | how the thing is named |",
     ]
@@ -211,11 +242,9 @@ def test_keys_markdown_of_a_small_dataclass():
     assert pos == sorted(pos)
 
 
-def test_a_key_without_a_unit_entry_is_an_error():
-    units = dict(UNITS)
-    del units["inner.speed"]
-    with pytest.raises(KeyError, match="inner.speed"):
-        ref.keys_markdown(_Outer, units)
+def test_a_key_without_a_unit_is_an_error():
+    with pytest.raises(KeyError, match="speed has no unit"):
+        ref.keys_markdown(_NoUnit)
 
 
 def test_small_formatters():
@@ -244,17 +273,30 @@ def test_fill_placeholders():
 # --- CSV columns of real sweeps --------------------------------------------------------------
 
 
-def test_csv_column_spec_patterns():
-    assert ref.csv_column_spec("T_ev_2") == ref.CSV_COLUMNS["T_ev_{k}"]
-    assert ref.csv_column_spec("q_1") == ref.CSV_COLUMNS["q_{k}"]
-    assert ref.csv_column_spec("q") == ref.CSV_COLUMNS["q"]
-    assert ref.csv_column_spec("q_0") is None
-    assert ref.csv_column_spec("T_ev_x") is None
-    assert ref.csv_column_spec("nonsense") is None
-    for col, (unit, meaning) in ref.CSV_COLUMNS.items():
-        assert meaning, col
+def test_column_spec_patterns():
+    spec = results.column_spec
+    assert spec("T_ev_2") == results.COLUMNS["T_ev_{k}"]
+    assert spec("q_1") == results.COLUMNS["q_{k}"]
+    assert spec("q") == results.COLUMNS["q"]
+    assert spec("q_0") is None
+    assert spec("T_ev_x") is None
+    assert spec("nonsense") is None
+    for col, c in results.COLUMNS.items():
+        assert c.meaning, col
+        assert c.group in results.COLUMN_GROUPS, col
         if col.startswith("T_"):
-            assert unit == "s", col
+            assert c.unit == "s", col
+    # the writer's key and info columns are registered, under their groups
+    for col in results.KEY_COLUMNS:
+        assert results.COLUMNS[col].group == "key", col
+    assert results.COLUMNS["signal_controller"].group == "key"
+    for col in results.INFO_COLUMNS:
+        assert results.COLUMNS[col].group == "info", col
+    # a group's columns stand together, as the page lists them
+    groups = [c.group for c in results.COLUMNS.values()]
+    assert [g for i, g in enumerate(groups) if i == 0 or groups[i - 1] != g] == list(
+        results.COLUMN_GROUPS
+    )
 
 
 def header(path: Path) -> list[str]:
@@ -263,8 +305,8 @@ def header(path: Path) -> list[str]:
 
 
 def assert_registered(columns: list[str]) -> None:
-    missing = [c for c in columns if ref.csv_column_spec(c) is None]
-    assert not missing, f"columns of episodes.csv missing from reference.CSV_COLUMNS: {missing}"
+    missing = [c for c in columns if results.column_spec(c) is None]
+    assert not missing, f"columns of episodes.csv missing from results.COLUMNS: {missing}"
 
 
 def test_every_column_of_a_real_sweep_is_in_the_registry(tmp_path):
@@ -357,6 +399,8 @@ def test_the_site_builds_strictly_with_the_generated_pages(tmp_path):
         assert must in html, page
         assert "marl-ems-reference:" not in html, page  # every placeholder was filled
     assert not (site / "hooks.py").exists()
+    assert not (site / "reference_gen.py").exists()
+    assert not (site / "__pycache__").exists()
     # the Python API is one page per module, none of them a megabyte (issue 24)
     api_pages = sorted((site / "reference" / "api").rglob("*.html"))
     assert len(api_pages) > 20

@@ -595,12 +595,17 @@ def test_signal_agents_outputs_on_a_hand_built_snapshot():
     occ = (40.0, 20.0, 0.0, 0.0, 10.0, 5.0, 0.0, 30.0)
     ems = VehicleState(x=150.0, speed=10.0, lane=0, lane_id="left0A0_0")
     snap = Snapshot(1.0, {"ems": ems}, ("G",), (), (), 0, (), (), (), (LaneAreas(halting, occ),))
-    obs = sa.reset(geometry, ((2, 0.0),), snap, {"d": 60.0})  # corridor green since t0
+    from marl_ems.agents import Control, Episode
+
+    # corridor green since t0
+    ep = Episode(cfg=cfg, geometry=geometry, rng=np.random.default_rng(0), plan=None,
+                 info={"d": 60.0}, snapshot=snap, tls_start=((2, 0.0),))  # fmt: skip
+    obs = sa.reset(ep)
     want = sigk.signal_observation(2, 0.5, halting, occ, 150.0, 0, 4, 60.0, 24, 300.0, 2)
     np.testing.assert_allclose(obs["tls_0"], want, rtol=1e-6)
     rewards: dict[str, float] = {}
-    sa.after_step()
-    sa.outputs(snap, rewards)
+    sa.after_step(ep)
+    sa.outputs(ep, rewards)
     # 1.0 x 10 m/s - 0.1 x 15 halting - 0.1 x 9 halting on the cross street
     assert rewards["tls_0"] == pytest.approx(10.0 - 1.5 - 0.9)
     assert sa.sums(0) == {"cross_delay": 9 * 0.5, "cross_queue": 9, "queue": 15}
@@ -608,7 +613,7 @@ def test_signal_agents_outputs_on_a_hand_built_snapshot():
     assert info["phase"] == 2 and info["decides"] and info["d"] == 60.0
     assert sa.infos()["tls_0"] is info  # nothing changed: the same dict again
     with pytest.raises(ActionError, match="tls_0"):
-        sa.apply({"tls_0": 3}, snap, lambda k, p: None)  # a decision step: read and checked
+        sa.apply({"tls_0": 3}, ep, Control(lambda k, p: None))  # a decision step: read, checked
 
 
 def test_detector_layout_spreads_values_with_zeros_where_no_detector():

@@ -17,6 +17,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 
+from marl_ems.agents import ActionError, Control, Episode
 from marl_ems.config import ConfigError, ScenarioConfig
 from marl_ems.network import APPROACH_NAMES, CROSS_APPROACHES, SignalGeometry
 from marl_ems.start_state import EMS_ID
@@ -320,7 +321,9 @@ class SignalAgents:
     only snapshots and sets phases through the adapter's ``set_phase``; the env calls
     ``reset``, then each step ``apply`` (before SUMO's step), ``after_step`` and ``outputs``."""
 
-    def __init__(self, cfg: ScenarioConfig, error: type[Exception]) -> None:
+    name = "tls"
+
+    def __init__(self, cfg: ScenarioConfig, error: type[Exception] = ActionError) -> None:
         sig, dt, lanes = cfg.signals, cfg.sim.step_length, cfg.network.lanes
         self.cfg, self._error = cfg, error
         n = cfg.network.intersections if sig.agents else 0
@@ -344,11 +347,11 @@ class SignalAgents:
         self.timers: list[SignalTimer] = []
         self._stats: list[dict[str, int]] = []
 
-    def reset(self, geometry: Any, tls_start: Sequence[tuple[int, float]], snap: Any,
-              episode_info: dict[str, Any]) -> dict[str, np.ndarray]:  # fmt: skip
+    def reset(self, episode: Episode) -> dict[str, np.ndarray]:
         """Timers from where each plan stands at t0 (the reset's insertion step counted);
         returns the first observations."""
-        cfg = self.cfg
+        cfg, geometry, tls_start = self.cfg, episode.geometry, episode.tls_start
+        snap, episode_info = episode.snapshot, episode.info
         if not self.layouts:
             if len(geometry.signals) != len(self.agents):
                 raise ConfigError(f"{cfg.name}: the build has no signal detectors")
@@ -386,14 +389,16 @@ class SignalAgents:
         self._episode_info = episode_info
         # (agent, timer, layout, counts) per signal: what the per-step loops walk
         self._loop = tuple(zip(self.agents, self.timers, self.layouts, self._stats, strict=True))
-        self.obs = self.outputs(snap, None)
+        self.obs = self._outputs(snap, None)
         return self.obs
 
-    def apply(self, actions: dict[str, Any], prev: Any, set_phase: Any) -> None:
+    def apply(self, actions: dict[str, Any], episode: Episode, control: Control) -> None:
         """Before the SUMO step: each signal's action (read at its decision steps only) through
-        the safety rules; a phase change is set in SUMO now (``set_phase(k, phase)``). The EMS
-        vehicle's position is the last snapshot's ``prev`` (what the signal knew)."""
-        ems = prev.vehicles.get(EMS_ID)
+        the safety rules; a phase change is set in SUMO now (``control.set_phase(k, phase)``).
+        The EMS vehicle's position is the snapshot the agents acted on (what the signal
+        knew)."""
+        set_phase = control.set_phase
+        ems = episode.snapshot.vehicles.get(EMS_ID)
         ems_x = ems.x if ems is not None else None
         v2i, plan_green, error = self.cfg.signals.v2i_range, self._plan_green, self._error
         for k, (a, timer, lay, stats) in enumerate(self._loop):
@@ -428,11 +433,14 @@ class SignalAgents:
                 stats["forced_advances"] += 1
             set_phase(k, timer.phase)
 
-    def after_step(self) -> None:
+    def after_step(self, episode: Episode) -> None:
         for timer in self.timers:
             timer.elapsed += 1  # SignalTimer.after_step, inlined
 
-    def outputs(self, snap: Any, rewards: dict[str, float] | None) -> dict[str, np.ndarray]:
+    def outputs(self, episode: Episode, rewards: dict[str, float]) -> dict[str, np.ndarray]:
+        return self._outputs(episode.snapshot, rewards)
+
+    def _outputs(self, snap: Any, rewards: dict[str, float] | None) -> dict[str, np.ndarray]:
         """Each signal's observation (the env's MDP table) and, after a step (``rewards``
         given), its reward and the episode's sums of halting vehicles. One pass per signal
         over plain values, one array for all: this is the signal agents' per-step cost."""
@@ -485,7 +493,7 @@ class SignalAgents:
         self.obs = dict(zip(self.agents, arr, strict=True))
         return self.obs
 
-    def infos(self) -> dict[str, dict[str, Any]]:
+    def infos(self, episode: Episode | None = None) -> dict[str, dict[str, Any]]:
         """Each signal's infos: rebuilt only when its phase, ``decides`` or a count changes
         (one handed out is never changed afterwards, as the CAVs')."""
         out = {}
@@ -510,6 +518,10 @@ class SignalAgents:
         street's stopped delay (veh s)."""
         cross, queue = self._sums[k]
         return {"cross_delay": cross * self._dt, "cross_queue": cross, "queue": queue}
+
+    def final_infos(self) -> dict[str, dict[str, Any]]:
+        """Each signal's sums over the episode, added to its last infos."""
+        return {a: self.sums(k) for k, a in enumerate(self.agents)}
 
     def summary(self) -> dict[str, float]:
         """Every signal's counts and sums added up (the episode summary's signal keys)."""

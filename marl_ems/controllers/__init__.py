@@ -38,30 +38,10 @@ def load_controller_class(spec: str) -> type[Controller]:
     """The class a ``py:MODULE:CLASS`` or ``py:FILE.py:CLASS`` controller names (a Controller
     subclass whose constructor takes no argument); ValueError naming what is wrong. A file is
     loaded by its path, so that every worker process finds it wherever it runs."""
-    import importlib
-    import importlib.util
-    from pathlib import Path
+    from marl_ems.plugins import load_object
 
-    where, sep, cls_name = spec.removeprefix("py:").rpartition(":")
-    if not sep or not where or not cls_name:
-        raise ValueError(f"controller '{spec}': write py:MODULE:CLASS or py:FILE.py:CLASS")
-    try:
-        if where.endswith(".py"):
-            path = Path(where).resolve()
-            if not path.is_file():
-                raise ValueError(f"controller '{spec}': no file {where}")
-            mod_spec = importlib.util.spec_from_file_location(f"_marl_ems_user_{path.stem}", path)
-            assert mod_spec is not None and mod_spec.loader is not None
-            module = importlib.util.module_from_spec(mod_spec)
-            mod_spec.loader.exec_module(module)
-        else:
-            module = importlib.import_module(where)
-    except ValueError:
-        raise
-    except Exception as e:  # noqa: BLE001 - the user's module: any error of it is theirs
-        raise ValueError(f"controller '{spec}': importing {where} failed: "
-                         f"{type(e).__name__}: {e}") from None  # fmt: skip
-    cls = getattr(module, cls_name, None)
+    cls = load_object(spec, "controller")
+    where, _, cls_name = spec.removeprefix("py:").rpartition(":")
     if not (isinstance(cls, type) and issubclass(cls, Controller)):
         raise ValueError(f"controller '{spec}': {where} has no Controller subclass {cls_name}")
     return cls

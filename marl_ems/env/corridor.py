@@ -83,7 +83,8 @@ yellow or all-red, and of the phases that keep the state, greens at their minimu
 ## Rewards
 
 ``reward.kind`` chooses one of three (``marl_ems.rewards``; each is linear in its weights for
-a given trajectory, which is what ``marl-ems audit`` uses to score weights without training).
+a given trajectory, which is what ``marl-ems audit`` uses to score weights without training),
+or names one's own, ``py:MODULE:CLASS`` (the class interface: ``marl_ems.rewards``).
 
 **``paper``** (the default): the paper's Eq. 7 with p = p_cav - p_ev (m) and speeds in m/s:
 ``nu3 v_ev + nu4 v_cav`` if p > 0 (EMS vehicle ahead); ``nu1 v_ev + nu2 v_cav`` if p <= 0 and
@@ -165,6 +166,15 @@ veh steps) and ``cross_delay`` (the cross street's stopped delay, step length x
 the HCM's stopped-delay threshold). The episode summary adds every signal's counts and sums up
 under the same keys. Infos are reused between changes like the CAVs' (treat them read-only).
 
+## Agent kinds of one's own (``agents.kinds``)
+
+The CAV slots and the signal agents are two agent kinds of one protocol (``marl_ems.agents``:
+spaces, then per step ``apply``, ``after_step``, ``outputs``, ``infos``); a scenario adds its own
+with ``agents.kinds: [py:MODULE:CLASS]``. Their agents follow the CAVs' and the signals', with
+their kind's spaces, observations, rewards and infos (which must hold ``active``); one shared
+policy per kind in training. Likewise ``agents.observation: py:MODULE:FUNC`` replaces the CAV
+observation above (its own features and bounds; SPaT, t_elapsed and the slot one-hot follow it).
+
 ## Starting state
 
 ``reset(seed=s, options={"x_a": .., "d": ..})`` places the start state described above; without
@@ -199,54 +209,29 @@ summary's throughput can use them, so ``snapshot.crossings`` is partial);
 
 * v0: initial release; signal agents (``signals.agents``) and SPaT (``agents.spat``) added,
   both off by default (every earlier scenario steps exactly as before); reward kinds
-  ``fork`` and ``travel_time`` and ``agents.elapsed`` added, off by default (likewise).
+  ``fork`` and ``travel_time`` and ``agents.elapsed`` added, off by default (likewise);
+  agent kinds, observations and rewards of one's own (``agents.kinds``, ``agents.observation``,
+  ``reward.kind: py:...``), none by default (likewise).
 """
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import gymnasium
 import numpy as np
 from pettingzoo import ParallelEnv
 
+from marl_ems.agents import ActionError, AgentKind, Control, Episode, load_kind_class
 from marl_ems.agents import signal as sigk
+from marl_ems.agents.cav import CavAgents
+from marl_ems.agents.signal import SignalAgents
 from marl_ems.config import ConfigError, ScenarioConfig, load_scenario
 from marl_ems.network import ScenarioFiles, build_scenario
-from marl_ems.observations import (
-    ZERO_OBS,
-    elapsed_feature,
-    make_observer,
-    observation_bounds,
-    observation_features,
-    spat_features,
-)
-from marl_ems.rewards import STOOD_SPEED, cav_reward, fork_reward, travel_time_reward
 from marl_ems.sim import Snapshot, SumoSimulation
-from marl_ems.start_state import EMS_ID, StartPlan, cav_id, plan_start
+from marl_ems.start_state import EMS_ID, StartPlan, plan_start
 
 __all__ = ["ActionError", "EmsCorridorEnv", "env", "parallel_env"]
-
-
-class ActionError(ValueError):
-    """An action the env cannot apply (not finite, wrong shape, not a number, unknown agent)."""
-
-
-def _action_value(agent: str, act: Any, space: str = "Box(-1, 1, (1,))") -> float:
-    """The float in one agent's action, or ActionError naming the agent and the value (the
-    slow path of step(): anything but a float array of shape (1,))."""
-    try:
-        arr = np.asarray(act)
-    except Exception as e:  # noqa: BLE001 - e.g. ragged lists
-        raise ActionError(f"action for {agent}: {act!r} is not a number ({e})") from None
-    if arr.dtype.kind not in "fiu" or arr.dtype == np.bool_:
-        raise ActionError(f"action for {agent}: {act!r} is not a number (dtype {arr.dtype})")
-    if arr.shape not in ((), (1,)):
-        raise ActionError(
-            f"action for {agent}: {act!r} has shape {arr.shape}; the action space is {space}"
-        )
-    return float(arr.reshape(-1)[0])
 
 
 # pettingzoo.test.parallel_api_test probes reset() with options={"options": 1}; any other
@@ -314,51 +299,10 @@ class EmsCorridorEnv(ParallelEnv):
         self.record = record
         self.record_corridor = record_corridor
         self._sumo_args = tuple(sumo_args)
-        n = self.cfg.agents.num_cavs
-        self.cav_agents = [cav_id(i) for i in range(n)]
-        # the signal agents' kind (marl_ems.agents.signal): none unless signals.agents
-        self._signals = sigk.SignalAgents(self.cfg, ActionError)
-        self.tls_agents = self._signals.agents
-        self._n_tls = len(self.tls_agents)
-        self.possible_agents = self.cav_agents + self.tls_agents
-        self.agents = self.possible_agents[:]
-        self._observe_vid = make_observer(self.cfg)
-        self.observation_features = observation_features(self.cfg)
-        low, high = observation_bounds(self.cfg)
-        self._obs_space = gymnasium.spaces.Box(low, high, dtype=np.float32)
-        self._zero_obs = ZERO_OBS
-        self._onehot: dict[str, np.ndarray] | None = None
-        if self.cfg.agents.slot_indicator:
-            # one-hot slot features after the paper's ten (zero, like the rest, while inactive)
-            eye = np.eye(n, dtype=np.float32)
-            self._onehot = {a: eye[i] for i, a in enumerate(self.cav_agents)}
-        if len(low) != len(ZERO_OBS):  # SPaT, t_elapsed or one-hot features: zero them too
-            self._zero_obs = np.zeros(len(low), dtype=np.float32)
-            self._zero_obs.flags.writeable = False
+        self._compose_kinds()
         # Constants the per-step path reads, bound once.
-        self._max_accel = self.cfg.agents.max_accel
-        self._nu = self.cfg.reward
-        self._zero_after_exit = self.cfg.reward.after_exit == "zero"
-        self._v_free = self.cfg.network.speed_limit
         self._end_on_clear = self.cfg.sim.end_on_clear
         self._horizon = self.cfg.sim.horizon
-        self._hold_go = self.cfg.agents.action == "hold_go"
-        self._act_space = (gymnasium.spaces.Discrete(2) if self._hold_go else
-                           gymnasium.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32))  # fmt: skip
-        self._agent_set = frozenset(self.possible_agents)
-        self.observation_spaces = dict.fromkeys(self.cav_agents, self._obs_space)
-        self.action_spaces = dict.fromkeys(self.cav_agents, self._act_space)
-        self._spat = self.cfg.agents.spat
-        self._elapsed = self.cfg.agents.elapsed
-        self._reward_kind = self.cfg.reward.kind
-        self._dt = self.cfg.sim.step_length
-        self._tls_set = frozenset(self.tls_agents)
-        self._tls_obs_space = self._signals.observation_space
-        self._tls_act_space = self._signals.action_space
-        self.signal_observation_features = self._signals.observation_features
-        for a in self.tls_agents:
-            self.observation_spaces[a] = self._tls_obs_space
-            self.action_spaces[a] = self._tls_act_space
         # SUMO starts at the first reset, never here: SuperSuit builds an env in the parent
         # process just to read its spaces.
         self._files: ScenarioFiles | None = None
@@ -366,22 +310,43 @@ class EmsCorridorEnv(ParallelEnv):
         self._rng: np.random.Generator | None = None
         self._snapshot: Snapshot | None = None
         self._plan: StartPlan | None = None
-        self._steps = 0
-        self._collisions = 0
+        self._episode: Episode | None = None
         self._sumo_seed = -1
         self.episode_snapshots: list[Snapshot] = []
         self._penetration = self.cfg.agents.placement == "penetration"
         self._x_a_slots = _start_candidates(self.cfg, "x_a")
         self._d_slots = _start_candidates(self.cfg, "d")
 
+    def _compose_kinds(self) -> None:
+        """The agent kinds of this scenario (marl_ems.agents): the CAV slots, the signal agents
+        with signals.agents, then agents.kinds' own; their agents, in that order, are the
+        env's, each with its kind's spaces."""
+        self._cavs = CavAgents(self.cfg)
+        self._signals = SignalAgents(self.cfg) if self.cfg.signals.agents else None
+        extras = [load_kind_class(name)(self.cfg) for name in self.cfg.agents.kinds]
+        self._kinds: list[AgentKind] = [self._cavs, *([self._signals] if self._signals else []),
+                                        *extras]  # fmt: skip
+        self.cav_agents = self._cavs.agents
+        self.tls_agents = self._signals.agents if self._signals else []
+        self.possible_agents = [a for k in self._kinds for a in k.agents]
+        self.agents = self.possible_agents[:]
+        self._agent_set = frozenset(self.possible_agents)
+        self.observation_features = self._cavs.observation_features
+        self.signal_observation_features = (
+            self._signals.observation_features if self._signals else ()
+        )
+        self.kind_observation_features = {k.name: k.observation_features for k in self._kinds}
+        self.observation_spaces = {a: k.observation_space for k in self._kinds for a in k.agents}
+        self.action_spaces = {a: k.action_space for k in self._kinds for a in k.agents}
+        self._reward = self._cavs.reward
+
     # --- PettingZoo API ---------------------------------------------------------------------
     def observation_space(self, agent: str) -> gymnasium.spaces.Space:
-        return self._tls_obs_space if agent in self._tls_set else self._obs_space
+        return self.observation_spaces[agent]
 
     def action_space(self, agent: str) -> gymnasium.spaces.Space:
-        return self._tls_act_space if agent in self._tls_set else self._act_space
+        return self.action_spaces[agent]
 
-    # --- the signal agents (tls_*) ----------------------------------------------------------
     @property
     def files(self) -> ScenarioFiles:
         if self._files is None:
@@ -397,7 +362,7 @@ class EmsCorridorEnv(ParallelEnv):
     def signal_layouts(self) -> tuple[sigk.SignalLayout, ...]:
         """The signals' layouts (for signal controllers' EpisodeContext); empty before the
         first reset or without signal agents."""
-        return self._signals.layouts
+        return self._signals.layouts if self._signals else ()
 
     @property
     def snapshot(self) -> Snapshot | None:
@@ -413,9 +378,29 @@ class EmsCorridorEnv(ParallelEnv):
         """The explicit --seed of the current episode's SUMO run."""
         return self._sumo_seed
 
+    # --- reset ------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
         if seed is not None or self._rng is None:
             self._rng = np.random.default_rng(seed)
+        x_a, d = self._start_setting(options)
+        self._sumo_seed = int((options or {}).get("sumo_seed", self._rng.integers(0, 2**31 - 1)))
+        self._plan = plan_start(self.cfg, x_a, d, self._rng)
+        self._start_simulation()
+        self.agents = self.possible_agents[:]
+        # An explicit seed always restarts SUMO (the episode repeats from the seed alone).
+        self._snapshot = self._sim.reset(self._sumo_seed, self._plan, restart=seed is not None)
+        if not self._sim.last_reset_seeded:  # sim.fast_reset: SUMO did not restart
+            self._sumo_seed = -1
+        ep = self._episode = self._new_episode()
+        self._control = Control(self._sim.set_phase)
+        self._reset_logs()
+        # last kind first: the CAVs' SPaT features read the signal agents' timers
+        first = {kind.name: kind.reset(ep) for kind in reversed(self._kinds)}
+        obs = {a: o for kind in self._kinds for a, o in first[kind.name].items()}
+        return obs, self._infos(ep)
+
+    def _start_setting(self, options: dict[str, Any] | None) -> tuple[float, float]:
+        """(x_a, d) of the episode: the options', else drawn from the start slots."""
         options = dict(options or {})
         unknown = set(options) - {"x_a", "d", "sumo_seed"} - _PROBE_OPTIONS
         if unknown:
@@ -424,8 +409,10 @@ class EmsCorridorEnv(ParallelEnv):
             )
         x_a = float(options["x_a"]) if "x_a" in options else self._sample(self._x_a_slots)
         d = float(options["d"]) if "d" in options else self._sample(self._d_slots)
-        self._sumo_seed = int(options.get("sumo_seed", self._rng.integers(0, 2**31 - 1)))
-        self._plan = plan_start(self.cfg, x_a, d, self._rng)
+        return x_a, d
+
+    def _start_simulation(self) -> None:
+        """The adapter (started at the first reset) and what it reads this episode."""
         if self._sim is None:
             g = self.files.geometry
             self._exit_x = g.lane_x0[f"{g.last_exit_edge}_0"]
@@ -438,29 +425,25 @@ class EmsCorridorEnv(ParallelEnv):
                 extra_args=self._sumo_args,
             )
         self._sim.record_corridor = self.record_corridor
-        self._sim.count_humans = self._reward_kind == "travel_time" and self.cfg.reward.w_humans > 0
+        self._sim.count_humans = getattr(self._reward, "counts_humans", False)
         self._sim.read_events = self.record or self._penetration
-        self.agents = self.possible_agents[:]
-        self._steps = 0
-        self._collisions = 0
-        self._x_a_of = dict(zip(self.cav_agents, self._plan.x_a, strict=True))
-        # (slot, SUMO id) of every slot that holds a vehicle, in slot order; slots fill from
-        # cav_0 up and are never reused. CAVs standing at t0 have SUMO ids equal to their agent
-        # ids; inflow CAVs keep theirs ("inflow.N"). The per-step loops visit these, not all
-        # slots (most of 64 penetration slots are empty or done).
-        self._assigned: list[tuple[str, str]] = [
-            (a, a) for a, x in self._x_a_of.items() if not math.isnan(x)
-        ]
-        self._next_slot = len(self._assigned)
-        self._overflow = self._plan.overflow
-        # Infos are rebuilt only when a fact in them changes (see _infos).
-        self._info_key: tuple | None = None
-        self._info_cache: dict[str, dict[str, Any]] = {}
-        # An explicit seed always restarts SUMO (the episode repeats from the seed alone).
-        self._snapshot = self._sim.reset(self._sumo_seed, self._plan, restart=seed is not None)
-        if not self._sim.last_reset_seeded:  # sim.fast_reset: SUMO did not restart
-            self._sumo_seed = -1
-        self._episode_info = {"d": self._plan.d, "sumo_seed": self._sumo_seed}  # in every info
+
+    def _new_episode(self) -> Episode:
+        """The episode's facts the kinds read, at t0."""
+        sim = self._sim
+        return Episode(
+            cfg=self.cfg, geometry=self.files.geometry, rng=self._rng, plan=self._plan,
+            info={"d": self._plan.d, "sumo_seed": self._sumo_seed},  # in every info
+            snapshot=self._snapshot, tls_start=sim.tls_start,
+            # not yet past the last intersection (the CAV kind adds its vehicles)
+            pending=[EMS_ID], tracked_complete=sim.tracked_complete, promote=sim.promote,
+            switch_times=self._signals.switch_times if self._signals else None,
+        )  # fmt: skip
+
+    def _reset_logs(self) -> None:
+        """The episode's light log, kept in every episode for the end-of-episode summary
+        (training logs): passage times and stop-line crossings are rare events, signals one
+        char a step."""
         # Stop-line crossings: a record (metrics) needs every intersection's; otherwise only the
         # episode summary's throughput reads them, at the last intersection, up to the end of
         # the green in which the EMS vehicle crossed it (no later crossing can count).
@@ -469,85 +452,73 @@ class EmsCorridorEnv(ParallelEnv):
         self._watch_green = not self.record
         self._sim.read_crossings_at(None if self.record else (self._last_k,))
         self.episode_snapshots = [self._snapshot] if self.record else []
-        # A light log kept in every episode for the end-of-episode summary (training logs):
-        # passage times and stop-line crossings are rare events, signals one char a step.
-        self._t_pass: dict[str, float] = {}
-        # not yet past the last intersection
-        self._pending = [EMS_ID, *(v for _, v in self._assigned)]
         self._log_signals: list[tuple[str, ...]] = [self._snapshot.signals]
-        # reward.kind fork: the vehicles that have stood still once, and the EMS start lane
-        first = self._snapshot.vehicles
-        self._stood = {v for v, st in first.items() if st.speed < STOOD_SPEED}
-        self._ev_start_lane = first[EMS_ID].lane if EMS_ID in first else 0
         self._log_crossings: list[tuple[int, int, str, float]] = []
-        if self._n_tls:
-            self._signals.reset(self.files.geometry, self._sim.tls_start, self._snapshot,
-                                self._episode_info)  # fmt: skip
-        return self._observations(self._snapshot), self._infos(self._snapshot)
-
-    def _observations(self, snap: Snapshot) -> dict[str, np.ndarray]:
-        # Slots without a vehicle in the network (none yet, left, or entering next step) share
-        # the read-only zero observation; the others get theirs (and their one-hot, if set).
-        obs = dict.fromkeys(self.cav_agents, self._zero_obs)
-        observe, onehot, vehicles = self._observe_vid, self._onehot, snap.vehicles
-        spat = self._spat
-        if spat:
-            stop_lines = tuple(it.stop_line_x for it in self.files.geometry.intersections)
-            switch_at = self._signals.switch_times(snap.time) if self._n_tls else snap.signal_switch
-        elapsed = (elapsed_feature(snap.time),) if self._elapsed else ()
-        for a, vid in self._assigned:
-            if vid in vehicles:
-                o = observe(snap, vid)
-                if spat:
-                    extra = spat_features(vehicles[vid].x, stop_lines, snap.signals, switch_at,
-                                          snap.time)  # fmt: skip
-                    o = np.concatenate((o, np.array(extra + elapsed, dtype=np.float32)))
-                elif elapsed:
-                    o = np.concatenate((o, np.array(elapsed, dtype=np.float32)))
-                obs[a] = o if onehot is None else np.concatenate((o, onehot[a]))
-        if self._n_tls:
-            obs.update(self._signals.obs)
-        return obs
-
-    def _assign_inflow_cavs(self, snap: Snapshot) -> None:
-        """Penetration mode: each vehicle entering with the inflow is a CAV with probability p
-        (drawn in SUMO's departure order, so seeded runs repeat); it takes the next unused
-        slot, or drives as a human when none is left."""
-        p = self.cfg.agents.penetration
-        for vid in snap.departed:
-            if not vid.startswith("inflow") or self._rng.random() >= p:
-                continue
-            if self._next_slot >= len(self.cav_agents):
-                self._overflow += 1
-                continue
-            agent = self.cav_agents[self._next_slot]
-            self._next_slot += 1
-            self._assigned.append((agent, vid))
-            self._pending.append(vid)
-            self._sim.promote(vid)
 
     def _sample(self, candidates: list[float]) -> float:
         if len(candidates) == 1:
             return candidates[0]
         return candidates[int(self._rng.integers(len(candidates)))]
 
+    # --- step -------------------------------------------------------------------------------
     def step(self, actions: dict[str, Any]):
+        ep = self._check_step(actions)
+        control = self._control
+        for kind in self._kinds:  # before SUMO's step, on the snapshot the agents saw
+            kind.apply(actions, ep, control)
+        snap = self._sim.step(control.accel)
+        self._snapshot = ep.snapshot = snap
+        ep.steps += 1
+        self._log_step(snap)
+        for kind in self._kinds:
+            kind.after_step(ep)
+        ep.pending_before = ep.pending[:] if self._reward.needs_pending_before else None
+        if ep.pending:
+            self._mark_passed(ep)
+        agents = self.agents
+        # Empty slots: reward 0; a CAV that has left earns by reward.after_exit.
+        rewards = dict.fromkeys(agents, 0.0)
+        obs: dict[str, np.ndarray] = {}
+        for kind in self._kinds:
+            obs.update(kind.outputs(ep, rewards))
+        cleared = self._end_on_clear and not ep.pending
+        truncated = ep.steps >= self._horizon and not cleared
+        terminations = dict.fromkeys(agents, cleared)
+        truncations = dict.fromkeys(agents, truncated)
+        ep.tracked_complete = self._sim.tracked_complete  # a CAV taken from the inflow ends it
+        infos = self._infos(ep)
+        if cleared or truncated:
+            infos = self._end_episode(infos)
+        return obs, rewards, terminations, truncations, infos
+
+    def _check_step(self, actions: Any) -> Episode:
+        """The running episode; RuntimeError before reset() or after close(), ActionError for
+        a non-dict or an unknown agent (each kind checks its agents' actions)."""
         if self._sim is None:
             raise RuntimeError(
                 "step() on a closed env (or before reset()): call reset() to start SUMO"
             )
         if self._snapshot is None or not self.agents:
             raise RuntimeError("call reset() before step() (the episode has ended)")
-        accel = self._accelerations(actions)
-        if self._n_tls:
-            self._signals.apply(actions, self._snapshot, self._sim.set_phase)
-        snap = self._sim.step(accel)
-        if self._n_tls:
-            self._signals.after_step()
-        self._snapshot = snap
-        self._steps += 1
+        if not isinstance(actions, dict):
+            raise ActionError(
+                f"actions must be a dict of agent name -> action, got {type(actions).__name__} "
+                f"{actions!r:.80}"
+            )
+        if not self._agent_set.issuperset(actions):
+            unknown = sorted(map(str, set(actions) - self._agent_set))
+            raise ActionError(
+                f"actions for unknown agent(s) {unknown}: this env's agents are "
+                f"{self.possible_agents[0]}..{self.possible_agents[-1]}"
+            )
+        return self._episode
+
+    def _log_step(self, snap: Snapshot) -> None:
+        """The step's collisions, record and log (signals, crossings), and the end of the
+        green after which the summary's crossings are known."""
+        ep = self._episode
         if snap.collisions:
-            self._collisions += len(snap.collisions)
+            ep.collisions += len(snap.collisions)
         if self.record:
             self.episode_snapshots.append(snap)
         self._log_signals.append(snap.signals)
@@ -565,121 +536,27 @@ class EmsCorridorEnv(ParallelEnv):
         ):
             self._sim.read_crossings_at(())  # that green has ended: the summary has its data
             self._watch_green = False
-        if self._penetration and snap.departed:
-            self._assign_inflow_cavs(snap)
-        pending_before = self._pending[:] if self._reward_kind == "travel_time" else None
-        if self._pending:
-            self._mark_passed(snap)
-        agents = self.agents
-        # Empty slots: reward 0; a CAV that has left earns by reward.after_exit.
-        rewards = dict.fromkeys(agents, 0.0)
-        if self._n_tls:
-            self._signals.outputs(snap, rewards)
-        obs = self._observations(snap)
-        self._cav_rewards(snap, rewards, pending_before)
-        cleared = self._end_on_clear and not self._pending
-        truncated = self._steps >= self._horizon and not cleared
-        terminations = dict.fromkeys(agents, cleared)
-        truncations = dict.fromkeys(agents, truncated)
-        infos = self._infos(snap)
-        if cleared or truncated:
-            self.agents = []
-            summary = self.episode_summary()
-            # copies: the cached per-agent dicts were handed out in earlier steps
-            infos = {a: {**info, "episode_summary": summary} for a, info in infos.items()}
-            for k, a in enumerate(self.tls_agents):
-                infos[a].update(self._signals.sums(k))
-        return obs, rewards, terminations, truncations, infos
 
-    def _accelerations(self, actions: Any) -> dict[str, float | None]:
-        """SUMO id -> acceleration (m/s^2; None: SUMO's model) of every slot holding a vehicle;
-        ActionError for a non-dict, an unknown agent or an unusable action."""
-        if not isinstance(actions, dict):
-            raise ActionError(
-                f"actions must be a dict of agent name -> action, got {type(actions).__name__} "
-                f"{actions!r:.80}"
-            )
-        if not self._agent_set.issuperset(actions):
-            unknown = sorted(map(str, set(actions) - self._agent_set))
-            raise ActionError(
-                f"actions for unknown agent(s) {unknown}: this env's agents are "
-                f"{self.possible_agents[0]}..{self.possible_agents[-1]}"
-            )
-        # Hot path (the env's cost next to SUMO's step): constants bound at construction,
-        # plain-float clipping, loops over the slots that hold a vehicle only.
-        if self._hold_go:
-            return self._hold_go_accelerations(actions)
-        limit = self._max_accel
-        accel: dict[str, float | None] = {}
-        isfinite, ndarray = math.isfinite, np.ndarray
-        for a, vid in self._assigned:
-            act = actions.get(a)
-            if act is None:
-                accel[vid] = None
-                continue
-            if type(act) is ndarray and act.shape == (1,) and act.dtype.kind == "f":
-                u = float(act[0])  # the common case: a policy's float row
-            else:
-                u = _action_value(a, act)
-            if not isfinite(u):
-                raise ActionError(f"action for {a}: {act!r} is not finite")
-            accel[vid] = (1.0 if u > 1.0 else (u if u >= -1.0 else -1.0)) * limit
-        return accel
-
-    def _hold_go_accelerations(self, actions: dict) -> dict[str, float | None]:
-        """agents.action hold_go: 1 brakes at max_accel, 0 (or None) leaves the step to IDM."""
-        accel: dict[str, float | None] = {}
-        for a, vid in self._assigned:
-            act = actions.get(a)
-            u = None if act is None else _action_value(a, act, "Discrete(2)")
-            if u is not None and u not in (0.0, 1.0):
-                raise ActionError(f"action for {a}: {act!r} is not 0 (go) or 1 (hold)")
-            accel[vid] = -self._max_accel if u == 1.0 else None
-        return accel
-
-    def _mark_passed(self, snap: Snapshot) -> None:
+    def _mark_passed(self, ep: Episode) -> None:
         """Record the passing time of every pending vehicle that is gone from the network
         (only possible past the last signal) or on its exit road."""
-        vehicles, exit_x = snap.vehicles, self._exit_x
-        passed = [v for v in self._pending if (st := vehicles.get(v)) is None or st.x <= exit_x]
+        vehicles, exit_x, snap = ep.snapshot.vehicles, self._exit_x, ep.snapshot
+        passed = [v for v in ep.pending if (st := vehicles.get(v)) is None or st.x <= exit_x]
         for vid in passed:
-            self._t_pass[vid] = snap.time
-            self._pending.remove(vid)
+            ep.passed[vid] = snap.time
+            ep.pending.remove(vid)
 
-    def _cav_rewards(self, snap: Snapshot, rewards: dict[str, float],
-                     pending_before: list[str] | None) -> None:  # fmt: skip
-        """Each CAV slot's reward by reward.kind (``pending_before``: the vehicles not yet
-        past the last signal at the step's start, for travel_time)."""
-        nu, vehicles = self._nu, snap.vehicles
-        if self._reward_kind == "paper":
-            v_free, skip_absent = self._v_free, self._zero_after_exit
-            for a, vid in self._assigned:
-                if not (skip_absent and vid not in vehicles):
-                    rewards[a] = cav_reward(snap, vid, nu, v_free)
-        elif self._reward_kind == "fork":
-            self._fork_rewards(snap, rewards)
-        else:
-            assert pending_before is not None
-            ems_in, humans = EMS_ID in pending_before, snap.corridor_humans
-            for a, vid in self._assigned:
-                rewards[a] = travel_time_reward(ems_in, vid in pending_before, humans,
-                                                self._dt, nu)  # fmt: skip
-
-    def _fork_rewards(self, snap: Snapshot, rewards: dict[str, float]) -> None:
-        """reward.kind fork: the authors' code reward per CAV (marl_ems.rewards.fork_reward)."""
-        vehicles, stood = snap.vehicles, self._stood
-        for vid, st in vehicles.items():  # tracked vehicles only: EMS and CAVs
-            if vid not in stood and st.speed < STOOD_SPEED:
-                stood.add(vid)
-        ems = vehicles.get(EMS_ID)
-        for a, vid in self._assigned:
-            me = vehicles.get(vid)
-            if me is None or ems is None:
-                rewards[a] = 0.0
-                continue
-            rewards[a] = fork_reward(me.speed, me.x, ems.speed, ems.x, ems.lane,
-                                     self._ev_start_lane, EMS_ID in stood and vid in stood,
-                                     self._nu, self._v_free)  # fmt: skip
+    def _end_episode(self, infos: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+        """The last step's infos: every agent's with the episode summary, each kind's own
+        additions (the signals' sums) after it."""
+        self.agents = []
+        summary = self.episode_summary()
+        # copies: the cached per-agent dicts were handed out in earlier steps
+        infos = {a: {**info, "episode_summary": summary} for a, info in infos.items()}
+        for kind in self._kinds:
+            for a, extra in kind.final_infos().items():
+                infos[a].update(extra)
+        return infos
 
     def episode_summary(self) -> dict[str, float]:
         """Facts of the episode so far: T_ev and T_cav (s since t0, step resolution; nan if
@@ -687,7 +564,7 @@ class EmsCorridorEnv(ParallelEnv):
         from marl_ems.metrics import throughput
         from marl_ems.records import EpisodeRecord
 
-        g = self.files.geometry
+        g, ep = self.files.geometry, self._episode
         dt = self.cfg.sim.step_length
         rec = EpisodeRecord(
             step_length=self.cfg.sim.step_length,
@@ -700,65 +577,25 @@ class EmsCorridorEnv(ParallelEnv):
         q, _ = throughput(rec, len(g.intersections) - 1)
         nan = float("nan")
         out = {
-            "T_ev": self._t_pass.get(EMS_ID, nan),
-            # cav_0's vehicle: the first assigned slot, if any (slots fill from cav_0 up)
-            "T_cav": self._t_pass.get(self._assigned[0][1] if self._assigned else "", nan),
+            "T_ev": ep.passed.get(EMS_ID, nan),
+            "T_cav": ep.passed.get(self._cavs.first_vehicle(), nan),
             "q": q,
-            "collisions": self._collisions,
-            "steps": self._steps,
+            "collisions": ep.collisions,
+            "steps": ep.steps,
         }
-        if self._n_tls:  # every signal's counts and sums added up
-            out.update(self._signals.summary())
+        for kind in self._kinds:  # the signals' counts and sums added up; others' own keys
+            out.update(kind.summary())
         return out
 
-    def _infos(self, snap: Snapshot) -> dict[str, dict[str, Any]]:
-        # Infos change only when a tracked vehicle appears or leaves, the EMS vehicle passes,
-        # a collision happens or a slot fills. Between such events the dicts of the last change
-        # are handed out again; they are never mutated once returned (a change builds new
-        # ones), so a caller keeping them still sees that step's facts.
-        if self._n_tls:  # signal infos change every step (their sums do)
-            return {**self._cav_infos(snap), **self._signals.infos()}
-        return self._cav_infos(snap)
-
-    def _cav_infos(self, snap: Snapshot) -> dict[str, dict[str, Any]]:
-        present = snap.vehicles
-        # Which tracked vehicles are present: their count says it while the set can only
-        # shrink (every CAV there from t0), else the ids themselves.
-        who = len(present) if self._sim.tracked_complete else tuple(present)
-        shared_key = (EMS_ID in self._t_pass, self._collisions, self._overflow)
-        key = (who, shared_key, self._next_slot)
-        if key == self._info_key:
-            return self._info_cache
-        if self._info_key is None or shared_key != self._info_key[1]:
-            self._info_cache = self._build_infos(present, shared_key[0])
-        else:
-            # Only which vehicles are present (or a slot's vehicle) changed: a new outer dict
-            # with new dicts for the slots that changed; the others' dicts are the same objects.
-            infos = dict(self._info_cache)
-            for a, vid in self._assigned:
-                old = infos[a]
-                if old["active"] is not (vid in present) or old["sumo_id"] != vid:
-                    infos[a] = self._slot_info(a, vid, present)
-            self._info_cache = infos
-        self._info_key = key
-        return self._info_cache
-
-    def _build_infos(self, present, passed: bool) -> dict[str, dict[str, Any]]:
-        shared = {**self._episode_info, "ems_passed": passed, "collisions": self._collisions}
-        if self._penetration:
-            shared["cav_overflow"] = self._overflow
-        self._info_shared = shared
-        unused = {"active": False, "x_a": math.nan, "sumo_id": None, **shared}
-        # slots no CAV has taken yet share one dict (most of 64 slots)
-        infos: dict[str, dict[str, Any]] = dict.fromkeys(self.cav_agents, unused)
-        for a, vid in self._assigned:
-            infos[a] = self._slot_info(a, vid, present)
-        return infos
-
-    def _slot_info(self, agent: str, vid: str, present) -> dict[str, Any]:
-        # a slot holding a vehicle: its own facts, then the episode's (self._info_shared)
-        return {"active": vid in present, "x_a": self._x_a_of[agent], "sumo_id": vid,
-                **self._info_shared}  # fmt: skip
+    def _infos(self, ep: Episode) -> dict[str, dict[str, Any]]:
+        # The CAVs' infos change only when one of their facts does (marl_ems.agents.cav);
+        # signal infos every step (their sums do).
+        if len(self._kinds) == 1:
+            return self._cavs.infos(ep)
+        out: dict[str, dict[str, Any]] = {}
+        for kind in self._kinds:
+            out.update(kind.infos(ep))
+        return out
 
     def render(self) -> None:
         """With render_mode="human" the sumo-gui window shows the simulation as it steps."""

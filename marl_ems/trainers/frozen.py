@@ -1,6 +1,7 @@
 """Agent kinds held fixed during training: a kind's agents driven by a controller inside the env.
 
-``TrainConfig.frozen`` maps a kind (``cav``, ``tls``) to a controller name: a scripted one
+``TrainConfig.frozen`` maps a kind (``cav``, ``tls``, or a registered kind of marl_ems.agents) to
+a controller name: a scripted one
 (``idle``, ``shockwave`` for CAVs; ``fixed``, ``preempt``, ``max_pressure`` for signals) or a
 bundle ``rl:PATH``. The learner then sees only the other kinds' agents; the frozen ones act by
 their controller every step, exactly as in ``marl-ems evaluate``. This is how one kind learns
@@ -12,19 +13,17 @@ from __future__ import annotations
 
 from typing import Any
 
+from marl_ems.agents import HOLD_GO_ACTION, KINDS, load_scenario_kinds
+from marl_ems.agents import spec as kind_spec
 from marl_ems.config import ConfigError
 from marl_ems.resources import resolve_policy
 
-KINDS = {"cav": "cav_", "tls": "tls_"}  # kind -> agent-name prefix
+__all__ = ["HOLD_GO_ACTION", "FrozenKinds", "bundle_layout", "check_frozen", "make_training_env"]
 
 
 def check_frozen(frozen: dict[str, str], source: str = "frozen") -> dict[str, str]:
-    """The mapping, checked: known kinds, controller names of that kind (bundles must exist)."""
-
-    from marl_ems.controllers import SIMULATED
-    from marl_ems.controllers.signals import SIGNAL_CONTROLLERS
-
-    known = {"cav": SIMULATED, "tls": SIGNAL_CONTROLLERS}
+    """The mapping, checked: known kinds (marl_ems.agents.KINDS), controller names of that
+    kind (bundles must exist)."""
     for kind, name in frozen.items():
         if kind not in KINDS:
             raise ConfigError(f"{source}: unknown agent kind '{kind}'; kinds: {sorted(KINDS)}")
@@ -40,18 +39,18 @@ def check_frozen(frozen: dict[str, str], source: str = "frozen") -> dict[str, st
                 make_controller(name)
             except ValueError as e:
                 raise ConfigError(f"{source}.{kind}: {e}") from None
-        elif name not in known[kind]:
+        elif name not in (known := kind_spec(kind).controllers()):
             raise ConfigError(f"{source}.{kind}: unknown controller '{name}'; for {kind}: "
-                              f"{', '.join(known[kind])}, rl:PATH, py:MODULE:CLASS")  # fmt: skip
+                              f"{', '.join(known)}, rl:PATH, py:MODULE:CLASS")  # fmt: skip
     return dict(frozen)
 
 
 def make_frozen_controller(kind: str, name: str):
-    """The controller that drives a frozen kind's agents."""
-    if kind == "tls" and not name.startswith(("rl:", "py:")):
-        from marl_ems.controllers.signals import make_signal_controller
-
-        return make_signal_controller(name)
+    """The controller that drives a frozen kind's agents: the kind's scripted one by name, else
+    a bundle (rl:PATH) or one's own (py:...)."""
+    make = kind_spec(kind).make_controller
+    if make is not None and not name.startswith(("rl:", "py:")):
+        return make(name)
     from marl_ems.controllers import make_controller
 
     return make_controller(name)
@@ -66,14 +65,14 @@ class FrozenKinds:
         self.env = env
         self.frozen = check_frozen(frozen)
         self._controllers = {k: make_frozen_controller(k, n) for k, n in self.frozen.items()}
-        prefixes = tuple(KINDS[k] for k in self.frozen)
+        prefixes = tuple(kind_spec(k).prefix for k in self.frozen)
         self._fixed = [a for a in env.possible_agents if a.startswith(prefixes)]
         fixed = set(self._fixed)
         self.possible_agents = [a for a in env.possible_agents if a not in fixed]
         self._learning = frozenset(self.possible_agents)
         if not self.possible_agents:
             raise ConfigError(f"frozen: {sorted(self.frozen)} leaves no agent to train")
-        self._by_kind = {k: [a for a in self._fixed if a.startswith(KINDS[k])]
+        self._by_kind = {k: [a for a in self._fixed if a.startswith(kind_spec(k).prefix)]
                          for k in self.frozen}  # fmt: skip
         self._obs: dict[str, Any] = {}
 
@@ -127,23 +126,22 @@ def make_training_env(env_kwargs: dict[str, Any]):
     return FrozenKinds(env, frozen) if frozen else env
 
 
-# policy.json's action text of a CAV policy trained with agents.action hold_go
-HOLD_GO_ACTION = ("argmax of a categorical over Discrete(2) (agents.action hold_go: 1 hold, "
-                  "brake at agents.max_accel; 0 go, SUMO's IDM)")  # fmt: skip
-
-
 def bundle_layout(scfg: Any, kind: str) -> tuple[tuple[list[str], Any, Any] | None, str | None]:
     """(observation override, action text) of a kind's bundle (export_bundle's arguments):
-    none for the CAVs (the scenario's CAV observation); the signal observation and a
-    categorical over keep/advance for ``tls``."""
-    if kind == "cav":
-        return None, (HOLD_GO_ACTION if scfg.agents.action == "hold_go" else None)
+    none for the CAVs (the scenario's CAV observation); another kind's own observation
+    (features and bounds, from the env's spaces) and its registered action text."""
+    load_scenario_kinds(scfg)
+    s = kind_spec(kind)
+    if not s.own_observation:
+        return None, s.action_text(scfg)
     from marl_ems.env.corridor import EmsCorridorEnv
 
     env = EmsCorridorEnv(scfg)  # built, not started: spaces only
-    agent = next(a for a in env.possible_agents if a.startswith(KINDS[kind]))
-    space = env.observation_space(agent)
-    features = list(env.signal_observation_features)
-    n = env.action_space(agent).n
-    action = f"argmax of a categorical over Discrete({n}) (signals: 0 keep, 1 advance)"
+    agent = next(a for a in env.possible_agents if a.startswith(s.prefix))
+    space, act = env.observation_space(agent), env.action_space(agent)
+    features = list(env.kind_observation_features[kind])
+    action = s.action_text(scfg) or (
+        f"argmax of a categorical over Discrete({act.n})" if hasattr(act, "n")
+        else "mean of a diagonal Gaussian"
+    )  # fmt: skip
     return (features, space.low, space.high), action

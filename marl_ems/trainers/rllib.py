@@ -974,11 +974,14 @@ def export_policies(r: RllibRun, folder: Path, facts: dict[str, Any] | None = No
 
 def _policy_kind(scfg: ScenarioConfig, pid: str, mapping: dict[str, str]):
     """(kind, observation override, action text) of a policy's bundle: ``cav`` (the scenario's
-    CAV observation) or ``tls`` (the signal observation, a categorical over keep/advance)."""
+    CAV observation) for a policy of CAVs only, else the other kind it serves (``tls``: the
+    signal observation, a categorical over keep/advance; marl_ems.trainers.frozen.bundle_layout)."""
+    from marl_ems.agents import kind_of
     from marl_ems.trainers.frozen import bundle_layout
 
     agents = sorted(a for a, p in mapping.items() if p == pid)
-    kind = "cav" if all(a.startswith("cav_") for a in agents) else "tls"
+    kinds = {kind_of(a) for a in agents}
+    kind = "cav" if kinds == {"cav"} else min(kinds - {"cav"})
     return (kind, *bundle_layout(scfg, kind))
 
 

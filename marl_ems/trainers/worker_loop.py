@@ -46,11 +46,14 @@ class Rollout:
 
 
 def _kinds_of(env) -> dict[str, list[str]]:
-    """The learning agents grouped by kind (cav, then tls), in the env's agent order."""
-    from marl_ems.trainers.frozen import KINDS
+    """The learning agents grouped by kind (marl_ems.agents: cav, then tls, then the
+    scenario's own kinds), in the env's agent order."""
+    from marl_ems.agents import kind_of
 
-    out = {k: [a for a in env.possible_agents if a.startswith(p)] for k, p in KINDS.items()}
-    return {k: v for k, v in out.items() if v}
+    out: dict[str, list[str]] = {}
+    for a in env.possible_agents:
+        out.setdefault(kind_of(a), []).append(a)
+    return out
 
 
 class _Kind:
@@ -122,6 +125,92 @@ class _Kind:
         out.last_obs, out.last_episode_start = obs, start
 
 
+class _Episodes:
+    """A worker's env and its kinds' rows across rollouts: the observations and active flags
+    of the current step, whether it starts an episode, and each kind's episode reward."""
+
+    def __init__(self, env: Any, noise_seed: list[int]) -> None:
+        self.env = env
+        self.kinds = {
+            k: _Kind(a, env.observation_space(a[0]), env.action_space(a[0]))
+            for k, a in _kinds_of(env).items()
+        }
+        self.rng = np.random.default_rng(noise_seed)
+        self.is_start = {k: np.ones(s.n, dtype=np.float32) for k, s in self.kinds.items()}
+        self.not_start = {k: np.zeros(s.n, dtype=np.float32) for k, s in self.kinds.items()}
+
+    def layout(self) -> dict[str, tuple]:
+        """kind -> (agents, obs_dim, observation space, action space), for the trainer."""
+        return {k: (s.agents, s.obs_dim, *s.spaces) for k, s in self.kinds.items()}
+
+    def new_episode(self, seed: int | None = None) -> None:
+        obs_d, infos = self.env.reset(seed=seed)
+        self.obs, self.active = self.rows(obs_d, infos)
+        self.start = self.is_start
+        self.ep_sum = dict.fromkeys(self.kinds, 0.0)  # each kind's reward, over steps and agents
+        self.ep_len = 0
+
+    def rows(self, obs_d: dict, infos: dict) -> tuple[dict, dict]:
+        # float32 rows per kind (np.stack: 4x slower); a signal's sample counts (active)
+        # only at its decision steps, where its action is read
+        return (
+            {k: np.array([obs_d[a] for a in s.agents]) for k, s in self.kinds.items()},
+            {k: [infos[a]["active"] and infos[a].get("decides", True) for a in s.agents]
+             for k, s in self.kinds.items()},
+        )  # fmt: skip
+
+    def rollout(self, params: dict[str, Any], n_steps: int) -> dict[str, Rollout]:
+        """n_steps steps of every kind's policy (episodes reset as they end)."""
+        kinds, env = self.kinds, self.env
+        t_start = time.perf_counter()
+        reset_s = 0.0
+        sim = env.simulation
+        sim.sumo_seconds = 0.0  # the adapter adds SUMO's own step time (two clock reads)
+        # Per step only the policy half of each MLP runs; values, log-probs and terminal
+        # values come from batched passes after the rollout, where numpy's per-call
+        # overhead is paid once. The sampling noise is drawn up front, kind by kind.
+        outs = {k: s.start(params[k], n_steps, self.rng, self.obs[k], self.start[k])
+                for k, s in kinds.items()}  # fmt: skip
+        for t in range(n_steps):
+            actions: dict[str, Any] = {}
+            for k, s in kinds.items():
+                o = s.out
+                o.obs[t] = self.obs[k]
+                o.episode_starts[t] = self.start[k]
+                o.active[t] = self.active[k]
+                actions.update(zip(s.agents, s.act(t, self.obs[k]), strict=True))
+            obs_d, rew, term, trunc, infos = env.step(actions)
+            for k, s in kinds.items():
+                r = [rew[a] for a in s.agents]
+                s.out.rewards[t] = r
+                self.ep_sum[k] += sum(r)
+            self.ep_len += 1
+            self.obs, self.active = self.rows(obs_d, infos)
+            if env.agents:
+                self.start = self.not_start
+                continue
+            self._end_episode(t, term, trunc, infos)
+            t_reset = time.perf_counter()
+            self.new_episode()
+            reset_s += time.perf_counter() - t_reset
+        for k, s in kinds.items():
+            s.finish(self.obs[k], self.start[k])
+            s.out.sumo_s, s.out.reset_s = sim.sumo_seconds, reset_s
+            s.out.worker_s = time.perf_counter() - t_start
+        return outs
+
+    def _end_episode(self, t: int, term: dict, trunc: dict, infos: dict) -> None:
+        """The episode ended at step t: its rows per kind, and a time-limit end (not a real
+        one) bootstrapped from V."""
+        first = next(iter(self.kinds.values())).agents[0]
+        truncated = trunc[first] and not term[first]
+        summary = infos[first]["episode_summary"]
+        for k, s in self.kinds.items():
+            if truncated:
+                s.terminal.append((t, self.obs[k]))
+            s.out.episodes.append({"r": self.ep_sum[k] / s.n, "l": self.ep_len, **summary})
+
+
 def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[int]) -> None:
     # Its own process group (with any SUMO it starts over traci), so that RolloutWorkers can
     # kill a hung worker and everything it started at once (os.killpg).
@@ -133,86 +222,10 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
         from marl_ems.trainers.frozen import make_training_env
 
         env = make_training_env(env_kwargs)  # frozen kinds' agents act inside it
-        kinds = {
-            k: _Kind(a, env.observation_space(a[0]), env.action_space(a[0]))
-            for k, a in _kinds_of(env).items()
-        }
-        rng = np.random.default_rng(noise_seed)
-
-        def new_episode(seed: int | None = None) -> tuple[dict, dict]:
-            obs_d, infos = env.reset(seed=seed)
-            return rows(obs_d, infos)
-
-        def rows(obs_d: dict, infos: dict) -> tuple[dict, dict]:
-            # float32 rows per kind (np.stack: 4x slower); a signal's sample counts (active)
-            # only at its decision steps, where its action is read
-            return (
-                {k: np.array([obs_d[a] for a in s.agents]) for k, s in kinds.items()},
-                {k: [infos[a]["active"] and infos[a].get("decides", True) for a in s.agents]
-                 for k, s in kinds.items()},
-            )  # fmt: skip
-
-        obs, active = new_episode(env_seed)
-        is_start = {k: np.ones(s.n, dtype=np.float32) for k, s in kinds.items()}
-        not_start = {k: np.zeros(s.n, dtype=np.float32) for k, s in kinds.items()}
-        start = is_start
-        ep_sum = dict.fromkeys(kinds, 0.0)  # each kind's episode reward, over steps and agents
-        ep_len = 0
-        conn.send(("ok", {k: (s.agents, s.obs_dim, *s.spaces) for k, s in kinds.items()}))
-        while True:
-            cmd, data = conn.recv()
-            if cmd == "close":
-                conn.send(("ok", None))
-                break
-            if cmd != "rollout":
-                conn.send(("error", f"unknown command {cmd!r}"))
-                continue
-            params, n_steps = data
-            t_start = time.perf_counter()
-            reset_s = 0.0
-            sim = env.simulation
-            sim.sumo_seconds = 0.0  # the adapter adds SUMO's own step time (two clock reads)
-            # Per step only the policy half of each MLP runs; values, log-probs and terminal
-            # values come from batched passes after the rollout, where numpy's per-call
-            # overhead is paid once. The sampling noise is drawn up front, kind by kind.
-            outs = {k: s.start(params[k], n_steps, rng, obs[k], start[k]) for k, s in kinds.items()}
-            for t in range(n_steps):
-                actions: dict[str, Any] = {}
-                for k, s in kinds.items():
-                    o = s.out
-                    o.obs[t] = obs[k]
-                    o.episode_starts[t] = start[k]
-                    o.active[t] = active[k]
-                    actions.update(zip(s.agents, s.act(t, obs[k]), strict=True))
-                obs_d, rew, term, trunc, infos = env.step(actions)
-                for k, s in kinds.items():
-                    r = [rew[a] for a in s.agents]
-                    s.out.rewards[t] = r
-                    ep_sum[k] += sum(r)
-                ep_len += 1
-                obs, active = rows(obs_d, infos)
-                if env.agents:
-                    start = not_start
-                    continue
-                # The episode ended. A time-limit end is not a real one: bootstrap from V.
-                first = next(iter(kinds.values())).agents[0]
-                truncated = trunc[first] and not term[first]
-                summary = infos[first]["episode_summary"]
-                for k, s in kinds.items():
-                    if truncated:
-                        s.terminal.append((t, obs[k]))
-                    s.out.episodes.append({"r": ep_sum[k] / s.n, "l": ep_len, **summary})
-                t_reset = time.perf_counter()
-                obs, active = new_episode()
-                reset_s += time.perf_counter() - t_reset
-                start = is_start
-                ep_sum = dict.fromkeys(kinds, 0.0)
-                ep_len = 0
-            for k, s in kinds.items():
-                s.finish(obs[k], start[k])
-                s.out.sumo_s, s.out.reset_s = sim.sumo_seconds, reset_s
-                s.out.worker_s = time.perf_counter() - t_start
-            conn.send(("ok", outs))
+        episodes = _Episodes(env, noise_seed)
+        episodes.new_episode(env_seed)
+        conn.send(("ok", episodes.layout()))
+        _serve(conn, episodes)
     except (EOFError, KeyboardInterrupt, BrokenPipeError):
         pass
     except Exception as e:  # noqa: BLE001 - report anything to the trainer, as text
@@ -222,3 +235,17 @@ def _worker(conn, env_kwargs: dict[str, Any], env_seed: int, noise_seed: list[in
         if env is not None:
             env.close()
         conn.close()
+
+
+def _serve(conn, episodes: _Episodes) -> None:
+    """The trainer's commands until ``close``: ``rollout`` (params, n_steps) -> the rollouts."""
+    while True:
+        cmd, data = conn.recv()
+        if cmd == "close":
+            conn.send(("ok", None))
+            return
+        if cmd != "rollout":
+            conn.send(("error", f"unknown command {cmd!r}"))
+            continue
+        params, n_steps = data
+        conn.send(("ok", episodes.rollout(params, n_steps)))
