@@ -12,7 +12,6 @@ state dict alone, in numpy (rollout workers) or torch (evaluation).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import shutil
@@ -34,7 +33,7 @@ from marl_ems.observations import (
     observation_bounds,
     observation_features,
 )
-from marl_ems.results import umask_mode
+from marl_ems.results import file_sha256, read_sums, sums_text, umask_mode
 
 BUNDLE_FORMAT = 1
 PI = "mlp_extractor.policy_net"
@@ -112,14 +111,6 @@ class NumpyActorCritic:
 # --- bundles -------------------------------------------------------------------------------
 
 
-def file_sha256(path: Path) -> str:
-    """The SHA-256 of a file's bytes, hex (bundles' SHA256SUMS, checkpoints' .sha256)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 16), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
 
 def export_bundle(
     state_dict: dict[str, Any],
@@ -175,8 +166,7 @@ def export_bundle(
     if cfg is not None:  # the values behind "scaling" (check_bundle_fits compares them)
         info["observation"]["scale"] = observation_scaling(cfg, kind)
     (tmp / "policy.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
-    sums = "".join(f"{file_sha256(tmp / n)}  {n}\n" for n in ("policy.pt", "policy.json"))
-    (tmp / "SHA256SUMS").write_text(sums)
+    (tmp / "SHA256SUMS").write_text(sums_text(tmp, ("policy.pt", "policy.json")))
     if folder.exists():
         old = folder.with_name(f".{folder.name}.old")
         if old.exists():
@@ -192,16 +182,9 @@ def export_bundle(
 def _read_sums(path: Path) -> dict[str, str]:
     """SHA256SUMS as {file name: hex digest}; a malformed line is a corrupt bundle."""
     try:
-        text = path.read_text(encoding="ascii")
-    except (OSError, UnicodeDecodeError) as e:
-        raise BundleError(f"{path}: cannot be read ({e})") from None
-    expected = {}
-    for i, line in enumerate(text.splitlines(), 1):
-        digest, sep, name = line.partition("  ")
-        if not sep or len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
-            raise BundleError(f"{path}: line {i} is not '<sha256>  <file>' (altered or corrupt)")
-        expected[name.strip()] = digest
-    return expected
+        return read_sums(path)
+    except ValueError as e:
+        raise BundleError(f"{e} (altered or corrupt)") from None
 
 
 def load_bundle(folder: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, Any]]:

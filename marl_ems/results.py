@@ -78,6 +78,44 @@ def atomic_write_text(path: Path, text: str) -> None:
         raise
 
 
+
+# --- checksums: SHA256SUMS (bundles, RLlib checkpoints) and .sha256 (SB3 checkpoints) -----
+
+
+def file_sha256(path: Path) -> str:
+    """The SHA-256 of a file's bytes, hex."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 16), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def sums_text(folder: Path, names: Iterable[str] | None = None) -> str:
+    """A SHA256SUMS of ``names`` in ``folder`` (None: every file below it but SHA256SUMS),
+    ``<sha256>  <path relative to folder>`` per line, as sha256sum writes it."""
+    if names is None:
+        names = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*")
+                       if p.is_file() and p.name != "SHA256SUMS")  # fmt: skip
+    return "".join(f"{file_sha256(folder / n)}  {n}\n" for n in names)
+
+
+def read_sums(path: Path) -> dict[str, str]:
+    """A SHA256SUMS as {file name: hex digest}; ValueError naming the file and the first
+    malformed line (callers say what that makes of their bundle or checkpoint)."""
+    try:
+        text = path.read_text(encoding="ascii")
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: cannot be read ({e})") from None
+    out = {}
+    for i, line in enumerate(text.splitlines(), 1):
+        digest, sep, name = line.partition("  ")
+        if not sep or len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
+            raise ValueError(f"{path}: line {i} is not '<sha256>  <file>'")
+        out[name.strip()] = digest
+    return out
+
+
 def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return "nan" if math.isnan(v) else repr(v)

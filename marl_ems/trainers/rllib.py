@@ -42,8 +42,7 @@ import numpy as np
 from marl_ems.agents import kind_folder
 from marl_ems.config import ConfigError, ScenarioConfig, load_scenario
 from marl_ems.interrupts import deferred_interrupts
-from marl_ems.policy import file_sha256
-from marl_ems.results import atomic_write_text, umask_mode
+from marl_ems.results import atomic_write_text, file_sha256, read_sums, sums_text, umask_mode
 from marl_ems.trainers.config import TrainConfig
 from marl_ems.trainers.run import (
     RESUME_NOTE,
@@ -683,13 +682,6 @@ def latest_checkpoint(run: Path) -> Path:
     return ckpts[-1]
 
 
-def _tree_sums(folder: Path) -> str:
-    lines = []
-    for p in sorted(q for q in folder.rglob("*") if q.is_file() and q.name != "SHA256SUMS"):
-        lines.append(f"{file_sha256(p)}  {p.relative_to(folder).as_posix()}\n")
-    return "".join(lines)
-
-
 def save_checkpoint(r: RllibRun) -> Path:
     """RLlib's checkpoint of the algorithm, the project's state beside it and a SHA256SUMS,
     written into a temp folder that is renamed into place; the oldest beyond keep removed."""
@@ -701,7 +693,7 @@ def save_checkpoint(r: RllibRun) -> Path:
         os.chmod(tmp, umask_mode(directory=True))
         r.algo.save_to_path(str(tmp.absolute()))  # pyarrow's filesystem takes no relative path
         atomic_write_text(tmp / CKPT_STATE, json.dumps(r.state(), indent=1) + "\n")
-        atomic_write_text(tmp / "SHA256SUMS", _tree_sums(tmp))
+        atomic_write_text(tmp / "SHA256SUMS", sums_text(tmp))
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)
@@ -719,12 +711,10 @@ def check_checkpoint(path: Path) -> dict[str, Any]:
     sums = path / "SHA256SUMS"
     if not sums.exists():
         raise CheckpointError(f"{path}: no SHA256SUMS (not a complete checkpoint)")
-    listed = {}
-    for i, line in enumerate(sums.read_text().splitlines(), 1):
-        digest, sep, name = line.partition("  ")
-        if not sep or len(digest) != 64:
-            raise CheckpointError(f"{sums}: line {i} is not '<sha256>  <file>' (corrupt)")
-        listed[name] = digest
+    try:
+        listed = read_sums(sums)
+    except ValueError as e:
+        raise CheckpointError(f"{e} (corrupt)") from None
     for name, digest in listed.items():
         f = path / name
         if not f.is_file():

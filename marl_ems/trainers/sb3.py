@@ -35,8 +35,7 @@ import numpy as np
 from marl_ems.agents import kind_folder
 from marl_ems.config import load_scenario
 from marl_ems.interrupts import deferred_interrupts
-from marl_ems.policy import file_sha256
-from marl_ems.results import atomic_write_text, umask_mode
+from marl_ems.results import atomic_write_text, file_sha256, umask_mode
 from marl_ems.trainers.config import TrainConfig
 from marl_ems.trainers.run import (
     RESUME_NOTE,
