@@ -84,12 +84,21 @@ def evaluate(
             ``out``).
         marl_ems.pool.SweepError: a simulation failed.
     """
-    import marl_ems.evaluate as ev  # the sweep module
-    from marl_ems.episodes import parse_grid, validate_signal_controllers
-    from marl_ems.results import read_rows
-
     options = {"progress": False, **options}
     names, instances = _split(controllers)
+    pairs, signal_names, here = _check_sweep(scenario, grid, out, instances, options)
+    if here:
+        options["workers"] = 1
+    rows = _run_sweep(scenario, names, instances, pairs, seeds, out, here, options)
+    return _this_sweep(rows, _canonical(names, instances), pairs, seeds, signal_names)
+
+
+def _check_sweep(scenario, grid, out, instances: dict[str, Controller],
+                 options: dict[str, Any]) -> tuple[list, list[str], bool]:  # fmt: skip
+    """The checks before any simulation: (the grid's pairs, the signal controllers' names,
+    whether the sweep runs in this process)."""
+    from marl_ems.episodes import parse_grid, validate_signal_controllers
+
     if options.get("record", "none") != "none" and out is None:
         raise ValueError("record saves trajectory files: give out, the folder to keep them in")
     cfg = load_scenario(scenario, options.get("overrides"))
@@ -103,17 +112,28 @@ def evaluate(
         )
     # in this process: instances, or a caller whose worker processes could not start
     here = bool(instances) or (local and _main_not_importable())
-    if here:
-        options["workers"] = 1
+    return pairs, signal_names, here
+
+
+def _run_sweep(scenario, names: list[str], instances: dict[str, Controller], pairs: list,
+               seeds: int, out, here: bool, options: dict[str, Any]) -> list[dict[str, Any]]:  # fmt: skip
+    """The sweep driver's run into ``out`` (a temporary folder where None) and every row of
+    its CSV."""
+    import marl_ems.evaluate as ev  # the sweep module
+    from marl_ems.results import read_rows
+
     with contextlib.ExitStack() as stack:
         if out is None:
             out = stack.enter_context(tempfile.TemporaryDirectory(prefix="marl_ems_evaluate_"))
         if here:
             stack.enter_context(_in_process(instances))
         csv_path = ev.evaluate(scenario, names, grid=pairs, seeds=seeds, out=out, **options)
-        rows = read_rows(csv_path)
-    # the folder may hold rows of earlier sweeps: this sweep's only
-    canon = _canonical(names, instances)
+        return read_rows(csv_path)
+
+
+def _this_sweep(rows: list[dict[str, Any]], canon: set[str], pairs: list, seeds: int,
+                signal_names: list[str]) -> list[dict[str, Any]]:  # fmt: skip
+    """The rows of this sweep only: the folder may hold rows of earlier sweeps."""
     sig = set(signal_names)
     return [r for r in rows
             if r["controller"] in canon and int(r["setting"]) < len(pairs)

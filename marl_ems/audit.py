@@ -265,8 +265,11 @@ def run_audit(
         # evaluate's pool: a dead worker's episode reruns once in a fresh worker, errors are
         # one line naming the episode, Ctrl-C stops the workers (multiprocessing.Pool hangs on
         # a killed worker)
+        from marl_ems.rollout import ControllerError
+
         work = PoolWork(init=partial(_worker_init, gammas=tuple(gammas)), run=_run_task,
-                        describe=describe_task, name="audit")  # fmt: skip
+                        describe=describe_task, name="audit",
+                        user_error=ControllerError)  # fmt: skip
         try:
             results = run_pool(cfg, todo, workers, _read_policies(controllers), work)
             for i, row in enumerate(results, 1):

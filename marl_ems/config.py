@@ -749,30 +749,38 @@ def type_name(tp: Any, *, message: bool = False) -> str:
     raise TypeError(f"no YAML name for the type {tp!r}")
 
 
+def _convert_list(value: Any, inner: Any, source: str, key: str, meta: dict) -> tuple:
+    """A list key's value: integers (layer sizes), strings (names) or (x_a, d) pairs."""
+
+    def fail(what: str) -> ConfigError:
+        return ConfigError(f"{source}: '{key}' {what}")
+
+    if inner is int:  # a list of integers (layer sizes)
+        if not isinstance(value, list | tuple) or not value:
+            raise fail(f"must be a non-empty list of integers, got {value!r}")
+        return tuple(_convert(v, int, source, f"{key}[{i}]", meta) for i, v in enumerate(value))
+    if inner is str:  # a list of names (agents.kinds)
+        if not isinstance(value, list | tuple):
+            raise fail(f"must be a list of strings, got {value!r}")
+        return tuple(_convert(v, str, source, f"{key}[{i}]", meta) for i, v in enumerate(value))
+    # A list of (x_a, d) pairs.
+    if not isinstance(value, list | tuple):
+        raise fail(f"must be a list of [x_a, d] pairs, got {value!r}")
+    pairs = []
+    for i, item in enumerate(value):
+        if not isinstance(item, list | tuple) or len(item) != 2:
+            raise fail(f"item {i} must be an [x_a, d] pair, got {item!r}")
+        pairs.append(tuple(_convert(v, float, source, f"{key}[{i}]", {}) for v in item))
+    return tuple(pairs)
+
+
 def _convert(value: Any, tp: Any, source: str, key: str, meta: dict) -> Any:
     def fail(what: str) -> ConfigError:
         return ConfigError(f"{source}: '{key}' {what}")
 
     origin = get_origin(tp)
     if origin is tuple and len(get_args(tp)) == 2 and get_args(tp)[1] is Ellipsis:
-        inner = get_args(tp)[0]
-        if inner is int:  # a list of integers (layer sizes)
-            if not isinstance(value, list | tuple) or not value:
-                raise fail(f"must be a non-empty list of integers, got {value!r}")
-            return tuple(_convert(v, int, source, f"{key}[{i}]", meta) for i, v in enumerate(value))
-        if inner is str:  # a list of names (agents.kinds)
-            if not isinstance(value, list | tuple):
-                raise fail(f"must be a list of strings, got {value!r}")
-            return tuple(_convert(v, str, source, f"{key}[{i}]", meta) for i, v in enumerate(value))
-        # A list of (x_a, d) pairs.
-        if not isinstance(value, list | tuple):
-            raise fail(f"must be a list of [x_a, d] pairs, got {value!r}")
-        pairs = []
-        for i, item in enumerate(value):
-            if not isinstance(item, list | tuple) or len(item) != 2:
-                raise fail(f"item {i} must be an [x_a, d] pair, got {item!r}")
-            pairs.append(tuple(_convert(v, float, source, f"{key}[{i}]", {}) for v in item))
-        return tuple(pairs)
+        return _convert_list(value, get_args(tp)[0], source, key, meta)
     if origin is dict:
         if not isinstance(value, dict):
             raise fail(f"must be a mapping, got {value!r}")

@@ -18,6 +18,7 @@ from marl_ems.config import ScenarioConfig
 from marl_ems.pool import PoolWork, SweepError
 from marl_ems.resources import resolve_policy
 from marl_ems.results import key_columns
+from marl_ems.rollout import ControllerError
 
 ANALYTIC = ("oracle",)
 
@@ -278,4 +279,4 @@ def _worker_close() -> None:
 
 
 SWEEP_WORK = PoolWork(init=_worker_init, run=run_task, describe=describe_task,
-                      close=_worker_close)  # fmt: skip
+                      close=_worker_close, user_error=ControllerError)  # fmt: skip

@@ -343,66 +343,92 @@ def _evaluate_locked(
 
     tasks, todo = _sweep_tasks(cfg, names, pairs, seeds, rec_settings, signal_names, done,
                                out_dir)  # fmt: skip
-    sim_names = {t.controller for t in todo if t.controller not in ANALYTIC}
-    sim_names |= {t.signal_controller for t in todo if t.signal_controller.startswith("rl:")}
-    policies = _bundles(cfg, sim_names, strict)
+    policies = _bundles(cfg, _simulated_names(todo), strict)
     manifest = _sweep_manifest(cfg, chash, old, names, signal_names, grid, seeds, workers,
                                backend, len({t.key(cfg.name) for t in tasks} | set(done)),
                                len(todo))  # fmt: skip
-    t_start = time.perf_counter()
-    rows = dict(done)
-    last_flush = [time.perf_counter()]
+    writer = _SweepWriter(csv_path, manifest_path, manifest, keys, done)
+    for t in [t for t in todo if t.controller in ANALYTIC]:
+        writer.add(oracle_row(cfg, t))
+    sim_tasks = [t for t in todo if t.controller not in ANALYTIC]
+    writer.flush("incomplete")
+    if sim_tasks:
+        _run_simulated(cfg, sim_tasks, workers, policies, backend, address, writer, out_dir,
+                       progress)  # fmt: skip
+    elapsed = time.perf_counter() - writer.t_start
+    manifest["episodes_per_s"] = round(len(sim_tasks) / max(elapsed, 1e-9), 2)
+    writer.flush("complete")
+    return csv_path
 
-    def flush(status: str) -> None:
-        ordered = sorted(rows.values(), key=sort_key)
-        atomic_write_text(csv_path, rows_to_csv(ordered, columns(ordered)))
-        manifest.update(
+
+def _simulated_names(todo: list[Task]) -> set[str]:
+    """The controllers the tasks to run simulate, and their ``rl:`` signal controllers."""
+    sim_names = {t.controller for t in todo if t.controller not in ANALYTIC}
+    sim_names |= {t.signal_controller for t in todo if t.signal_controller.startswith("rl:")}
+    return sim_names
+
+
+class _SweepWriter:
+    """A sweep's rows (the folder's earlier ones first) and manifest, written atomically to its
+    folder at each flush, and every 2 s or so as rows are added."""
+
+    def __init__(self, csv_path: Path, manifest_path: Path, manifest: dict[str, Any],
+                 keys: tuple[str, ...], done: dict[tuple, dict[str, Any]]) -> None:  # fmt: skip
+        self.csv_path, self.manifest_path = csv_path, manifest_path
+        self.manifest = manifest
+        self.keys = keys
+        self.t_start = time.perf_counter()
+        self.rows = dict(done)
+        self.last_flush = time.perf_counter()
+
+    def flush(self, status: str) -> None:
+        ordered = sorted(self.rows.values(), key=sort_key)
+        atomic_write_text(self.csv_path, rows_to_csv(ordered, columns(ordered)))
+        self.manifest.update(
             status=status,
-            rows_done=len(rows),
-            wall_s=round(time.perf_counter() - t_start, 3),
+            rows_done=len(self.rows),
+            wall_s=round(time.perf_counter() - self.t_start, 3),
             finished=time.strftime("%Y-%m-%dT%H:%M:%S%z") if status == "complete" else None,
         )
-        atomic_write_text(manifest_path, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
-        last_flush[0] = time.perf_counter()
+        atomic_write_text(self.manifest_path,
+                          json.dumps(self.manifest, indent=1, sort_keys=True) + "\n")  # fmt: skip
+        self.last_flush = time.perf_counter()
 
-    def add(row: dict[str, Any]) -> None:
-        rows[tuple(row[k] for k in keys)] = row
-        if time.perf_counter() - last_flush[0] > 2.0:
-            flush("incomplete")
+    def add(self, row: dict[str, Any]) -> None:
+        self.rows[tuple(row[k] for k in self.keys)] = row
+        if time.perf_counter() - self.last_flush > 2.0:
+            self.flush("incomplete")
 
-    for t in [t for t in todo if t.controller in ANALYTIC]:
-        add(oracle_row(cfg, t))
-    sim_tasks = [t for t in todo if t.controller not in ANALYTIC]
-    flush("incomplete")
-    if sim_tasks:
-        from tqdm import tqdm
 
-        from marl_ems.rollout import ControllerError
+def _run_simulated(cfg: ScenarioConfig, sim_tasks: list[Task], workers: int, policies: dict,
+                   backend: str, address: str | None, writer: _SweepWriter, out_dir: Path,
+                   progress: bool) -> None:  # fmt: skip
+    """Run the simulated tasks on the backend, each row (its trajectory file first) added to
+    ``writer`` as it comes; the rows so far are written whatever happens."""
+    from tqdm import tqdm
 
-        results = _sim_results(cfg, sim_tasks, workers, policies, backend, address, manifest)
-        bar = tqdm(
-            total=len(sim_tasks), desc=f"{cfg.name} episodes", unit="ep", disable=not progress
-        )
-        try:
-            with contextlib.closing(results):  # closing it stops the workers, on errors too
-                for row, traj in results:
-                    if traj is not None:  # written before its row: a row means its file exists
-                        save_trajectory(out_dir, row, traj)
-                    add(row)
-                    bar.update(1)
-        except KeyboardInterrupt:  # the rows so far are written by the finally below
-            raise EvaluationInterrupted(
-                f"{len(rows)} of {manifest['rows_total']} rows are kept in {csv_path}; run the "
-                "same command again to resume (only the missing rows run)"
-            ) from None
-        except (ControllerError, SweepError) as e:
-            raise _with_kept_rows(e, len(rows), manifest["rows_total"], csv_path) from None
-        finally:
-            bar.close()
-            flush("incomplete")
-    manifest["episodes_per_s"] = round(len(sim_tasks) / max(time.perf_counter() - t_start, 1e-9), 2)
-    flush("complete")
-    return csv_path
+    from marl_ems.rollout import ControllerError
+
+    manifest, csv_path = writer.manifest, writer.csv_path
+    results = _sim_results(cfg, sim_tasks, workers, policies, backend, address, manifest)
+    bar = tqdm(total=len(sim_tasks), desc=f"{cfg.name} episodes", unit="ep", disable=not progress)
+    try:
+        with contextlib.closing(results):  # closing it stops the workers, on errors too
+            for row, traj in results:
+                if traj is not None:  # written before its row: a row means its file exists
+                    save_trajectory(out_dir, row, traj)
+                writer.add(row)
+                bar.update(1)
+    except KeyboardInterrupt:  # the rows so far are written by the finally below
+        raise EvaluationInterrupted(
+            f"{len(writer.rows)} of {manifest['rows_total']} rows are kept in {csv_path}; run "
+            "the same command again to resume (only the missing rows run)"
+        ) from None
+    except (ControllerError, SweepError) as e:
+        raise _with_kept_rows(e, len(writer.rows), manifest["rows_total"], csv_path) from None
+    finally:
+        bar.close()
+        writer.flush("incomplete")
 
 
 def evaluate_penetration(

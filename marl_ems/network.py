@@ -295,53 +295,76 @@ def _read_geometry(cfg: ScenarioConfig, net_path: Path) -> CorridorGeometry:
     stop_line_gap = 0.0
     for i, edge_id in enumerate(edges):
         edge = net.getEdge(edge_id)
-        for lane in edge.getLanes():
-            lane_x0[lane.getID()] = x
-            lane_length[lane.getID()] = lane.getLength()
-            if abs(lane.getLength() - cfg.network.approach_length) > 0.01:
-                raise NetworkBuildError(
-                    f"lane {lane.getID()} is {lane.getLength():.2f} m, expected "
-                    f"{cfg.network.approach_length} m: netgenerate's junction size changed"
-                )
+        _read_approach_lanes(cfg, edge, x, lane_x0, lane_length)
         x -= edge.getLanes()[0].getLength()
         if i == len(edges) - 1:
             break
-        stop_x = x
-        tls_id = nodes[i]
-        via_len = None
-        links: list[int] = []
-        for lane in edge.getLanes():
-            for con in lane.getOutgoing():
-                if con.getTo().getID() != edges[i + 1]:
-                    continue
-                via = net.getLane(con.getViaLaneID())
-                lane_x0[via.getID()] = x
-                lane_length[via.getID()] = via.getLength()
-                via_len = via.getLength()
-                links.append(con.getTLLinkIndex())
-        if via_len is None or abs(via_len - JUNCTION_CROSSING_M) > 0.01:
-            raise NetworkBuildError(
-                f"junction {tls_id}: straight crossing is {via_len} m, expected {JUNCTION_CROSSING_M}"
-            )
+        it, via_len = _read_intersection(net, edge, nodes[i], edges[i + 1], x, lane_x0,
+                                         lane_length)  # fmt: skip
+        intersections.append(it)
         x -= via_len
-        program = next(iter(net.getTLS(tls_id).getPrograms().values()))
-        phases = program.getPhases()
-        green = [k for k, ph in enumerate(phases) if all(ph.state[j] in "Gg" for j in links)]
-        if len(green) != 1:
-            raise NetworkBuildError(f"signal {tls_id}: no single corridor green phase in {phases}")
-        intersections.append(
-            Intersection(
-                tls_id=tls_id,
-                approach_edge=edge_id,
-                exit_edge=edges[i + 1],
-                link_indices=tuple(sorted(links)),
-                green_phase=green[0],
-                stop_line_x=stop_x,
-            )
-        )
         if i == 1:
-            stop_line_gap = intersections[0].stop_line_x - stop_x
-    # Shift so that stop line 1 is x = 0.
+            stop_line_gap = intersections[0].stop_line_x - it.stop_line_x
+    return _corridor_geometry(cfg, net, edges, intersections, lane_x0, lane_length,
+                              stop_line_gap)  # fmt: skip
+
+
+def _read_approach_lanes(cfg: ScenarioConfig, edge: Any, x: float, lane_x0: dict[str, float],
+                         lane_length: dict[str, float]) -> None:  # fmt: skip
+    """Enter a corridor edge's lanes (starting at ``x``) into ``lane_x0`` and ``lane_length``;
+    raises NetworkBuildError where one is not ``network.approach_length`` long."""
+    for lane in edge.getLanes():
+        lane_x0[lane.getID()] = x
+        lane_length[lane.getID()] = lane.getLength()
+        if abs(lane.getLength() - cfg.network.approach_length) > 0.01:
+            raise NetworkBuildError(
+                f"lane {lane.getID()} is {lane.getLength():.2f} m, expected "
+                f"{cfg.network.approach_length} m: netgenerate's junction size changed"
+            )
+
+
+def _read_intersection(net: Any, edge: Any, tls_id: str, exit_edge: str, stop_x: float,
+                       lane_x0: dict[str, float],
+                       lane_length: dict[str, float]) -> tuple[Intersection, float]:  # fmt: skip
+    """The intersection at the end of ``edge`` (its stop line at ``stop_x``), its straight
+    crossing's lanes entered into ``lane_x0`` and ``lane_length``: (it, the crossing's
+    length)."""
+    via_len = None
+    links: list[int] = []
+    for lane in edge.getLanes():
+        for con in lane.getOutgoing():
+            if con.getTo().getID() != exit_edge:
+                continue
+            via = net.getLane(con.getViaLaneID())
+            lane_x0[via.getID()] = stop_x
+            lane_length[via.getID()] = via.getLength()
+            via_len = via.getLength()
+            links.append(con.getTLLinkIndex())
+    if via_len is None or abs(via_len - JUNCTION_CROSSING_M) > 0.01:
+        raise NetworkBuildError(
+            f"junction {tls_id}: straight crossing is {via_len} m, expected {JUNCTION_CROSSING_M}"
+        )
+    program = next(iter(net.getTLS(tls_id).getPrograms().values()))
+    phases = program.getPhases()
+    green = [k for k, ph in enumerate(phases) if all(ph.state[j] in "Gg" for j in links)]
+    if len(green) != 1:
+        raise NetworkBuildError(f"signal {tls_id}: no single corridor green phase in {phases}")
+    it = Intersection(
+        tls_id=tls_id,
+        approach_edge=edge.getID(),
+        exit_edge=exit_edge,
+        link_indices=tuple(sorted(links)),
+        green_phase=green[0],
+        stop_line_x=stop_x,
+    )
+    return it, via_len
+
+
+def _corridor_geometry(cfg: ScenarioConfig, net: Any, edges: list[str],
+                       intersections: list[Intersection], lane_x0: dict[str, float],
+                       lane_length: dict[str, float], stop_line_gap: float) -> CorridorGeometry:  # fmt: skip
+    """The geometry read, shifted so that stop line 1 is x = 0, with its detectors and (with
+    signal agents) its signals."""
     shift = intersections[0].stop_line_x
     lane_x0 = {k: v - shift for k, v in lane_x0.items()}
     intersections = [

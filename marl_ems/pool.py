@@ -38,15 +38,16 @@ class PoolWork:
     describe: Any
     name: str = "evaluate"
     close: Any = None  # close(): what init opened, when the worker ends
+    # an error class of the work whose message says it all (a failing controller: one line
+    # naming it and the episode): raised again as such in the parent, without a traceback
+    user_error: Any = None
 
 
 def _pool_worker(conn, cfg: ScenarioConfig, policies: dict[str, tuple[dict, dict]],
                  work: PoolWork) -> None:  # fmt: skip
     """A sweep worker: tasks in over ``conn``, one message back per task ("ok", result),
-    ("controller", message) or ("error", message); None (or the parent gone) ends it."""
+    ("user", message) or ("error", message); None (or the parent gone) ends it."""
     import traceback
-
-    from marl_ems.rollout import ControllerError
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     die_with_parent()  # a worker never outlives its evaluate, even a SIGKILLed one
@@ -66,10 +67,11 @@ def _pool_worker(conn, cfg: ScenarioConfig, policies: dict[str, tuple[dict, dict
                 return
             try:
                 msg: tuple = ("ok", work.run(task))
-            except ControllerError as e:
-                msg = ("controller", str(e))
             except BaseException as e:  # noqa: BLE001 - sent to the parent, which raises it
-                msg = ("error", f"{type(e).__name__}: {e}\n{traceback.format_exc()}")
+                if work.user_error is not None and isinstance(e, work.user_error):
+                    msg = ("user", str(e))
+                else:
+                    msg = ("error", f"{type(e).__name__}: {e}\n{traceback.format_exc()}")
             conn.send(msg)
     finally:
         if work.close is not None:
@@ -180,13 +182,11 @@ def run_pool(
 def _pool_result(cfg: ScenarioConfig, slot: _Slot, msg: tuple[str, Any],
                  work: PoolWork) -> Any:  # fmt: skip
     """A worker's message: the value of an "ok", else the error it stands for."""
-    from marl_ems.rollout import ControllerError
-
     kind, value = msg
     if kind == "ok":
         return value
-    if kind == "controller":
-        raise ControllerError(value)
+    if kind == "user":
+        raise work.user_error(value)
     if kind == "init":
         raise SweepError(f"{work.name} worker (pid {slot.proc.pid}) could not start "
                          f"its simulation: {value}")  # fmt: skip

@@ -90,69 +90,120 @@ def _queue_distance(cfg: ScenarioConfig, x: float, what: str) -> tuple[int, floa
     return 0, x
 
 
+@dataclass
+class _Slots:
+    """The queue slots of one start state: where slot k of a lane's queue stands, with the
+    shifts that put the EMS vehicle and cav_0 exactly at d and x_a."""
+
+    cfg: ScenarioConfig
+    first: float  # m before the stop line of slot 0
+    spacing: float  # m between slots
+    sizes: dict[int, int]  # queue (0: before intersection 1, 1: before 2) -> its slots
+    # (queue, lane) -> m the whole queue of that lane stands further back (the EMS vehicle's
+    # and cav_0's lanes only: they stand exactly at d and x_a)
+    shift: dict[tuple[int, int], float]
+
+    def dist(self, q: int, lane: int, k: int) -> float:
+        return self.first + k * self.spacing + self.shift.get((q, lane), 0.0)
+
+    def x(self, q: int, lane: int, k: int) -> float:
+        dist = self.dist(q, lane, k)
+        return dist if q == 0 else -(self.cfg.stop_line_gap - dist)
+
+    def positions(self) -> list[tuple[int, int, int]]:
+        """Every (queue, lane, slot), queue by queue, lane by lane, front to back."""
+        lanes = range(self.cfg.network.lanes)
+        return [(q, lane, k) for q, n in self.sizes.items() for lane in lanes for k in range(n)]
+
+
 def plan_start(
     cfg: ScenarioConfig, x_a: float, d: float, rng: np.random.Generator | None = None
 ) -> StartPlan:
     """Vehicles standing at t0. Raises ConfigError when the setting cannot be placed.
     ``rng`` draws the CAVs of ``agents.placement: penetration`` (the env's seeded RNG)."""
-    dmd, ag = cfg.demand, cfg.agents
+    slots, k_d = _queue_slots(cfg, d)
+    positions = slots.positions()
+    ems_at = (0, 0, k_d)
+    cav_at, overflow = _place_cavs(cfg, slots, positions, ems_at, x_a, rng)
+    _check_on_the_approach(cfg, slots)
+    spawns, x_cav, lanes = _spawns(cfg, slots, positions, ems_at, cav_at)
+    return StartPlan(tuple(spawns), tuple(x_cav), slots.dist(0, 0, k_d), tuple(lanes), overflow)
+
+
+def _queue_slots(cfg: ScenarioConfig, d: float) -> tuple[_Slots, int]:
+    """The queues' slots with the EMS vehicle's lane shifted to stand at ``d``, and the EMS
+    vehicle's slot. Raises ConfigError for a ``d`` outside the right-lane queue."""
+    dmd = cfg.demand
     first, spacing = cfg.upstream_slot_x(0), cfg.slot_spacing
-    length = cfg.network.approach_length
     if d < 0 or d > cfg.upstream_slot_x(dmd.queue_slots - 1) + spacing / 2:
         raise ConfigError(
             f"d = {d} m is outside the right-lane queue [0, {cfg.upstream_slot_x(dmd.queue_slots - 1):g}] m"
         )
     k_d, shift_d = slot_and_shift(d, first, spacing, dmd.queue_slots)
-    queues = [(0, dmd.queue_slots)]
+    sizes = {0: dmd.queue_slots}
     if cfg.network.intersections >= 2 and dmd.downstream_queue_slots > 0:
-        queues.append((1, dmd.downstream_queue_slots))
-    positions = [
-        (q, lane, k) for q, n in queues for lane in range(cfg.network.lanes) for k in range(n)
-    ]
-    ems_at = (0, 0, k_d)
-    # (queue, lane) -> m the whole queue of that lane stands further back (the EMS vehicle's
-    # and cav_0's lanes only: they stand exactly at d and x_a)
-    shift: dict[tuple[int, int], float] = {(0, 0): shift_d}
+        sizes[1] = dmd.downstream_queue_slots
+    return _Slots(cfg, first, spacing, sizes, {(0, 0): shift_d}), k_d
 
-    def dist_of(q: int, lane: int, k: int) -> float:
-        return first + k * spacing + shift.get((q, lane), 0.0)
 
-    def x_of(q: int, lane: int, k: int) -> float:
-        dist = dist_of(q, lane, k)
-        return dist if q == 0 else -(cfg.stop_line_gap - dist)
+def _place_cavs(cfg: ScenarioConfig, slots: _Slots, positions: list[tuple[int, int, int]],
+                ems_at: tuple[int, int, int], x_a: float,
+                rng: np.random.Generator | None) -> tuple[dict[tuple[int, int, int], int], int]:  # fmt: skip
+    """((queue, lane, slot) -> agent slot index, overflow) by ``agents.placement``."""
+    placement = cfg.agents.placement
+    if placement == "spaced":
+        return _spaced_cavs(cfg, slots, x_a)
+    if placement == "placed":
+        return _placed_cavs(cfg, slots, ems_at), 0
+    return _penetration_cavs(cfg, slots, positions, ems_at, rng)
 
-    # (queue, lane, slot) -> agent slot index
+
+def _spaced_cavs(cfg: ScenarioConfig, slots: _Slots,
+                 x_a: float) -> tuple[dict[tuple[int, int, int], int], int]:  # fmt: skip
+    """cav_0 exactly at x_a (its lane's queue shifted), the others behind it; those the queue
+    cannot hold (the 4-slot queue before intersection 2) drive as humans: their slots stay
+    empty, counted as overflow."""
+    ag = cfg.agents
+    q, dist_a = _queue_distance(cfg, x_a, "x_a")
+    n_slots = slots.sizes[q]
+    k_a, slots.shift[(q, 1)] = slot_and_shift(dist_a, slots.first, slots.spacing, n_slots)
+    ks = [k_a + i * ag.cav_spacing_slots for i in range(ag.num_cavs)]
+    kept = [k for k in ks if k < n_slots]
+    return {(q, 1, k): i for i, k in enumerate(kept)}, len(ks) - len(kept)
+
+
+def _placed_cavs(cfg: ScenarioConfig, slots: _Slots,
+                 ems_at: tuple[int, int, int]) -> dict[tuple[int, int, int], int]:  # fmt: skip
+    """``agents.placed``: each CAV at the slot nearest its (lane, x)."""
     cav_at: dict[tuple[int, int, int], int] = {}
-    overflow = 0
-    if ag.placement == "spaced":
-        q, dist_a = _queue_distance(cfg, x_a, "x_a")
-        n_slots = dict(queues)[q]
-        k_a, shift[(q, 1)] = slot_and_shift(dist_a, first, spacing, n_slots)
-        # cav_0 at x_a, the others behind it; those the queue cannot hold (the 4-slot queue
-        # before intersection 2) drive as humans: their slots stay empty, counted as overflow.
-        ks = [k_a + i * ag.cav_spacing_slots for i in range(ag.num_cavs)]
-        kept = [k for k in ks if k < n_slots]
-        overflow = len(ks) - len(kept)
-        cav_at = {(q, 1, k): i for i, k in enumerate(kept)}
-    elif ag.placement == "placed":
-        for i, (lane, x) in enumerate(ag.placed):
-            q, dist = _queue_distance(cfg, x, f"agents.placed[{i}] x")
-            k = _snap(dist, first, spacing, dict(queues)[q])
-            key = (q, int(lane), k)
-            if key == ems_at or key in cav_at:
-                raise ConfigError(f"agents.placed[{i}] = {(lane, x)} takes an occupied queue slot")
-            cav_at[key] = i
-    else:  # penetration: a fixed draw order, slots to the front-most CAVs
-        if rng is None:
-            raise ConfigError("agents.placement: penetration needs the env's RNG")
-        drawn = [pos for pos in positions if pos != ems_at and rng.random() < ag.penetration]
-        drawn.sort(key=lambda pos: (x_of(*pos), pos[1]))
-        cav_at = {pos: i for i, pos in enumerate(drawn[: ag.num_cavs])}
-        overflow = max(0, len(drawn) - ag.num_cavs)
+    for i, (lane, x) in enumerate(cfg.agents.placed):
+        q, dist = _queue_distance(cfg, x, f"agents.placed[{i}] x")
+        k = _snap(dist, slots.first, slots.spacing, slots.sizes[q])
+        key = (q, int(lane), k)
+        if key == ems_at or key in cav_at:
+            raise ConfigError(f"agents.placed[{i}] = {(lane, x)} takes an occupied queue slot")
+        cav_at[key] = i
+    return cav_at
 
-    veh_length = cfg.vehicles.length
-    for (q, lane), s in shift.items():
-        back = dist_of(q, lane, dict(queues)[q] - 1)
+
+def _penetration_cavs(cfg: ScenarioConfig, slots: _Slots, positions: list[tuple[int, int, int]],
+                      ems_at: tuple[int, int, int],
+                      rng: np.random.Generator | None) -> tuple[dict[tuple[int, int, int], int], int]:  # fmt: skip
+    """Penetration: a fixed draw order, slots to the front-most CAVs."""
+    ag = cfg.agents
+    if rng is None:
+        raise ConfigError("agents.placement: penetration needs the env's RNG")
+    drawn = [pos for pos in positions if pos != ems_at and rng.random() < ag.penetration]
+    drawn.sort(key=lambda pos: (slots.x(*pos), pos[1]))
+    return {pos: i for i, pos in enumerate(drawn[: ag.num_cavs])}, max(0, len(drawn) - ag.num_cavs)
+
+
+def _check_on_the_approach(cfg: ScenarioConfig, slots: _Slots) -> None:
+    """Raises ConfigError where an exact placement pushes a lane's last queued vehicle off the
+    approach."""
+    length, veh_length = cfg.network.approach_length, cfg.vehicles.length
+    for (q, lane), s in slots.shift.items():
+        back = slots.dist(q, lane, slots.sizes[q] - 1)
         if s > 0 and back + veh_length > length:
             raise ConfigError(
                 f"placing {'d' if (q, lane) == (0, 0) else 'x_a'} exactly pushes the last queued "
@@ -160,11 +211,17 @@ def plan_start(
                 "(fewer demand queue slots, or a setting on a slot)"
             )
 
+
+def _spawns(cfg: ScenarioConfig, slots: _Slots, positions: list[tuple[int, int, int]],
+            ems_at: tuple[int, int, int], cav_at: dict[tuple[int, int, int], int],
+            ) -> tuple[list[Spawn], list[float], list[int]]:  # fmt: skip
+    """(a spawn per queue slot, x of every CAV slot, lane of every CAV slot)."""
+    n_cavs, length = cfg.agents.num_cavs, cfg.network.approach_length
     spawns: list[Spawn] = []
-    x_cav = [math.nan] * ag.num_cavs
-    lanes = [-1] * ag.num_cavs
+    x_cav = [math.nan] * n_cavs
+    lanes = [-1] * n_cavs
     for q, lane, k in positions:
-        x, dist = x_of(q, lane, k), dist_of(q, lane, k)
+        x, dist = slots.x(q, lane, k), slots.dist(q, lane, k)
         vid, vtype = f"q{q}_{lane}_{k}", "human"
         if (q, lane, k) == ems_at:
             vid, vtype = EMS_ID, "ems"
@@ -174,4 +231,4 @@ def plan_start(
             x_cav[i], lanes[i] = round(x, 6), lane
         route = "corridor" if q == 0 else "corridor_from2"
         spawns.append(Spawn(vid, vtype, route, lane, round(x, 6), round(length - dist, 6)))
-    return StartPlan(tuple(spawns), tuple(x_cav), dist_of(0, 0, k_d), tuple(lanes), overflow)
+    return spawns, x_cav, lanes

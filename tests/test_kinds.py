@@ -25,8 +25,9 @@ def clock_kind():
 def test_the_registry_holds_the_built_in_kinds():
     assert agents.KINDS["cav"].prefix == "cav_" and agents.KINDS["tls"].prefix == "tls_"
     assert agents.kind_of("cav_3") == "cav" and agents.kind_of("tls_0") == "tls"
-    assert "shockwave" in agents.spec("cav").controllers()
-    assert "preempt" in agents.spec("tls").controllers()
+    from marl_ems.controllers import scripted
+
+    assert "shockwave" in scripted("cav")[0] and "preempt" in scripted("tls")[0]
     with pytest.raises(ValueError, match="no registered kind"):
         agents.kind_of("bus_0")
     with pytest.raises(ValueError, match="unknown agent kind 'bus'"):

@@ -617,7 +617,7 @@ def test_signal_agents_outputs_on_a_hand_built_snapshot():
 
 
 def test_detector_layout_spreads_values_with_zeros_where_no_detector():
-    from marl_ems.sim.adapter import _detector_layout
+    from marl_ems.sim.reading import detector_layout as _detector_layout
 
     ids, spread = _detector_layout(("a", "b", "c", "d"), (True, False, False, True))
     assert ids == ("a", "d") and spread((7, 9, 0)) == (7, 0, 0, 9)

@@ -93,7 +93,8 @@ PAGES = sorted(p.stem for p in TUTORIALS.glob("*.md"))
 # A block needs the [ray] extra when it runs Ray, RLlib or Tune.
 _NEEDS_RAY = re.compile(
     r"--backend[ =](ray|rllib)\b|\bmarl-ems\s+tune\b|^\s*ray\s+(start|stop|status)\b"
-    r"|^\s*(import|from)\s+ray\b|\bmarl_ems\.(tune|rllib_train|evaluate_ray|bench_rllib)\b",
+    r"|^\s*(import|from)\s+ray\b"
+    r"|\bmarl_ems\.(trainers\.tune|trainers\.rllib|evaluate_ray|bench\.ray)\b",
     re.M,
 )
 _COMMENT = re.compile(r"(^|\s)#.*$", re.M)

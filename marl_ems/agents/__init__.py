@@ -37,9 +37,10 @@ class KindSpec:
 
     name: str  # "cav", "tls", ...: the key of frozen:, policy folders, rllib policies
     prefix: str  # every agent of the kind is named prefix + index
-    # names of the scripted controllers that can drive the kind held fixed (frozen)
+    # a kind of one's own: the names of the scripted controllers that can drive it held fixed
+    # (frozen) and how to make one by name (the built-in kinds' are marl_ems.controllers'
+    # SCRIPTED, which sits above this module)
     controllers: Callable[[], tuple[str, ...]] = lambda: ()
-    # a scripted controller by name (rl:PATH and py:... bundles go through make_controller)
     make_controller: Callable[[str], Any] | None = None
     # policy.json's action text of a bundle of this kind, from the scenario config
     action_text: Callable[[Any], str | None] = lambda cfg: None
@@ -191,30 +192,6 @@ def load_scenario_kinds(cfg: Any) -> list[type]:
     return [load_kind_class(name) for name in cfg.agents.kinds]
 
 
-def _cav_controllers() -> tuple[str, ...]:
-    from marl_ems.controllers import SIMULATED
-
-    return tuple(SIMULATED)
-
-
-def _tls_controllers() -> tuple[str, ...]:
-    from marl_ems.controllers.signals import SIGNAL_CONTROLLERS
-
-    return tuple(SIGNAL_CONTROLLERS)
-
-
-def _make_cav_controller(name: str) -> Any:
-    from marl_ems.controllers import make_controller
-
-    return make_controller(name)
-
-
-def _make_tls_controller(name: str) -> Any:
-    from marl_ems.controllers.signals import make_signal_controller
-
-    return make_signal_controller(name)
-
-
 # policy.json's action text of a CAV policy trained with agents.action hold_go
 HOLD_GO_ACTION = ("argmax of a categorical over Discrete(2) (agents.action hold_go: 1 hold, "
                   "brake at agents.max_accel; 0 go, SUMO's IDM)")  # fmt: skip
@@ -224,7 +201,6 @@ def _cav_action_text(cfg: Any) -> str | None:
     return HOLD_GO_ACTION if cfg.agents.action == "hold_go" else None
 
 
-register(KindSpec("cav", "cav_", _cav_controllers, _make_cav_controller, _cav_action_text,
-                  own_observation=False))  # fmt: skip
-register(KindSpec("tls", "tls_", _tls_controllers, _make_tls_controller,
+register(KindSpec("cav", "cav_", action_text=_cav_action_text, own_observation=False))
+register(KindSpec("tls", "tls_",
                   lambda cfg: "argmax of a categorical over Discrete(2) (signals: 0 keep, 1 advance)"))  # fmt: skip

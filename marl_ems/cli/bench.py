@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
 
         bench_penetration(args.scenario, rate=args.penetration, episodes=args.episodes)
     elif args.train and args.backend == "rllib":
-        from marl_ems.bench_rllib import bench_rllib
+        from marl_ems.bench import bench_rllib
 
         bench_rllib(args.scenario, steps=args.steps, samplers=args.samplers,
                     overrides=overrides_from(args.set))  # fmt: skip
@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     elif args.backend != "local" or args.address:
         raise ValueError("--backend and --address go with bench --sweep")
     elif load_scenario(args.scenario).signals.agents:
-        from marl_ems.bench_signals import bench_signals
+        from marl_ems.bench import bench_signals
 
         bench_signals(args.scenario, episodes=args.episodes)  # with and without signal agents
     else:

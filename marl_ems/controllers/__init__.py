@@ -1,5 +1,7 @@
 """Controllers behind one interface: ``reset(context)`` per episode, ``act(observations)``."""
 
+from typing import Any
+
 from marl_ems.controllers.base import Actions, Controller, EpisodeContext, IdleController
 from marl_ems.controllers.hold import HoldController, hold_name, parse_hold
 from marl_ems.controllers.platoon_split import PlatoonSplitController
@@ -76,3 +78,22 @@ def make_controller(name: str, policies: dict[str, tuple] | None = None) -> Cont
         "rl:PATH, "
         "py:MODULE:CLASS"
     )
+
+
+# The built-in kinds' scripted controllers (marl_ems.agents' registry sits below this package):
+# kind -> (names a frozen kind may name, the function that makes one by name).
+SCRIPTED: dict[str, tuple[tuple[str, ...], Any]] = {
+    "cav": (SIMULATED, make_controller),
+    "tls": (tuple(SIGNAL_CONTROLLERS), make_signal_controller),
+}
+
+
+def scripted(kind: str) -> tuple[tuple[str, ...], Any]:
+    """(names, make) of a kind's scripted controllers: the built-in kinds' from SCRIPTED, a
+    kind of one's own from its KindSpec."""
+    if kind in SCRIPTED:
+        return SCRIPTED[kind]
+    from marl_ems.agents import spec
+
+    s = spec(kind)
+    return s.controllers(), s.make_controller

@@ -24,6 +24,8 @@ __all__ = ["HOLD_GO_ACTION", "FrozenKinds", "bundle_layout", "check_frozen", "ma
 def check_frozen(frozen: dict[str, str], source: str = "frozen") -> dict[str, str]:
     """The mapping, checked: known kinds (marl_ems.agents.KINDS), controller names of that
     kind (bundles must exist)."""
+    from marl_ems.controllers import scripted
+
     for kind, name in frozen.items():
         if kind not in KINDS:
             raise ConfigError(f"{source}: unknown agent kind '{kind}'; kinds: {sorted(KINDS)}")
@@ -39,7 +41,7 @@ def check_frozen(frozen: dict[str, str], source: str = "frozen") -> dict[str, st
                 make_controller(name)
             except ValueError as e:
                 raise ConfigError(f"{source}.{kind}: {e}") from None
-        elif name not in (known := kind_spec(kind).controllers()):
+        elif name not in (known := scripted(kind)[0]):
             raise ConfigError(f"{source}.{kind}: unknown controller '{name}'; for {kind}: "
                               f"{', '.join(known)}, rl:PATH, py:MODULE:CLASS")  # fmt: skip
     return dict(frozen)
@@ -48,7 +50,9 @@ def check_frozen(frozen: dict[str, str], source: str = "frozen") -> dict[str, st
 def make_frozen_controller(kind: str, name: str):
     """The controller that drives a frozen kind's agents: the kind's scripted one by name, else
     a bundle (rl:PATH) or one's own (py:...)."""
-    make = kind_spec(kind).make_controller
+    from marl_ems.controllers import scripted
+
+    make = scripted(kind)[1]
     if make is not None and not name.startswith(("rl:", "py:")):
         return make(name)
     from marl_ems.controllers import make_controller

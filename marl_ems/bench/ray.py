@@ -1,6 +1,12 @@
-"""``marl-ems bench --train --backend rllib``: RLlib against the project's rollout workers.
+"""The benchmarks that run Ray, the only benchmark module that imports it (lazily, inside the
+functions, as marl_ems.trainers.rllib does).
 
-Three measurements on one scenario, the same training config and the same cores:
+``sweep_on_ray``: ``bench --sweep --backend ray``, the default sweep on Ray after the local pool
+(marl_ems.bench.sweep), end to end and per episode in the steady state.
+
+``bench_rllib``: ``marl-ems bench --train --backend rllib``, RLlib against the project's
+rollout workers. Three measurements on one scenario, the same training config and the same
+cores:
 
 1. Sampling per sampler: a ``marl-ems train`` rollout worker's env steps per second of its
    rollouts (progress.csv ``worker_s``) against an RLlib env runner's (``sample_steps_per_s``
@@ -10,8 +16,6 @@ Three measurements on one scenario, the same training config and the same cores:
    timers (the env's step, the env-to-module and module-to-env connectors, the module's
    forward pass) and the rest (episode bookkeeping and per-step metrics), with the project's
    lean connectors and numpy forward pass, and with RLlib's defaults.
-
-Ray is imported through marl_ems.trainers.rllib only.
 """
 
 from __future__ import annotations
@@ -23,7 +27,59 @@ import time
 from pathlib import Path
 from typing import Any
 
+from marl_ems.bench.timing import steady_episode_s, timed_sweep
 from marl_ems.config import load_scenario
+
+
+def sweep_on_ray(scenario: str, seeds: int, workers: int, address: str | None, rounds: int,
+                 wall: float, sims: int, out: dict[str, float]) -> dict[str, float]:  # fmt: skip
+    """bench_sweep's part on Ray, after the pool's sweep (``wall`` s, ``sims`` simulated
+    episodes): Ray's start, the same sweep on it, and ``rounds`` interleaved steady-state
+    passes on both backends; printed, and added to ``out``, which it returns."""
+    import ray
+
+    from marl_ems.evaluate_ray import ray_session
+
+    t = time.perf_counter()
+    with ray_session(address, workers):  # timed apart: the sweeps below find Ray started
+        init = time.perf_counter() - t
+        cpus = int(ray.cluster_resources().get("CPU", 0))
+        ray_wall, rm = timed_sweep(scenario, seeds, workers, "ray", address)
+        # interleaved rounds, medians: this machine's speed drifts over seconds
+        steady: dict[str, list[tuple[float, float]]] = {"local": [], "ray": []}
+        for _ in range(rounds):
+            for b in ("local", "ray"):
+                steady[b].append(steady_episode_s(scenario, seeds, workers, b, address))
+    med = {b: [statistics.median(v[i] for v in steady[b]) for i in (0, 1)] for b in steady}
+    (local_ep, local_cpu), (ray_ep, ray_cpu) = med["local"], med["ray"]
+    total = init + ray_wall
+    out.update(ray_init_s=init, ray_wall_s=ray_wall, ray_cpus=cpus,
+               ray_episodes_per_s=sims / total, ray_episodes_per_s_after_init=sims / ray_wall,
+               local_steady_ms=1000 * local_ep, ray_steady_ms=1000 * ray_ep,
+               overhead_pct=100 * (ray_ep - local_ep) / local_ep,
+               end_to_end_pct=100 * (total - wall) / wall,
+               after_init_pct=100 * (ray_wall - wall) / wall)  # fmt: skip
+    nodes = ", ".join(f"{n['ip']}: {n['tasks']}" for n in rm["ray"]["nodes"].values())
+    print(f"  on Ray ({address or 'local'}, {cpus} CPUs; tasks per node {nodes}): ray.init "
+          f"{init:.1f} s, then the sweep {ray_wall:.1f} s, {sims / ray_wall:.1f} episodes/s "
+          f"({sims / total:.1f} with ray.init)")  # fmt: skip
+    print(f"  end to end vs the pool: {out['after_init_pct']:+.1f} % after ray.init, "
+          f"{out['end_to_end_pct']:+.1f} % with it (each backend's start-up included)")  # fmt: skip
+    ms = {b: ", ".join(f"{1000 * v[0]:.1f}" for v in steady[b]) for b in steady}
+    print(f"  steady state, wall per episode (after each worker's first row; {rounds} "
+          f"interleaved rounds, median): pool {1000 * local_ep:.1f} ms ({ms['local']}), Ray "
+          f"{1000 * ray_ep:.1f} ms ({ms['ray']}): Ray's overhead per episode "
+          f"{out['overhead_pct']:+.1f} % (target < 10 %)")  # fmt: skip
+    if address is None:  # a cluster's processes are not this session's: not counted
+        out.update(local_cpu_ms=1000 * local_cpu, ray_cpu_ms=1000 * ray_cpu,
+                   cpu_overhead_pct=100 * (ray_cpu - local_cpu) / local_cpu)  # fmt: skip
+        print(f"  steady state, CPU per episode (every process: driver, workers, and Ray's "
+              f"raylet, GCS, agents): pool {1000 * local_cpu:.1f} ms, Ray {1000 * ray_cpu:.1f} "
+              f"ms: {out['cpu_overhead_pct']:+.1f} %")  # fmt: skip
+    return out
+
+
+# --- RLlib against the project's rollout workers (bench --train --backend rllib) ---------
 
 
 def _rows(run: Path) -> list[dict[str, str]]:

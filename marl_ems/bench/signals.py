@@ -14,7 +14,7 @@ from __future__ import annotations
 import statistics
 import time
 
-from marl_ems.bench import check_rounds
+from marl_ems.bench.raw import check_rounds
 from marl_ems.config import load_scenario
 from marl_ems.env.corridor import EmsCorridorEnv
 
@@ -90,7 +90,7 @@ def bench_signals(
     return out
 
 
-if __name__ == "__main__":  # python -m marl_ems.bench_signals [scenario] [episodes]
+if __name__ == "__main__":  # python -m marl_ems.bench.signals [scenario] [episodes]
     import sys
 
     bench_signals(*(sys.argv[1:2] or ["paper_1x2_signals"]),
