@@ -90,12 +90,16 @@ nav:
       - Python API:
           - Overview: reference/api/index.md
           - ems_corridor_v0: reference/api/ems_corridor_v0.md
-          - gym_env: reference/api/gym_env.md
+          - env.corridor: reference/api/env/corridor.md
+          - env.gym: reference/api/env/gym.md
           - config: reference/api/config.md
           - start_state: reference/api/start_state.md
+          - agents: reference/api/agents.md
+          - agents.cav: reference/api/agents/cav.md
+          - agents.signal: reference/api/agents/signal.md
           - observations: reference/api/observations.md
           - rewards: reference/api/rewards.md
-          - agents: reference/api/agents.md
+          - plugins: reference/api/plugins.md
           - network: reference/api/network.md
           - sim: reference/api/sim.md
           - controllers: reference/api/controllers.md
@@ -105,15 +109,25 @@ nav:
           - oracle: reference/api/oracle.md
           - api: reference/api/api.md
           - evaluate: reference/api/evaluate.md
+          - episodes: reference/api/episodes.md
+          - pool: reference/api/pool.md
           - evaluate_ray: reference/api/evaluate_ray.md
+          - results: reference/api/results.md
           - summary: reference/api/summary.md
           - policy: reference/api/policy.md
-          - training: reference/api/training.md
-          - rllib_train: reference/api/rllib_train.md
-          - warm_start: reference/api/warm_start.md
-          - frozen: reference/api/frozen.md
-          - tune: reference/api/tune.md
+          - trainers.config: reference/api/trainers/config.md
+          - trainers.run: reference/api/trainers/run.md
+          - trainers.selection: reference/api/trainers/selection.md
+          - trainers.sb3: reference/api/trainers/sb3.md
+          - trainers.rllib: reference/api/trainers/rllib.md
+          - trainers.warm_start: reference/api/trainers/warm_start.md
+          - trainers.frozen: reference/api/trainers/frozen.md
+          - trainers.tune: reference/api/trainers/tune.md
           - audit: reference/api/audit.md
+          - reproduce: reference/api/reproduce.md
+          - cards: reference/api/cards.md
+          - timespace: reference/api/timespace.md
+          - signal_study: reference/api/signal_study.md
           - analysis.figures: reference/api/analysis/figures.md
           - analysis.penetration: reference/api/analysis/penetration.md
           - analysis.pareto: reference/api/analysis/pareto.md

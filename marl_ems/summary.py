@@ -116,6 +116,33 @@ def controller_means(
     return m, ci
 
 
+def evaluation_means(
+    rows: list[dict[str, Any]], controller: str, signal_controller: str = ""
+) -> dict[str, float]:
+    """The means over every row of ``controller`` (with ``signal_controller``, of that pair
+    only) of an evaluation: censored times (a vehicle that never passed counts at the window's
+    end), throughput, the humans' travel time and the cross street's delay; collisions and EMS
+    vehicles not passed summed. What a held-out evaluation scores a policy on
+    (``trainers.selection.held_out_means`` of a file's rows)."""
+    rows = [r for r in rows if r["controller"] == controller
+            and (not signal_controller or r.get("signal_controller") == signal_controller)]  # fmt: skip
+
+    def mean(vals: list[float]) -> float:
+        return mean_ci(vals)[0]
+
+    return {
+        "T_ev": mean([r["T_ev_c"] for r in rows]),
+        "T_cav": mean([r["T_cav_c"] for r in rows]),
+        "q": mean([r.get("q", math.nan) for r in rows]),
+        # mean travel time of the humans that entered and left within the window
+        "human_tt": mean([r.get("human_tt", math.nan) for r in rows]),
+        "collisions": float(sum(r.get("collisions", 0) for r in rows)),
+        "ems_failed": float(sum(1 for r in rows if not r["ems_passed"])),
+        # scenarios with signal agents: the cross street's stopped delay (veh s per episode)
+        "cross_delay": mean([r.get("cross_delay", math.nan) for r in rows]),
+    }
+
+
 def summary_table(
     rows: list[dict[str, Any]], controller: str, reference: str = "shockwave"
 ) -> dict[str, Any]:

@@ -92,7 +92,7 @@ def test_heatmap_files_written(rows, tmp_path):
 
 
 def test_reproduce_quick_end_to_end(tmp_path):
-    from marl_ems.analysis.report import reproduce
+    from marl_ems.reproduce import reproduce
 
     md = reproduce(quick=True, out=tmp_path / "report", results=tmp_path / "results")
     text = md.read_text()
@@ -111,7 +111,7 @@ def test_reproduce_quick_end_to_end(tmp_path):
 
 def test_timespace_for_a_chosen_setting(tmp_path):
     from marl_ems.analysis.figures import time_space_data
-    from marl_ems.analysis.report import timespace
+    from marl_ems.timespace import timespace
 
     paths = timespace("paper_1x1", 16.0, 46.0, ["shockwave", "idle"], tmp_path, workers=1)
     assert [p.suffix for p in paths] == [".png", ".svg"]

@@ -177,7 +177,8 @@ def test_labels_and_missing_bundles(tmp_path):
 def test_section_from_a_real_sweep(tmp_path):
     """Two settings (one held-out, one where the EMS vehicle arrives after the green), one
     seed: the section's table and answers carry the sweep's numbers."""
-    from marl_ems.analysis.signals import run_signal_study, signals_section
+    from marl_ems.analysis.signals import signals_section
+    from marl_ems.signal_study import run_signal_study
 
     info = run_signal_study(tmp_path / "results", quick=True, workers=2,
                             cavs=["idle", "shockwave"], signals=["fixed", "preempt"],
@@ -242,7 +243,7 @@ def test_model_cards_of_a_joint_pair(tmp_path):
     """A signal bundle's card evaluates it as the signal controller next to fixed and preempt
     (idle, shockwave and its CAV partner); the partner's card evaluates the CAV under fixed,
     preempt and the signal partner. One setting, one seed."""
-    from marl_ems.analysis.model_card import write_model_card
+    from marl_ems.cards import write_model_card
 
     tls = _random_bundle(tmp_path / "joint" / "tls", "tls")
     cav = _random_bundle(tmp_path / "joint" / "cav", "cav", seed=1)
@@ -269,7 +270,7 @@ def test_model_cards_of_a_joint_pair(tmp_path):
 
 
 def test_card_says_whether_the_selection_saw_the_late_settings():
-    from marl_ems.analysis.model_card import _late_selection
+    from marl_ems.cards import _late_selection
 
     def meta(grid: str) -> dict:
         return {"training": {"train_config": {"eval_grid": grid, "eval_seeds": 3}}}
@@ -284,7 +285,7 @@ def test_card_says_whether_the_selection_saw_the_late_settings():
 
 
 def test_selection_notes_name_the_settings_a_policy_was_selected_on(tmp_path):
-    from marl_ems.analysis.signals import selection_notes
+    from marl_ems.signal_study import selection_notes
 
     def bundle(name: str, grid: str) -> str:
         folder = tmp_path / name

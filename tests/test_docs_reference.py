@@ -3,8 +3,9 @@
 The reference pages are generated from the code: these tests walk the CLI parser and the config
 dataclasses on their own and check that every verb, option and key is in the generated text and
 that every key's field metadata says its unit; they run real sweeps and check that every column
-written is in the CSV registry (marl_ems.results.COLUMNS); and they build the site with
-``mkdocs build --strict`` (broken links and references fail it)."""
+written is in the CSV registry (marl_ems.results.COLUMNS); they check that every module of the
+package has its API page or is named as internal on the API overview; and they build the site
+with ``mkdocs build --strict`` (broken links and references fail it)."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import subprocess
 import sys
 import typing
 from dataclasses import dataclass, field
+from html import unescape
 from pathlib import Path
 from typing import Literal
 
@@ -353,6 +355,56 @@ def test_every_column_of_a_penetration_sweep_is_in_the_registry(tmp_path):
 # --- the site --------------------------------------------------------------------------------
 
 
+API = ROOT / "docs" / "reference" / "api"
+INTERNAL = "Not documented here, as internals:"
+
+
+def package_modules() -> list[str]:
+    """Every module of the package by its dotted name (packages by their own name)."""
+    out = []
+    for path in sorted((ROOT / "marl_ems").rglob("*.py")):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        if not any(p.startswith("_") for p in parts):
+            out.append(".".join(parts))
+    return out
+
+
+def owning_module(target: str, modules: list[str]) -> str:
+    """The module a ``::: target`` directive renders from: the longest module prefix."""
+    return max((m for m in modules if target == m or target.startswith(m + ".")), key=len)
+
+
+def test_every_module_has_an_api_page_or_is_named_internal():
+    modules = package_modules()
+    index = (API / "index.md").read_text()
+    table, _, internal = index.partition(INTERNAL)
+    assert internal, f"index.md lacks its paragraph on internals ({INTERNAL!r})"
+    named_internal = set(re.findall(r"`(marl_ems[\w.]*)`", internal))
+    rows = dict(re.findall(r"^\| \[`(marl_ems[\w.]*)`\]\(([\w/]+\.md)\) \| .+ \|$", table, re.M))
+    pages = {p.relative_to(API).as_posix() for p in API.rglob("*.md")} - {"index.md"}
+    # the table: one row per page, each row's module the one its page renders
+    assert sorted(rows.values()) == sorted(pages)
+    documented = set()
+    for module, page in rows.items():
+        targets = re.findall(r"^::: (marl_ems[\w.]*)", (API / page).read_text(), re.M)
+        assert targets, page
+        assert owning_module(targets[0], modules) == module, (page, targets[0])
+        documented |= {owning_module(t, modules) for t in targets}
+    for m in modules:
+        ancestors = {".".join(m.split(".")[:i]) for i in range(2, m.count(".") + 1)}
+        if m in documented or m in named_internal or ancestors & named_internal:
+            continue
+        # a package whose own file only gathers its modules is covered by theirs
+        if any(d.startswith(m + ".") for d in documented):
+            continue
+        raise AssertionError(f"{m}: neither an API page (docs/reference/api/) nor named as "
+                             "internal in docs/reference/api/index.md")  # fmt: skip
+    for m in named_internal:  # every internal named is a module of the package
+        assert m in modules, m
+
+
 def build_site(out: Path) -> subprocess.CompletedProcess:
     """``mkdocs build --strict`` of the repository's site into ``out`` (not with ``-q``: in
     mkdocs 1.6 it hides the warnings from ``--strict`` too, and the build passes)."""
@@ -385,13 +437,25 @@ def test_the_site_builds_strictly_with_the_generated_pages(tmp_path):
     assert "WARNING" not in res.stderr, res.stderr[-4000:]
     mdp = (site / "concepts" / "mdp.html").read_text()
     assert observation_table(mdp) is not None, "the MDP page lacks the observation table"
+    # the spec is marl_ems.env.corridor's docstring (the facade's __doc__ is set at run time
+    # only, which the docs' static analysis does not see): every section of it is on the page
+    headings = [unescape(re.sub(r"<[^>]+>", "", h)) for h in re.findall(
+        r'<h2 id="marl_ems\.env\.corridor--[^"]*"[^>]*>(.*?)</h2>', mdp, re.S)]  # fmt: skip
+    for name in ("Description", "Action space", "Observation space", "Rewards", "Signal agents",
+                 "Agent kinds of one's own", "Starting state", "Episode end", "Arguments"):  # fmt: skip
+        assert any(h.startswith(name) for h in headings), (name, headings)
     for page, must in (
         ("cli.html", "marl-ems evaluate"),
         ("scenario-keys.html", "signals.min_green"),
         ("training-keys.html", "ppo.n_steps"),
         ("csv-columns.html", "cross_delay"),
         ("api/index.html", "marl_ems.analysis.figures"),
-        ("api/ems_corridor_v0.html", "marl_ems.ems_corridor_v0.parallel_env"),
+        ("api/env/corridor.html", "marl_ems.env.corridor.parallel_env"),
+        # the facade users import from names each export and links to where it is documented
+        ("api/ems_corridor_v0.html", 'href="env/corridor.html#marl_ems.env.corridor.parallel_env"'),
+        ("api/ems_corridor_v0.html", 'href="env/gym.html#marl_ems.env.gym.gym_env"'),
+        ("api/trainers/config.html", "marl_ems.trainers.config.TrainConfig"),
+        ("api/results.html", "marl_ems.results.COLUMNS"),
         ("api/controllers.html", "marl_ems.controllers.shockwave.ShockwaveController"),
         ("api/analysis/figures.html", "marl_ems.analysis.figures.heatmap_data"),
     ):

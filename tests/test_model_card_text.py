@@ -39,7 +39,7 @@ def test_search_lines_of_the_shipped_searches(scen):
 
 @pytest.mark.slow
 def test_a_card_with_one_seed(tmp_path):
-    from marl_ems.analysis.model_card import write_model_card
+    from marl_ems.cards import write_model_card
 
     src = ROOT / "train" / "policies" / "paper_1x1"
     policy = tmp_path / "paper_1x1"

@@ -63,7 +63,7 @@ def test_two_timespace_settings_into_one_out_keep_their_own_episodes(tmp_path):
     results folder, so the second is neither refused nor drawn from the first's episode."""
     import numpy as np
 
-    from marl_ems.analysis.report import timespace
+    from marl_ems.timespace import timespace
 
     for x_a, d in ((16.0, 46.0), (40.0, 60.0)):
         paths = timespace("paper_1x1", x_a, d, ["idle"], tmp_path, workers=1)

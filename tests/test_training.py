@@ -243,7 +243,7 @@ def test_bad_training_config_is_named(tmp_path):
 def test_model_card_of_a_shipped_policy(tmp_path):
     import shutil
 
-    from marl_ems.analysis.model_card import write_model_card
+    from marl_ems.cards import write_model_card
 
     bundle = tmp_path / "paper_1x1"
     shutil.copytree(ROOT / "train" / "policies" / "paper_1x1", bundle,

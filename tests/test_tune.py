@@ -178,7 +178,8 @@ def test_bad_search_configs_are_refused_with_the_file_and_key(tmp_path: Path, te
 
 def test_search_and_seed_sections_of_a_model_card(search: Path, tmp_path: Path):
     from marl_ems.analysis.model_card import search_lines
-    from marl_ems.analysis.seeds import seed_lines, seed_table
+    from marl_ems.analysis.seeds import seed_lines
+    from marl_ems.cards import seed_table
 
     text = "\n".join(search_lines(search))
     assert "2 trials (2 TERMINATED)" in text and "Best trial" in text

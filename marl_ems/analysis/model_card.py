@@ -2,20 +2,20 @@
 scenario's default grid against the shockwave controller, the unassisted baseline and the
 oracle (``marl-ems card --policy train/policies/paper_1x2``). A bundle of a scenario with
 signal agents (a signal policy, ``"kind": "tls"``, or a CAV policy trained next to signals)
-is evaluated in CAV controller x signal controller pairs instead (``signal_card``)."""
+is evaluated in CAV controller x signal controller pairs instead (``write_signal_card``).
+
+The card's sweeps are run by ``marl_ems.cards`` (``write_model_card``, what ``marl-ems card``
+runs); the functions here write the card from the bundle's metadata and the rows those sweeps
+leave."""
 
 from __future__ import annotations
 
 import json
 import math
 import os
-import time
 from pathlib import Path
 from typing import Any
 
-from marl_ems.config import load_scenario
-from marl_ems.evaluate import evaluate
-from marl_ems.policy import load_bundle
 from marl_ems.results import atomic_write_text, read_rows
 from marl_ems.summary import controller_means, fmt, same_rows, summary_table
 
@@ -102,46 +102,39 @@ def search_lines(search: str | os.PathLike) -> list[str]:
     return lines
 
 
-def seed_sections(seed_search: str | os.PathLike, scen: str, seeds: int, workers: int) -> list[str]:
-    """Every training seed of the config against shockwave: on the default grid, and on the
-    scenario's test set where it has one."""
-    from marl_ems.analysis.seeds import seed_lines, seed_table
+def seed_sections(seed_search: str | os.PathLike, tables: dict[str, list[dict[str, Any]]]
+                  ) -> list[str]:  # fmt: skip
+    """Every training seed of the config against shockwave: on the default grid
+    (``tables["default"]``), and on the scenario's test set where it has one
+    (``tables["test"]``); the tables of ``marl_ems.cards.seed_table``."""
+    from marl_ems.analysis.seeds import seed_lines
 
     lines: list[str] = []
-
-    table = seed_table(seed_search, scen, seeds=seeds, workers=workers)
     lines += ["## Every training seed of the config (default grid, against shockwave)", "",
               f"The seeds in `{seed_search}`, each seed's best held-out policy:", "",
-              *seed_lines(table), ""]  # fmt: skip
-    if load_scenario(scen).evaluation.test:
-        test = seed_table(seed_search, scen, seeds=3, workers=workers, grid="test")
+              *seed_lines(tables["default"]), ""]  # fmt: skip
+    if tables.get("test") is not None:
         lines += ["## Every training seed on the test set (settings and seeds no selection "
-                  "saw)", "", *seed_lines(test, "test set (evaluation.test)"), ""]  # fmt: skip
+                  "saw)", "", *seed_lines(tables["test"], "test set (evaluation.test)"), ""]  # fmt: skip
     return lines
 
 
-def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2,
-                     results: str | os.PathLike | None = None, notes: str = "",
-                     search: str | os.PathLike | None = None,
-                     seed_search: str | os.PathLike | None = None,
-                     grids: dict[str, Any] | None = None) -> Path:  # fmt: skip
-    """The card of ``policy``; with ``search`` the ``marl-ems tune`` search that chose its
-    config, with ``seed_search`` every training seed of that config on the default grid.
-    ``grids`` (name -> settings, signal scenarios only): where ``signal_card`` evaluates."""
+def write_card(policy: str | os.PathLike, meta: dict[str, Any], sweep: dict[str, Any],
+               seeds: int, search: str | os.PathLike | None = None,
+               seed_search: str | os.PathLike | None = None,
+               seed_tables: dict[str, list[dict[str, Any]]] | None = None,
+               notes: str = "") -> Path:  # fmt: skip
+    """``policy``/MODEL_CARD.md from the bundle's metadata (``meta``, its policy.json) and the
+    card's sweep (``sweep``: ``csv``, the ``rl`` name, the ``others`` compared, the
+    ``agents_over`` settings and ``took``, as ``marl_ems.cards.card_sweep`` gives them); with
+    ``search`` the ``marl-ems tune`` search that chose its config, with ``seed_search`` and
+    ``seed_tables`` every training seed of that config (``seed_sections``)."""
     policy = Path(policy)
-    _, meta = load_bundle(policy)
     scen = meta["scenario"]["name"]
-    if meta.get("kind") == "tls" or load_scenario(scen).signals.agents:
-        if search or seed_search:
-            raise ValueError("--search and --seed-search: cards of signal-scenario bundles do "
-                             "not take them")  # fmt: skip
-        return signal_card(policy, seeds=seeds, workers=workers, results=results, notes=notes,
-                           grids=grids)  # fmt: skip
     tr = meta["training"]
     run = _run_dir(tr, policy)
     run_meta = json.loads((run / "run.json").read_text()) if (run / "run.json").exists() else {}
-    sweep = _card_sweep(policy, scen, tr, seeds, workers, results)
-    rows, rl = sweep["rows"], sweep["rl"]
+    rows, rl = read_rows(Path(sweep["csv"])), sweep["rl"]
     lines = [f"# Model card: `{policy.name}` ({scen})", ""]
     lines += _training_lines(tr, meta, run_meta)
     agents_over = sweep["agents_over"]
@@ -159,36 +152,13 @@ def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2
     if search:
         lines += ["## The search that chose the config", "", *search_lines(search), ""]
     if seed_search:
-        lines += seed_sections(seed_search, scen, seeds, workers)
+        lines += seed_sections(seed_search, seed_tables or {"default": []})
     if notes:
         lines += ["## Notes", "", notes.strip(), ""]
     lines += [f"Results: `{sweep['csv']}`.", ""]
     path = policy / "MODEL_CARD.md"
     atomic_write_text(path, "\n".join(lines))
     return path
-
-
-def _card_sweep(policy: Path, scen: str, tr: dict[str, Any], seeds: int, workers: int,
-                results: str | os.PathLike | None) -> dict[str, Any]:  # fmt: skip
-    """The bundle and its references on the default grid, where it was trained: the
-    training's agent settings (several CAVs, penetration) under the scenario's own evaluation
-    protocol. A folder already holding every row is reused (``took`` says so)."""
-    out_dir = Path(results) if results else policy / "evaluation"
-    rl = f"rl:{policy}"
-    agents_over = {k: v for k, v in tr["train_config"].get("scenario_overrides", {}).items()
-                   if k.startswith("agents.")}  # fmt: skip
-    several = agents_over.get("agents.placement") == "penetration"
-    others = ["shockwave", "idle", "platoon_split"] if several else ["shockwave", "idle", "oracle"]
-    t = time.perf_counter()
-    csv_path = evaluate(scen, [rl, *others], seeds=seeds, workers=workers, out=out_dir,
-                        overrides=agents_over or None, progress=False)  # fmt: skip
-    wall_eval = time.perf_counter() - t
-    manifest = json.loads((Path(csv_path).parent / "manifest.json").read_text())
-    took = (
-        f"{wall_eval:.0f} s" if manifest.get("rows_run", 1) else "rows reused from an earlier run"
-    )
-    return {"csv": csv_path, "rows": read_rows(csv_path), "rl": rl, "others": others,
-            "agents_over": agents_over, "took": took}  # fmt: skip
 
 
 def _training_lines(
@@ -269,32 +239,21 @@ def partner_bundle(policy: Path, kind: str) -> Path | None:
     return other if (other / "SHA256SUMS").exists() else None
 
 
-def _late_selection(meta: dict[str, Any], scen: str) -> str:
-    """Whether the training's selection (its ``eval_grid``) saw the late settings."""
-    from marl_ems.analysis.signals import LATE_GRID, selection_settings
+def late_selection_text(train_config: dict[str, Any],
+                        seen: set[tuple[float, float]] | None) -> str:  # fmt: skip
+    """Whether the training's selection (its ``eval_grid``, whose settings on the scenario are
+    ``seen``; None where it does not parse there) saw the late settings."""
+    from marl_ems.analysis.signals import LATE_GRID
 
-    tc = meta["training"].get("train_config", {})
-    seen = selection_settings(tc)
     if seen is None:
-        return f"the training selected on `{tc.get('eval_grid')}`"
+        return f"the training selected on `{train_config.get('eval_grid')}`"
     n = len(seen & {tuple(map(float, p)) for p in LATE_GRID})
     if not n:
         return "outside the training's selection settings"
     return (
         f"the training selected on {n} of these {len(LATE_GRID)} settings, with its first "
-        f"{_count(tc.get('eval_seeds', '?'), 'seed')}: not independent of the selection"
+        f"{_count(train_config.get('eval_seeds', '?'), 'seed')}: not independent of the selection"
     )
-
-
-def card_grids(scen: str) -> dict[str, Any]:
-    """Where a signal-scenario card evaluates: the held-out settings, and on paper_1x2_signals
-    also the study's arrivals after the green (where preemption fires)."""
-    from marl_ems.analysis.signals import LATE_GRID, SCENARIO
-
-    grids: dict[str, Any] = {"held_out": "held_out"}
-    if scen == SCENARIO:
-        grids["late"] = list(LATE_GRID)
-    return grids
 
 
 def _run_dir(tr: dict[str, Any], policy: Path) -> Path:
@@ -392,50 +351,35 @@ def _comparison_lines(rows: list[dict[str, Any]], rl: str, kind: str) -> list[st
     return out
 
 
-def signal_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2,
-                results: str | os.PathLike | None = None, notes: str = "",
-                grids: dict[str, Any] | None = None) -> Path:  # fmt: skip
-    """The card of a bundle of a scenario with signal agents. A signal policy runs as the
-    signal controller next to fixed and preempt, with idle and shockwave CAVs (and its jointly
-    trained CAV partner); a CAV policy runs next to shockwave and idle under fixed and preempt
-    (and its signal partner). Per grid: the study's table, its answers and this policy's paired
-    differences."""
+def write_signal_card(policy: str | os.PathLike, meta: dict[str, Any],
+                      evaluations: list[dict[str, Any]], seeds: int, cavs: list[str],
+                      signals: list[str], partner: Path | None = None, notes: str = "",
+                      late_note: str = "") -> Path:  # fmt: skip
+    """``policy``/MODEL_CARD.md of a bundle of a scenario with signal agents, from its metadata
+    and its sweeps (``evaluations``: per grid its ``name``, ``csv`` and ``took``, as
+    ``marl_ems.cards.signal_card`` runs them with the CAV controllers ``cavs`` and the signal
+    controllers ``signals``; ``partner``: the jointly trained bundle). Per grid: the study's
+    table, its answers and this policy's paired differences. ``late_note``: whether the
+    training's selection saw the ``late`` grid's settings."""
     from marl_ems.analysis.signals import signals_paragraph, signals_table, study_rows
 
     policy = Path(policy)
-    _, meta = load_bundle(policy)
     scen = meta["scenario"]["name"]
     kind = meta.get("kind", "cav")
     rl = f"rl:{policy}"
-    partner = partner_bundle(policy, kind)
-    if kind == "tls":
-        cavs = ["idle", "shockwave", *([f"rl:{partner}"] if partner else [])]
-        signals = [rl, "fixed", "preempt"]
-    else:
-        cavs = [rl, "shockwave", "idle"]
-        signals = ["fixed", "preempt", *([f"rl:{partner}"] if partner else [])]
-    grids = grids if grids is not None else card_grids(scen)
-    out_dir = Path(results) if results else policy / "evaluation"
     what = "signal policy" if kind == "tls" else "CAV policy"
     lines = [f"# Model card: `{policy.name}` ({scen}, {what})", "",
              *_trained_lines(meta, kind, partner, policy)]  # fmt: skip
-    csvs = []
-    for name, grid in grids.items():
-        t = time.perf_counter()
-        csv_path = evaluate(scen, cavs, grid=grid, seeds=seeds, workers=workers,
-                            out=out_dir / name, progress=False, signal_controllers=signals)  # fmt: skip
-        wall = time.perf_counter() - t
-        csvs.append(csv_path)
-        manifest = json.loads((Path(csv_path).parent / "manifest.json").read_text())
-        took = f"{wall:.0f} s" if manifest.get("rows_run", 1) else "rows reused from an earlier run"
-        rows = study_rows(csv_path, cavs, signals)
+    for ev in evaluations:
+        name = ev["name"]
+        rows = study_rows(Path(ev["csv"]), cavs, signals)
         n_set = len({r["setting"] for r in rows})
         where = ("the held-out settings (the training selected on these: not independent of "
                  "the selection)" if name == "held_out" else f"`{name}`")  # fmt: skip
         if name == "late":
-            where = "arrivals after the green (d 53.5-61 m, " + _late_selection(meta, scen) + ")"
+            where = "arrivals after the green (d 53.5-61 m, " + late_note + ")"
         lines += [f"## Evaluation: {where}, {_count(n_set, 'setting')} x {_count(seeds, 'seed')}", "",
-                  f"Command: `marl-ems card --policy {policy} --seeds {seeds}` ({took}). Means "
+                  f"Command: `marl-ems card --policy {policy} --seeds {seeds}` ({ev['took']}). Means "
                   "over the settings with 95 % intervals over seeds; travel times censored at "
                   "the 120 s window; cross delay: the cross street's stopped delay per episode.",
                   "", *signals_table(rows), "",
@@ -444,7 +388,7 @@ def signal_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2,
                   *_comparison_lines(rows, rl, kind), "", *signals_paragraph(rows)]  # fmt: skip
     if notes:
         lines += ["## Notes", "", notes.strip(), ""]
-    lines += ["Results: " + ", ".join(f"`{c}`" for c in csvs) + ".", ""]
+    lines += ["Results: " + ", ".join(f"`{ev['csv']}`" for ev in evaluations) + ".", ""]
     path = policy / "MODEL_CARD.md"
     atomic_write_text(path, "\n".join(lines))
     return path

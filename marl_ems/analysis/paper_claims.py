@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections import defaultdict
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -146,6 +147,28 @@ def _absent(row: dict[str, Any], what: str) -> dict[str, Any]:
     return row
 
 
+@dataclass(frozen=True)
+class _Sweep:
+    """What the claims of one sweep are measured on: its rows, the DRL controller's name in them
+    (None when absent), the reference's, the controllers present, and why a claim is not
+    measured without DRL or reference rows."""
+
+    rows: list[dict[str, Any]]
+    drl: str | None
+    reference: str
+    have: set[str]
+    why_drl: str
+    why_ref: str
+
+    def missing(self) -> str | None:
+        """Why DRL-vs-reference claims cannot be measured here (None: they can)."""
+        if self.drl is None:
+            return self.why_drl
+        if self.reference not in self.have:
+            return self.why_ref
+        return None
+
+
 def paper_claims_table(
     rows: list[dict[str, Any]], scenario: str, learned: str | None, reference: str = "shockwave"
 ) -> list[dict[str, Any]]:
@@ -163,24 +186,33 @@ def paper_claims_table(
         else f"no DRL results (no shipped policy for {scenario})"
     )  # fmt: skip
     why_ref = f"no {reference} results in the sweep"
+    sweep = _Sweep(rows, drl, reference, have, why_drl, why_ref)
     two = scenario == "paper_1x2"
-    scope_grid = SCOPE_1X2 if two else SCOPE_1X2_HERE
+    out = _grid_claims(sweep, SCOPE_1X2 if two else SCOPE_1X2_HERE)
+    if not two:
+        return out
+    return out + _named_setting_claims(sweep)
+
+
+def _grid_row(sweep: _Sweep, row: dict[str, Any], metric: str, op: str, target: float, want: str,
+              opposite: float | None) -> dict[str, Any]:  # fmt: skip
+    """A claim on the grid mean of the per-setting % differences (mean over seeds)."""
+    why = sweep.missing()
+    if why is not None:
+        return _absent(row, why)
+    m, hw, n = grid_mean_ci(seed_pcts(sweep.rows, sweep.drl, sweep.reference, metric))
+    v, ok = verdict(m, op, target, want, _pct(m), opposite, m - hw, m + hw)
+    row.update(project=_pct(m), interval=_interval(m, hw, n, _pct), verdict=v,
+               reproduced=ok, value=m)  # fmt: skip
+    return row
+
+
+def _grid_claims(sweep: _Sweep, scope_grid: str) -> list[dict[str, Any]]:
+    """The claims over the grid (both scenarios): EMS kept, the CAV's average, the settings
+    with the CAV 25 % better, throughput in the majority of settings."""
     out: list[dict[str, Any]] = []
-
-    def grid_row(row: dict[str, Any], metric: str, op: str, target: float, want: str,
-                 opposite: float | None) -> dict[str, Any]:  # fmt: skip
-        if drl is None:
-            return _absent(row, why_drl)
-        if reference not in have:
-            return _absent(row, why_ref)
-        m, hw, n = grid_mean_ci(seed_pcts(rows, drl, reference, metric))
-        v, ok = verdict(m, op, target, want, _pct(m), opposite, m - hw, m + hw)
-        row.update(project=_pct(m), interval=_interval(m, hw, n, _pct), verdict=v,
-                   reproduced=ok, value=m)  # fmt: skip
-        return row
-
     # 1. EMS kept
-    out.append(grid_row(
+    out.append(_grid_row(sweep,
         _row("EMS travel time kept (grid mean of per-setting %, positive = DRL faster)",
              "EMS kept",
              'Sec. Performance comparison: "keeping the EMS vehicle travel time as same as the '
@@ -190,148 +222,158 @@ def paper_claims_table(
              f"same as model-based (test: >= {EMS_KEPT_PCT:+g} %)"),
         "T_ev_c", ">=", EMS_KEPT_PCT, f">= {EMS_KEPT_PCT:+g} %", None))  # fmt: skip
     # 2. CAV average
-    out.append(grid_row(
+    out.append(_grid_row(sweep,
         _row("CAV travel time, grid mean of per-setting % (positive = DRL faster)",
              "CAV average",
              'Abstract: "Across 19 considered settings ... achieving an average improvement '
              'of 9%"', scope_grid, "+9 % (19 settings)"),
         "T_cav_c", ">=", 9.0, ">= +9 %", 0.0))  # fmt: skip
-    # 3. settings >= 25 % better (count over per-setting means)
+    out.append(_cav_25_claim(sweep, scope_grid))
+    out.append(_throughput_claim(sweep))
+    return out
+
+
+def _cav_25_claim(sweep: _Sweep, scope_grid: str) -> dict[str, Any]:
+    """3. Settings >= 25 % better (count over per-setting means)."""
     row = _row("Settings with CAV travel time >= 25 % better (of per-setting means)",
                "CAV >= 25 % settings",
                'Abstract: "the learned DRL controller excels by 25% in reducing the travel time '
                'in six instances"', scope_grid, "6 of 19")  # fmt: skip
-    if drl is None:
-        out.append(_absent(row, why_drl))
-    elif reference not in have:
-        out.append(_absent(row, why_ref))
-    else:
-        cells = compare(rows, drl, reference, "T_cav_c")
-        k = sum(1 for c in cells if c.pct >= 25.0)
-        v, ok = verdict(float(k), ">=", 6.0, ">= 6", f"{k} of {len(cells)}")
-        spread = count_range(seed_pcts(rows, drl, reference, "T_cav_c"), lambda x: x >= 25.0)
-        row.update(project=f"{k} of {len(cells)}", interval=spread, verdict=v, reproduced=ok,
-                   value=float(k))  # fmt: skip
-        out.append(row)
-    # 4. throughput higher in the majority of settings
+    why = sweep.missing()
+    if why is not None:
+        return _absent(row, why)
+    rows, drl, reference = sweep.rows, sweep.drl, sweep.reference
+    cells = compare(rows, drl, reference, "T_cav_c")
+    k = sum(1 for c in cells if c.pct >= 25.0)
+    v, ok = verdict(float(k), ">=", 6.0, ">= 6", f"{k} of {len(cells)}")
+    spread = count_range(seed_pcts(rows, drl, reference, "T_cav_c"), lambda x: x >= 25.0)
+    row.update(project=f"{k} of {len(cells)}", interval=spread, verdict=v, reproduced=ok,
+               value=float(k))  # fmt: skip
+    return row
+
+
+def _throughput_claim(sweep: _Sweep) -> dict[str, Any]:
+    """4. Throughput higher in the majority of settings."""
     row = _row("Settings with higher throughput under DRL (of per-setting means)",
                "throughput majority",
                'Sec. Performance comparison: "the DRL controller can maintain superior '
                'throughput in the majority of the cases" (Figs. throughput_single, throughput)',
                SCOPE_BOTH, "majority (> half)")  # fmt: skip
-    if drl is None:
-        out.append(_absent(row, why_drl))
-    elif reference not in have:
-        out.append(_absent(row, why_ref))
-    else:
-        cells = compare(rows, drl, reference, "q")
-        better = sum(1 for c in cells if c.pct > 0)
-        worse = sum(1 for c in cells if c.pct < 0)
-        half = len(cells) / 2
-        got = f"{better} of {len(cells)} ({worse} lower)"
-        v, ok = verdict(float(better), ">", half, f"> {half:g}", got)
-        if not ok and worse > half:
-            v = f"opposite ({got} vs > {half:g})"
-        m, _, _ = grid_mean_ci(seed_pcts(rows, drl, reference, "q"))
-        spread = count_range(seed_pcts(rows, drl, reference, "q"), lambda x: x > 0)
-        row.update(project=f"{got}; mean {_pct(m)}", interval=spread, verdict=v,
-                   reproduced=ok, value=float(better))  # fmt: skip
-        out.append(row)
-    if not two:
-        return out
-    return out + _named_setting_claims(rows, drl, reference, have, why_drl, why_ref)
+    why = sweep.missing()
+    if why is not None:
+        return _absent(row, why)
+    rows, drl, reference = sweep.rows, sweep.drl, sweep.reference
+    cells = compare(rows, drl, reference, "q")
+    better = sum(1 for c in cells if c.pct > 0)
+    worse = sum(1 for c in cells if c.pct < 0)
+    half = len(cells) / 2
+    got = f"{better} of {len(cells)} ({worse} lower)"
+    v, ok = verdict(float(better), ">", half, f"> {half:g}", got)
+    if not ok and worse > half:
+        v = f"opposite ({got} vs > {half:g})"
+    m, _, _ = grid_mean_ci(seed_pcts(rows, drl, reference, "q"))
+    spread = count_range(seed_pcts(rows, drl, reference, "q"), lambda x: x > 0)
+    row.update(project=f"{got}; mean {_pct(m)}", interval=spread, verdict=v,
+               reproduced=ok, value=float(better))  # fmt: skip
+    return row
 
 
-def _named_setting_claims(rows: list[dict[str, Any]], drl: str | None, reference: str,
-                          have: set[str], why_drl: str,
-                          why_ref: str) -> list[dict[str, Any]]:  # fmt: skip
+def _at_setting(sweep: _Sweep, row: dict[str, Any], named: tuple[float, float], metric: str,
+                op: str, target: float, want: str, opposite: float | None) -> dict[str, Any]:  # fmt: skip
+    """A claim on the % difference at one named setting (mean over seeds)."""
+    s = setting_index(sweep.rows, *named)
+    if s is None:
+        return _absent(row, "setting not in the sweep")
+    why = sweep.missing()
+    if why is not None:
+        return _absent(row, why)
+    pcts = seed_pcts(sweep.rows, sweep.drl, sweep.reference, metric)
+    m, hw, n = mean_ci([p[s] for p in pcts.values() if s in p])
+    v, ok = verdict(m, op, target, want, _pct(m), opposite, m - hw, m + hw)
+    row.update(project=_pct(m), interval=_interval(m, hw, n, _pct), verdict=v,
+               reproduced=ok, value=m)  # fmt: skip
+    return row
+
+
+def _behaviour(sweep: _Sweep, row: dict[str, Any], named: tuple[float, float],
+               controller: str | None, why: str, waits: bool) -> dict[str, Any]:  # fmt: skip
+    """A claim that ``controller``'s CAV waits (or does not) at one named setting: its travel
+    time over idle's (same seed) against WAIT_RATIO."""
+    s = setting_index(sweep.rows, *named)
+    if s is None:
+        return _absent(row, "setting not in the sweep")
+    if controller is None or controller not in sweep.have:
+        return _absent(row, why)
+    if "idle" not in sweep.have:
+        return _absent(row, "no idle results in the sweep (the wait test needs them)")
+    m, hw, n = wait_ratio(sweep.rows, controller, s)
+    if math.isnan(m):
+        return _absent(row, "no paired idle rows at this setting")
+    does = "waits" if m >= WAIT_RATIO else "does not wait"
+    want = f"{'waits' if waits else 'does not wait'}: {'>=' if waits else '<'} {WAIT_RATIO:g}x"
+    ok = (m >= WAIT_RATIO) == waits
+    v = "reproduced" if ok else f"opposite ({does}, {_ratio(m)}, vs {want})"
+    row.update(project=f"{does} ({_ratio(m)})", interval=_interval(m, hw, n, _ratio),
+               verdict=v, reproduced=ok, value=m)  # fmt: skip
+    return row
+
+
+def _where(rows: list[dict[str, Any]], named: tuple[float, float]) -> str:
+    """A named setting as a claim names it: as swept (requested and placed), or as asked."""
+    if setting_index(rows, *named) is None:
+        return f"x_a = {named[0]:g} m, d = {named[1]:g} m"
+    return setting_label(rows, *named)
+
+
+TS2 = ('Sec. Performance comparison (Fig. ts2): "The selected instance corresponds to '
+       'x_a = 1m and d = 16m. Under this setting, the learned DRL controller reduces the '
+       'travel time of the CAV by 6.4%"')  # fmt: skip
+TS3 = ('Sec. Performance comparison (Fig. ts3, x_a = -191.0, d = 8.5): "While CAV under the '
+       'model-based controller does not wait for the EMS vehicle, DRL controller makes the '
+       'CAV waits"')  # fmt: skip
+
+
+def _named_setting_claims(sweep: _Sweep) -> list[dict[str, Any]]:
     """The claims at the paper's named settings (1x2 only), one dict each as
     paper_claims_table gives them."""
-    out: list[dict[str, Any]] = []
-
-    # Named settings (1x2 only).
-    def at_setting(row: dict[str, Any], named: tuple[float, float], metric: str, op: str,
-                   target: float, want: str, opposite: float | None) -> dict[str, Any]:  # fmt: skip
-        s = setting_index(rows, *named)
-        if s is None:
-            return _absent(row, "setting not in the sweep")
-        if drl is None:
-            return _absent(row, why_drl)
-        if reference not in have:
-            return _absent(row, why_ref)
-        vals = [p[s] for p in seed_pcts(rows, drl, reference, metric).values() if s in p]
-        m, hw, n = mean_ci(vals)
-        v, ok = verdict(m, op, target, want, _pct(m), opposite, m - hw, m + hw)
-        row.update(project=_pct(m), interval=_interval(m, hw, n, _pct), verdict=v,
-                   reproduced=ok, value=m)  # fmt: skip
-        return row
-
-    def behaviour(row: dict[str, Any], named: tuple[float, float], controller: str | None,
-                  why: str, waits: bool) -> dict[str, Any]:  # fmt: skip
-        s = setting_index(rows, *named)
-        if s is None:
-            return _absent(row, "setting not in the sweep")
-        if controller is None or controller not in have:
-            return _absent(row, why)
-        if "idle" not in have:
-            return _absent(row, "no idle results in the sweep (the wait test needs them)")
-        m, hw, n = wait_ratio(rows, controller, s)
-        if math.isnan(m):
-            return _absent(row, "no paired idle rows at this setting")
-        does = "waits" if m >= WAIT_RATIO else "does not wait"
-        want = f"{'waits' if waits else 'does not wait'}: {'>=' if waits else '<'} {WAIT_RATIO:g}x"
-        ok = (m >= WAIT_RATIO) == waits
-        v = "reproduced" if ok else f"opposite ({does}, {_ratio(m)}, vs {want})"
-        row.update(project=f"{does} ({_ratio(m)})", interval=_interval(m, hw, n, _ratio),
-                   verdict=v, reproduced=ok, value=m)  # fmt: skip
-        return row
-
-    def where(named: tuple[float, float]) -> str:
-        if setting_index(rows, *named) is None:
-            return f"x_a = {named[0]:g} m, d = {named[1]:g} m"
-        return setting_label(rows, *named)
-
-    ts2 = ('Sec. Performance comparison (Fig. ts2): "The selected instance corresponds to '
-           'x_a = 1m and d = 16m. Under this setting, the learned DRL controller reduces the '
-           'travel time of the CAV by 6.4%"')  # fmt: skip
-    ts3 = ('Sec. Performance comparison (Fig. ts3, x_a = -191.0, d = 8.5): "While CAV under the '
-           'model-based controller does not wait for the EMS vehicle, DRL controller makes the '
-           'CAV waits"')  # fmt: skip
-    out.append(at_setting(
-        _row(f"CAV travel time at {where(NAMED_1)} (% vs model-based)", "CAV at (1, 16)", ts2,
-             SCOPE_1X2, "+6.4 %"),
-        NAMED_1, "T_cav_c", ">=", 6.4, ">= +6.4 %", 0.0))  # fmt: skip
-    out.append(at_setting(
-        _row(f"EMS travel time at {where(NAMED_1)} (% vs model-based)", "EMS at (1, 16)",
-             'Sec. Performance comparison: "keeping the EMS vehicle travel time as same as the '
-             'model-based controller" (the green region of Fig. performacne)', SCOPE_1X2,
-             f"kept (test: >= {EMS_KEPT_PCT:+g} %)"),
-        NAMED_1, "T_ev_c", ">=", EMS_KEPT_PCT, f">= {EMS_KEPT_PCT:+g} %", None))  # fmt: skip
-    out.append(behaviour(
-        _row(f"Model-based CAV at {where(NAMED_2)}: waits? (T_cav / idle's, same seed)",
-             "shockwave CAV drives on at (-191, 8.5)",
-             ts3 + '; "the CAV under model-based controller [does] not ... assist the EMS '
-             'vehicle and therefore drive[s] as usual"', SCOPE_1X2,
-             f"does not wait (< {WAIT_RATIO:g}x idle)"),
-        NAMED_2, reference if reference in have else None, why_ref, waits=False))  # fmt: skip
-    out.append(behaviour(
-        _row(f"DRL CAV at {where(NAMED_2)}: waits? (T_cav / idle's, same seed)",
-             "DRL CAV waits at (-191, 8.5)", ts3, SCOPE_1X2,
-             f"waits (>= {WAIT_RATIO:g}x idle)"),
-        NAMED_2, drl, why_drl, waits=True))  # fmt: skip
-    out.append(at_setting(
-        _row(f"EMS travel time at {where(NAMED_2)} (% vs model-based)", "EMS at (-191, 8.5)",
-             'Sec. Performance comparison: "While such behavior makes the travel time of the '
-             'EMS vehicle marginally better"', SCOPE_1X2, "marginally better (> 0 %)"),
-        NAMED_2, "T_ev_c", ">", 0.0, "> 0 %", EMS_KEPT_PCT))  # fmt: skip
-    out.append(at_setting(
-        _row(f"Throughput at {where(NAMED_2)} (% vs model-based; the paper's failure case)",
-             "throughput at (-191, 8.5)",
-             'Sec. Performance comparison: "the disruption it causes on the CAV and the rest of '
-             'the following traffic is significant as can be seen from the -27% throughput '
-             'difference"', SCOPE_1X2, "-27 %"),
-        NAMED_2, "q", "<=", -27.0, "<= -27 %", 0.0))  # fmt: skip
-    return out
+    rows, reference = sweep.rows, sweep.reference
+    where1, where2 = _where(rows, NAMED_1), _where(rows, NAMED_2)
+    return [
+        _at_setting(sweep,
+            _row(f"CAV travel time at {where1} (% vs model-based)", "CAV at (1, 16)", TS2,
+                 SCOPE_1X2, "+6.4 %"),
+            NAMED_1, "T_cav_c", ">=", 6.4, ">= +6.4 %", 0.0),
+        _at_setting(sweep,
+            _row(f"EMS travel time at {where1} (% vs model-based)", "EMS at (1, 16)",
+                 'Sec. Performance comparison: "keeping the EMS vehicle travel time as same as '
+                 'the model-based controller" (the green region of Fig. performacne)',
+                 SCOPE_1X2, f"kept (test: >= {EMS_KEPT_PCT:+g} %)"),
+            NAMED_1, "T_ev_c", ">=", EMS_KEPT_PCT, f">= {EMS_KEPT_PCT:+g} %", None),
+        _behaviour(sweep,
+            _row(f"Model-based CAV at {where2}: waits? (T_cav / idle's, same seed)",
+                 "shockwave CAV drives on at (-191, 8.5)",
+                 TS3 + '; "the CAV under model-based controller [does] not ... assist the EMS '
+                 'vehicle and therefore drive[s] as usual"', SCOPE_1X2,
+                 f"does not wait (< {WAIT_RATIO:g}x idle)"),
+            NAMED_2, reference if reference in sweep.have else None, sweep.why_ref, waits=False),
+        _behaviour(sweep,
+            _row(f"DRL CAV at {where2}: waits? (T_cav / idle's, same seed)",
+                 "DRL CAV waits at (-191, 8.5)", TS3, SCOPE_1X2,
+                 f"waits (>= {WAIT_RATIO:g}x idle)"),
+            NAMED_2, sweep.drl, sweep.why_drl, waits=True),
+        _at_setting(sweep,
+            _row(f"EMS travel time at {where2} (% vs model-based)", "EMS at (-191, 8.5)",
+                 'Sec. Performance comparison: "While such behavior makes the travel time of the '
+                 'EMS vehicle marginally better"', SCOPE_1X2, "marginally better (> 0 %)"),
+            NAMED_2, "T_ev_c", ">", 0.0, "> 0 %", EMS_KEPT_PCT),
+        _at_setting(sweep,
+            _row(f"Throughput at {where2} (% vs model-based; the paper's failure case)",
+                 "throughput at (-191, 8.5)",
+                 'Sec. Performance comparison: "the disruption it causes on the CAV and the rest '
+                 'of the following traffic is significant as can be seen from the -27% '
+                 'throughput difference"', SCOPE_1X2, "-27 %"),
+            NAMED_2, "q", "<=", -27.0, "<= -27 %", 0.0),
+    ]  # fmt: skip
 
 
 def claims_markdown(claims: list[dict[str, Any]]) -> list[str]:

@@ -1,8 +1,10 @@
-"""``marl-ems reproduce``: the default sweeps of both paper scenarios with the shipped policies,
-the shockwave controller, the unassisted baseline and the oracle; figures; ``report/index.md``
-and a self-contained ``report/index.html``. Sweeps reuse complete results on a rerun.
+"""The report of ``marl-ems reproduce``: figures, ``report/index.md`` and a self-contained
+``report/index.html``, written from result folders only (``write_report``).
 
-Figure and table functions read result files only.
+The sweeps it reads (the default sweeps of both paper scenarios with the shipped policies, the
+shockwave controller, the unassisted baseline and the oracle; the search's hold:T family; the
+penetration and signal studies) are run by ``marl_ems.reproduce``; a single setting's
+time-space diagram (``marl-ems timespace``) by ``marl_ems.timespace``.
 """
 
 from __future__ import annotations
@@ -30,7 +32,6 @@ from marl_ems.analysis.objectives import (
     audit_lines,
     objectives_markdown,
     read_audit,
-    shipped_objectives,
 )
 from marl_ems.analysis.paper_claims import (
     EMS_KEPT_PCT,
@@ -46,17 +47,17 @@ from marl_ems.analysis.pareto import (
     read_references,
     read_trials,
 )
-from marl_ems.config import load_scenario
-from marl_ems.evaluate import evaluate
 from marl_ems.results import atomic_write_text, read_rows, trajectory_path
-from marl_ems.summary import TIME_METRICS, controller_means, fmt, same_rows, summary_table
-from marl_ems.versions import command_line, provenance
+from marl_ems.summary import (
+    TIME_METRICS,
+    controller_means,
+    evaluation_means,
+    fmt,
+    same_rows,
+    summary_table,
+)
+from marl_ems.versions import provenance
 
-SCENARIOS = ("paper_1x1", "paper_1x2")
-# The objective whose policy the claims table and the figures show, per scenario: the one
-# whose shipped policy meets the bar (paper_1x1's travel-time policy; paper_1x2's travel-time
-# policy does not, so its section keeps the Eq. 7 policy shipped before).
-HEADLINE = {"paper_1x1": "travel_time", "paper_1x2": "eq7"}
 NAMED = ((1.0, 16.0), (-191.0, 8.5))  # the paper's Fig. 11 and Fig. 12 settings
 CLAIMS_NOTE = (
     "Project: DRL vs the shockwave (model-based) controller, positive = DRL better. Grid "
@@ -83,10 +84,6 @@ def _safe(name: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name).strip("_")
 
 
-def policy_path(scenario: str) -> Path:
-    return _root() / "train" / "policies" / scenario
-
-
 def _shown(path: Path) -> str:
     """A path as the report prints it: relative to the repository when inside it."""
     try:
@@ -104,67 +101,6 @@ def named_indices(grid: list[tuple[float, float]]) -> list[int]:
     return [i for i, p in enumerate(grid) if tuple(p) in NAMED]
 
 
-def quick_grid(grid: list[tuple[float, float]]) -> list[tuple[float, float]]:
-    """The named settings plus the first and last of the grid: every step still runs."""
-    keep = sorted(set(named_indices(grid)) | {0, len(grid) - 1})
-    return [tuple(grid[i]) for i in keep]
-
-
-def run_sweeps(results: Path, quick: bool, workers: int, backend: str = "local",
-               address: str | None = None) -> dict[str, dict[str, Any]]:  # fmt: skip
-    out = {}
-    for scen in SCENARIOS:
-        cfg = load_scenario(scen)
-        grid = [tuple(p) for p in cfg.evaluation.grid]
-        if quick:
-            grid = quick_grid(grid)
-        # every shipped objective's policy, the headline first (travel time where shipped)
-        objectives = shipped_objectives(scen, _root() / "train" / "policies")
-        objectives.sort(key=lambda o: o["key"] != HEADLINE.get(scen, "travel_time"))
-        learned = [f"rl:{o['path']}" for o in objectives]
-        controllers = [*learned, "shockwave", "idle", "oracle"]
-        sub = results / ("quick" if quick else "full")
-        csv_path = evaluate(scen, controllers, grid=grid, seeds=1 if quick else 5, workers=workers,
-                            out=sub, record=named_indices(grid), backend=backend,
-                            address=address)  # fmt: skip
-        test_csv = None
-        if learned and cfg.evaluation.test:  # the test set, which no selection saw
-            test = [tuple(p) for p in cfg.evaluation.test]
-            test_csv = evaluate(scen, [*learned, "shockwave", "idle"],
-                                grid=[test[0], test[-1]] if quick else test,
-                                seeds=1 if quick else 3, workers=workers, out=sub / "test",
-                                backend=backend, address=address)  # fmt: skip
-        out[scen] = {"csv": csv_path, "controllers": controllers, "grid": grid, "cfg": cfg,
-                     "objectives": objectives, "test_csv": test_csv,
-                     "search_holds_csv": run_search_holds(scen, sub, quick, workers, backend,
-                                                          address)}  # fmt: skip
-    return out
-
-
-# hold:T on the search's figure (every T of the audit; three in --quick)
-SEARCH_HOLDS = (4, 6, 8, 10, 12, 14, 17, 20, 30)
-QUICK_SEARCH_HOLDS = (6, 14, 30)
-
-
-def run_search_holds(scen: str, results: Path, quick: bool, workers: int,
-                     backend: str = "local", address: str | None = None) -> Path | None:  # fmt: skip
-    """The scripted hold:T family, and shockwave as the check that the settings and seeds are
-    the references' (references.csv), on the shipped search's held-out settings and evaluation
-    seeds: the points next to the trials on the Pareto figure. None without a shipped search."""
-    meta_path = search_path(scen) / "search.json"
-    if not meta_path.exists():
-        return None
-    from marl_ems.trainers.tune import search_from_dict, trial_train_config
-
-    cfg = search_from_dict(json.loads(meta_path.read_text())["search"])  # shipped configs
-    tcfg = trial_train_config(cfg, {}, 0)
-    scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
-    holds = QUICK_SEARCH_HOLDS if quick else SEARCH_HOLDS
-    return evaluate(scfg, ["shockwave", *(f"hold:{t}" for t in holds)], grid="held_out",
-                    seeds=tcfg.eval_seeds, workers=workers, out=results / "search_holds",
-                    progress=False, backend=backend, address=address)  # fmt: skip
-
-
 def _baseline_of(info: dict[str, Any]) -> str | None:
     """'idle' when the headline policy's rows equal idle's (it then counts as idle)."""
     learned = [c for c in info["controllers"] if c.startswith("rl:")]
@@ -179,26 +115,28 @@ def scenario_claims(scen: str, info: dict[str, Any]) -> list[dict[str, Any]]:
     return paper_claims_table(rows, scen, learned[0] if learned else None)
 
 
+def _hold_s(name: str) -> float:
+    """T (s) of a ``hold:T`` controller's name in a results file."""
+    return float(name.partition(":")[2])
+
+
 def search_holds(holds_csv: Path | None, refs: list[dict[str, Any]]) -> tuple[list[dict], str]:
     """(hold:T means on the held-out settings, a note): the points, in T's order, only where
     the sweep's shockwave means are references.csv's (the same settings and seeds)."""
-    from marl_ems.controllers import parse_hold
-    from marl_ems.trainers.selection import held_out_means
-
     if holds_csv is None or not Path(holds_csv).exists():
         return [], ""
     rows = read_rows(holds_csv)
     names = sorted({r["controller"] for r in rows if str(r["controller"]).startswith("hold:")},
-                   key=parse_hold)  # fmt: skip
-    sw = held_out_means(holds_csv, "shockwave")
+                   key=_hold_s)  # fmt: skip
+    sw = evaluation_means(rows, "shockwave")
     ref = next((r for r in refs if r["controller"] == "shockwave"), None)
     if ref is None or not all(math.isclose(sw[k], ref[k], rel_tol=1e-9, abs_tol=1e-9)
                               for k in ("T_ev", "T_cav")):  # fmt: skip
         return [], (f"The hold:T points are left out: the held-out settings or seeds of "
                     f"`{_shown(holds_csv)}` are not the search's (its shockwave means differ "
                     "from references.csv's).")  # fmt: skip
-    points = [{"controller": n, **held_out_means(holds_csv, n)} for n in names]
-    return points, (f"hold:T (T = {', '.join(f'{parse_hold(n):g}' for n in names)} s: full "
+    points = [{"controller": n, **evaluation_means(rows, n)} for n in names]
+    return points, (f"hold:T (T = {', '.join(f'{_hold_s(n):g}' for n in names)} s: full "
                     "braking while the EMS vehicle is in range and upstream, for at most T s) on "
                     f"the same held-out settings and seeds (`{_shown(holds_csv)}`).")  # fmt: skip
 
@@ -206,7 +144,8 @@ def search_holds(holds_csv: Path | None, refs: list[dict[str, Any]]) -> tuple[li
 def search_section(scen: str, search_dir: Path, fig_dir: Path, y: str = "T_cav",
                    holds_csv: Path | None = None) -> tuple[list[str], list[Path]]:  # fmt: skip
     """The search's Pareto figure (EMS time against ``y``: the CAV's time, or ``human_tt`` for
-    several CAVs) with the hold:T family where ``holds_csv`` holds it (run_search_holds), trial
+    several CAVs) with the hold:T family where ``holds_csv`` holds it
+    (``marl_ems.reproduce.run_search_holds``), trial
     count and best trial, or a line saying none is shipped."""
     lines = ["### Search", ""]
     trials_csv, refs_csv = search_dir / "trials.csv", search_dir / "references.csv"
@@ -398,30 +337,6 @@ def timespace_figures(scen: str, info: dict[str, Any], rows: list[dict[str, Any]
 METRIC_TITLE = {"T_cav": "CAV travel time", "T_ev": "EMS travel time", "q": "throughput"}
 
 
-PENETRATION_RATES = (0.0, 0.1, 0.25, 0.5, 1.0)
-
-
-def run_penetration(results: Path, quick: bool, workers: int, backend: str = "local",
-                    address: str | None = None) -> dict[str, Any]:  # fmt: skip
-    """paper_1x2 at several CAV penetration rates: idle, shockwave, platoon_split and the
-    single-CAV policy run by every CAV (does a policy trained alone generalize to many?)."""
-    from marl_ems.evaluate import evaluate_penetration
-
-    scen = "paper_1x2"
-    cfg = load_scenario(scen)
-    grid = [tuple(p) for p in cfg.evaluation.grid]
-    rates = (0.0, 0.5) if quick else PENETRATION_RATES
-    controllers = ["idle", "shockwave", "platoon_split"]
-    for pol in (policy_path(scen), policy_path(f"{scen}_p025")):
-        if (pol / "SHA256SUMS").exists():
-            controllers.insert(0, f"rl:{pol}")
-    sub = results / ("quick" if quick else "full")
-    evaluate_penetration(scen, controllers, rates, out=sub, grid=quick_grid(grid) if quick else grid,
-                         seeds=1 if quick else 5, workers=workers, backend=backend,
-                         address=address)  # fmt: skip
-    return {"results": sub, "scenario": scen, "rates": rates}
-
-
 def penetration_section(info: dict[str, Any], fig_dir: Path) -> tuple[list[str], list[Path]]:
     from marl_ems.analysis.penetration import penetration_data, penetration_rows, plot_penetration
 
@@ -497,8 +412,11 @@ def write_report(sweeps: dict[str, dict[str, Any]], out: Path, command: str, wal
                  penetration: dict[str, Any] | None = None,
                  search_root: Path | None = None,
                  signals: dict[str, Any] | None = None) -> Path:  # fmt: skip
-    """``search_root``: the folder holding SCENARIO/trials.csv (default: train/search);
-    ``signals``: run_signal_study's result (the signal-CAV section)."""
+    """The report, from result folders: ``sweeps`` per scenario (its ``csv``, ``controllers``,
+    ``grid``, ``cfg`` and optional ``objectives``, ``test_csv``, ``search_holds_csv``, as
+    ``marl_ems.reproduce.run_sweeps`` gives them); ``penetration``: ``run_penetration``'s
+    result; ``search_root``: the folder holding SCENARIO/trials.csv (default: train/search);
+    ``signals``: ``marl_ems.signal_study.run_signal_study``'s result (the signal-CAV section)."""
     fig_dir = out / "figures"
     body = ["# marl-ems: reproduction of Suo, Jayawardana & Wu (corridor clearance)", ""]
     prov = provenance()
@@ -569,27 +487,11 @@ def _html(md: str, out: Path) -> str:
     return head + "\n" + body + "\n</body></html>\n"
 
 
-FIGURE_SUFFIXES = (".png", ".svg", ".pdf", ".jpg", ".jpeg", ".eps")
-
-
-def timespace(scenario: str, x_a: float, d: float, controllers: list[str], out: str | os.PathLike,
-              workers: int = 2) -> list[Path]:  # fmt: skip
-    """Time-space diagram of one setting (seed 0), one panel per controller: records the
-    episodes with the sweep evaluator (files under ``out``), then draws from those files.
-    ``out`` is a folder: a name like ``x.png`` (or an existing file) is refused before anything
-    runs, rather than made a folder of that name."""
-    out = Path(out)
-    a_file = out.exists() and not out.is_dir()
-    if a_file or (not out.exists() and out.suffix.lower() in FIGURE_SUFFIXES):
-        raise ValueError(
-            f"--out {out}: timespace writes a folder (the figure as NAME.png and NAME.svg, the "
-            f"recorded episodes under OUT/results/X_A_D), not one file; give a folder, e.g. --out "
-            f"{out.with_suffix('') if out.suffix else 'report/timespace'}"
-        )
-    cfg = load_scenario(scenario)
-    # a results folder per setting: rows are keyed by the setting's index (0 in each)
-    csv_path = evaluate(scenario, controllers, grid=[(x_a, d)], seeds=1, workers=workers,
-                        out=out / "results" / f"{x_a:g}_{d:g}", record=[0])  # fmt: skip
+def timespace_figure(scenario: str, cfg: Any, csv_path: Path, x_a: float, d: float,
+                     controllers: list[str], out: Path) -> list[Path]:  # fmt: skip
+    """Time-space diagram of one setting (seed 0 of the sweep's only setting), one panel per
+    controller but the oracle, from the episodes recorded beside ``csv_path`` (``cfg``:
+    ``scenario``'s config): ``out``/SCENARIO_timespace_X_A_D.png and .svg."""
     stop_x = [0.0] + ([-cfg.stop_line_gap] if cfg.network.intersections == 2 else [])
     panels = [time_space_data(trajectory_path(csv_path.parent, c, 0, 0), stop_x, cfg.network.approach_length,
                               requested=(x_a, d))
@@ -599,21 +501,4 @@ def timespace(scenario: str, x_a: float, d: float, controllers: list[str], out: 
     return plot_time_space(panels, title, out / f"{scenario}_timespace_{x_a:g}_{d:g}")
 
 
-def reproduce(quick: bool = False, out: str | os.PathLike = "report",
-              results: str | os.PathLike = "results", workers: int = 2, backend: str = "local",
-              address: str | None = None) -> Path:  # fmt: skip
-    """The sweeps (``backend`` ``ray``: as Ray tasks, on the cluster at ``address`` if given;
-    one Ray session for all of them), the figures and the report."""
-    from marl_ems.analysis.signals import run_signal_study
-    from marl_ems.evaluate import backend_session
-
-    t = time.perf_counter()
-    with backend_session(backend, address, workers):
-        sweeps = run_sweeps(Path(results), quick, workers, backend, address)
-        pen = run_penetration(Path(results), quick, workers, backend, address)
-        sig = run_signal_study(Path(results), quick, workers, backend, address)
-    command = command_line()
-    return write_report(sweeps, Path(out), command, time.perf_counter() - t, pen, signals=sig)
-
-
-__all__ = ["TIME_METRICS", "reproduce", "write_report"]
+__all__ = ["TIME_METRICS", "timespace_figure", "write_report"]

@@ -2,7 +2,8 @@
 held-out evaluation, ``best/``) against the shockwave controller, and whether it meets the
 shipped-policy bar (``summary.target_check``). The seeds are the trials of a ``marl-ems tune``
 search over ``seed`` only (e.g. train/tune/paper_1x2_seeds.yaml); selection stays on the
-held-out settings, the default grid only reports."""
+held-out settings, the default grid only reports. The sweeps of the bundles are run by
+``marl_ems.cards.seed_table``; this module reads the search and the rows they leave."""
 
 from __future__ import annotations
 
@@ -11,7 +12,6 @@ from pathlib import Path
 from typing import Any
 
 from marl_ems.analysis.pareto import read_trials
-from marl_ems.evaluate import evaluate
 from marl_ems.results import read_rows
 from marl_ems.summary import TARGET_CAV_CUT, TARGET_EMS_TOLERANCE, target_check
 
@@ -39,22 +39,11 @@ def seed_bundles(search: Path) -> list[dict[str, Any]]:
     return out
 
 
-def seed_table(search: str | os.PathLike, scenario: str, seeds: int = 5, workers: int = 2,
-               out: str | os.PathLike | None = None, grid: str = "default"
-               ) -> list[dict[str, Any]]:  # fmt: skip
-    """One row per training seed (``seed_bundles``): its held-out score and the target check
-    on ``grid`` (the default grid, or ``test``: settings no selection saw), evaluated into
-    ``out`` (default ``SEARCH/grid`` or ``SEARCH/test``; reruns reuse rows)."""
-    search = Path(search)
-    out_dir = Path(out) if out else search / ("grid" if grid == "default" else grid)
-    table = []
-    for t in sorted(seed_bundles(search), key=lambda r: r["seed"]):
-        rl = f"rl:{t['bundle']}"
-        csv_path = evaluate(scenario, [rl, "shockwave"], grid=grid, seeds=seeds, workers=workers,
-                            out=out_dir / t["trial"], progress=False)  # fmt: skip
-        check = target_check(read_rows(csv_path), rl)
-        table.append({**t, "bundle": str(t["bundle"]), **check})
-    return table
+def seed_row(trial: dict[str, Any], csv_path: str | os.PathLike) -> dict[str, Any]:
+    """A training seed's row of the table: the trial (``seed_bundles``) with the target check
+    of its bundle against shockwave, from the sweep's rows at ``csv_path``."""
+    check = target_check(read_rows(Path(csv_path)), f"rl:{trial['bundle']}")
+    return {**trial, "bundle": str(trial["bundle"]), **check}
 
 
 def seed_lines(table: list[dict[str, Any]], where: str = "default grid") -> list[str]:

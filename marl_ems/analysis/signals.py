@@ -1,10 +1,12 @@
 """The signal-CAV study (issue 15): every CAV controller x signal controller pair on
 paper_1x2_signals, EMS travel time against the cross street's delay.
 
-``run_signal_study`` runs the sweeps (through ``evaluate``: resumable results folders); every
-other function reads result rows only: ``pair_stats`` (the table's numbers), ``paired_diff``
-(seed-paired differences between two pairs), ``signals_table``, ``plot_signals`` and
-``signals_paragraph`` (the study's three answers, computed from the rows).
+The sweeps are run by ``marl_ems.signal_study.run_signal_study`` (through ``evaluate``:
+resumable results folders); every function here reads result rows only: ``pair_stats`` (the
+table's numbers), ``paired_diff`` (seed-paired differences between two pairs),
+``signals_table``, ``plot_signals``, ``signals_paragraph`` (the study's three answers, computed
+from the rows) and ``signals_section`` (the report's section, from ``run_signal_study``'s
+result).
 
 Statistics follow the project's convention: a pair's grid mean per seed, then the mean and
 the 95 % Student-t interval over seeds; a difference between two pairs is taken per
@@ -15,7 +17,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from marl_ems.resources import resolve_policy
+from marl_ems.results import read_rows
 from marl_ems.summary import fmt, mean_ci
 
 SCENARIO = "paper_1x2_signals"
@@ -308,7 +309,7 @@ def signals_paragraph(rows: list[dict[str, Any]]) -> list[str]:
     return out
 
 
-# --- the sweep and the report's section ----------------------------------------------------
+# --- the shipped bundles and the report's section ------------------------------------------
 
 
 def _root() -> Path:
@@ -346,87 +347,8 @@ def _shown(path: Path) -> str:
         return str(path)
 
 
-def study_grids(quick: bool) -> dict[str, list[tuple[float, float]]]:
-    """The settings of each part: the held-out grid (quick: its first and last), the late
-    arrivals (quick: the first) and the test set, which no selection saw (quick: its first
-    and last)."""
-    from marl_ems.config import load_scenario
-
-    ev = load_scenario(SCENARIO).evaluation
-    held = [tuple(map(float, p)) for p in ev.held_out]
-    test = [tuple(map(float, p)) for p in ev.test]
-    late = list(LATE_GRID)
-    return {"held_out": [held[0], held[-1]] if quick else held,
-            "late": late[:1] if quick else late,
-            "test": [test[0], test[-1]] if quick else test}  # fmt: skip
-
-
-def run_signal_study(results: str | os.PathLike, quick: bool = False, workers: int = 2,
-                     backend: str = "local", address: str | None = None,
-                     cavs: list[str] | None = None, signals: list[str] | None = None,
-                     grids: dict[str, list[tuple[float, float]]] | None = None,
-                     seeds: int | None = None,
-                     policies: Path | None = None) -> dict[str, Any]:  # fmt: skip
-    """Every (CAV controller, signal controller) pair on each grid of ``study_grids`` (or
-    ``grids``): one resumable results folder per grid, ``results/{quick,full}/signals/GRID``.
-    Defaults: idle, shockwave and the shipped CAV bundles; fixed, preempt, max_pressure and the
-    shipped signal bundles; 5 seeds (quick: 1)."""
-    from marl_ems.evaluate import evaluate
-
-    b_cav, b_tls, notes = shipped_bundles(policies)
-    cavs = list(cavs) if cavs is not None else [*CAVS, *b_cav]
-    signals = list(signals) if signals is not None else [*SIGNALS, *b_tls]
-    grids = grids if grids is not None else study_grids(quick)
-    seeds = seeds if seeds is not None else (1 if quick else 5)
-    sub = Path(results) / ("quick" if quick else "full") / "signals"
-    csvs = {}
-    for name, grid in grids.items():
-        csvs[name] = evaluate(SCENARIO, cavs, grid=grid, seeds=seeds, workers=workers,
-                              out=sub / name, backend=backend, address=address,
-                              signal_controllers=signals)  # fmt: skip
-    notes += selection_notes([c for c in [*cavs, *signals] if c.startswith("rl:")], grids)
-    return {"csv": csvs, "cavs": cavs, "signals": signals, "grids": grids, "seeds": seeds,
-            "notes": notes}  # fmt: skip
-
-
-def selection_settings(train_config: dict[str, Any]) -> set[tuple[float, float]] | None:
-    """The (x_a, d) settings a training's held-out selection evaluated (its ``eval_grid`` on
-    this scenario); None when that grid does not parse here."""
-    from marl_ems.config import load_scenario
-    from marl_ems.episodes import parse_grid
-
-    try:
-        grid = parse_grid(load_scenario(SCENARIO), train_config.get("eval_grid", "held_out"))
-    except ValueError:
-        return None
-    return {tuple(map(float, p)) for p in grid}
-
-
-def selection_notes(bundles: list[str], grids: dict[str, list[tuple[float, float]]]) -> list[str]:
-    """A note per learned policy whose training selected (``eval_grid``) on settings of the
-    study's grids: its rows there are not independent of its selection."""
-    from marl_ems.config import load_scenario
-    from marl_ems.episodes import parse_grid
-
-    cfg = load_scenario(SCENARIO)
-    study = {name: {tuple(map(float, p)) for p in parse_grid(cfg, g)} for name, g in grids.items()}
-    out = []
-    for name in bundles:
-        tc = json.loads((resolve_policy(name[3:]) / "policy.json").read_text())["training"].get(
-            "train_config", {})  # fmt: skip
-        seen = selection_settings(tc) or set()
-        parts = [f"{len(seen & pts)} of {len(pts)} {g}" for g, pts in study.items() if seen & pts]
-        if parts:
-            out.append(f"{label(name)} was selected during training on {' and '.join(parts)} "
-                       f"settings (its first {tc.get('eval_seeds', '?')} seeds): its rows there "
-                       "are not independent of its selection.")  # fmt: skip
-    return out
-
-
 def study_rows(csv_path: Path, cavs: list[str], signals: list[str]) -> list[dict[str, Any]]:
     """The rows of the pairs asked for (a folder can also hold earlier runs' controllers)."""
-    from marl_ems.results import read_rows
-
     return [r for r in read_rows(csv_path)
             if r["controller"] in cavs and r["signal_controller"] in signals]  # fmt: skip
 

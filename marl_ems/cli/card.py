@@ -26,7 +26,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from marl_ems.analysis.model_card import write_model_card
+    from marl_ems.cards import write_model_card
 
     notes = Path(args.notes).read_text() if args.notes else ""
     path = write_model_card(args.policy, seeds=args.seeds, workers=args.workers, notes=notes,

@@ -26,7 +26,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import time
 
-    from marl_ems.analysis.report import reproduce
+    from marl_ems.reproduce import reproduce
 
     t = time.perf_counter()
     path = reproduce(quick=args.quick, out=args.out, results=args.results, workers=args.workers,

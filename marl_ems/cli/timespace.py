@@ -27,7 +27,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from marl_ems.analysis.report import timespace
+    from marl_ems.timespace import timespace
 
     paths = timespace(args.scenario, args.x_a, args.d, args.controllers.split(","), args.out)
     print("\n".join(str(p) for p in paths))

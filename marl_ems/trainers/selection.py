@@ -5,7 +5,6 @@ means of an evaluation's rows, and the scores and verdicts of each selection rul
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -13,7 +12,7 @@ from typing import Any
 
 from marl_ems.agents import kind_folder
 from marl_ems.results import read_rows
-from marl_ems.summary import mean_ci
+from marl_ems.summary import evaluation_means, mean_ci
 from marl_ems.trainers.config import TrainConfig
 
 # --- evaluation during training ----------------------------------------------------------
@@ -22,20 +21,9 @@ from marl_ems.trainers.config import TrainConfig
 def held_out_means(
     csv_path: Path, controller: str, signal_controller: str = ""
 ) -> dict[str, float]:
-    rows = [r for r in read_rows(csv_path) if r["controller"] == controller
-            and (not signal_controller or r.get("signal_controller") == signal_controller)]  # fmt: skip
-    # Censored times (window end for a vehicle that never passed): stuck CAVs count.
-    return {
-        "T_ev": _nanmean([r["T_ev_c"] for r in rows]),
-        "T_cav": _nanmean([r["T_cav_c"] for r in rows]),
-        "q": _nanmean([r.get("q", math.nan) for r in rows]),
-        # mean travel time of the humans that entered and left within the window
-        "human_tt": _nanmean([r.get("human_tt", math.nan) for r in rows]),
-        "collisions": float(sum(r.get("collisions", 0) for r in rows)),
-        "ems_failed": float(sum(1 for r in rows if not r["ems_passed"])),
-        # scenarios with signal agents: the cross street's stopped delay (veh s per episode)
-        "cross_delay": _nanmean([r.get("cross_delay", math.nan) for r in rows]),
-    }
+    """The means a held-out evaluation's episodes.csv gives ``controller`` (summary's
+    evaluation_means: censored times, so stuck CAVs count)."""
+    return evaluation_means(read_rows(csv_path), controller, signal_controller)
 
 
 def _nanmean(vals: list[float]) -> float:
