@@ -65,6 +65,7 @@ nav:
   - Concepts:
       - The scenario: concepts/scenario.md
       - The start state: concepts/start-state.md
+      - How the code is laid out: concepts/architecture.md
       - Agents and slots: concepts/agents.md
       - The MDP: concepts/mdp.md
       - Controllers: concepts/controllers.md
