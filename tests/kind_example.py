@@ -10,11 +10,21 @@ import gymnasium
 import numpy as np
 
 from marl_ems.agents import ActionError, Control, Episode, KindSpec
+from marl_ems.controllers.base import Controller
+
+
+class AlwaysOne(Controller):
+    """The kind's one scripted controller (``ones``): every clk agent plays 1."""
+
+    def act(self, observations: dict[str, Any]) -> dict[str, Any]:
+        return dict.fromkeys(observations, 1)
 
 
 class ClockAgents:
-    SPEC = KindSpec("clk", "clk_", action_text=lambda cfg: "argmax of a categorical over "
-                    "Discrete(2) (nothing happens)")  # fmt: skip
+    SPEC = KindSpec("clk", "clk_", controllers=lambda: ("ones",),
+                    make_controller=lambda name: AlwaysOne(),
+                    action_text=lambda cfg: "argmax of a categorical over Discrete(2) "
+                    "(nothing happens)")  # fmt: skip
     name = "clk"
 
     def __init__(self, cfg: Any) -> None:

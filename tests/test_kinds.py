@@ -98,6 +98,25 @@ def test_a_third_kind_trains_beside_the_cav_and_gets_its_bundle(clock_kind, tmp_
     assert "ep_reward_clk" in header
 
 
+def test_a_third_kind_can_be_held_fixed_under_its_own_controller(clock_kind, tmp_path):
+    from marl_ems.config import ConfigError
+    from marl_ems.trainers.config import default_train_config_path, load_train_config
+    from marl_ems.trainers.sb3 import train
+
+    base = {"total_steps": 1024, "workers": 2, "eval_every": 0, "checkpoint_every": 1024,
+            "ppo.n_steps": 256, "ppo.batch_size": 256, "ppo.n_epochs": 1,
+            "scenario_overrides.agents.kinds": [clock_kind],
+            "scenario_overrides.sim.horizon": 100}  # fmt: skip
+    path = default_train_config_path("paper_1x1")
+    with pytest.raises(ConfigError, match="frozen.clk: unknown controller 'idle'; for clk: ones"):
+        load_train_config(path, {**base, "frozen.clk": "idle"})
+    train(load_train_config(path, {**base, "frozen.clk": "ones"}), tmp_path / "run",
+          progress=False)  # fmt: skip
+    assert (tmp_path / "run" / "policy").is_dir() and not (tmp_path / "run" / "policy_clk").exists()
+    header = (tmp_path / "run" / "progress.csv").read_text().splitlines()[0].split(",")
+    assert "ep_reward_clk" not in header
+
+
 PLUGINS = Path(__file__).with_name("plugin_example.py")
 
 

@@ -215,8 +215,6 @@ def load_train_config(
         for k in list(overrides)
         if k.replace("__", ".").startswith("scenario_overrides.")
     }
-    if scenario_keys:
-        return _with_scenario_overrides(load_train_config(path, overrides), scenario_keys)
     if path is None:
         from marl_ems.config import dataclass_from_dict, merge_dotted
 
@@ -225,26 +223,28 @@ def load_train_config(
         )
     else:
         cfg = dataclass_from_yaml(TrainConfig, path, overrides)
-    # The scenario and its overrides must load: fail now, not in a worker.
-    load_scenario(cfg.scenario, cfg.scenario_overrides or None)
-    from marl_ems.trainers.frozen import check_frozen
+    if scenario_keys:
+        cfg = replace(cfg, scenario_overrides={**cfg.scenario_overrides, **scenario_keys})
+    return _checked(cfg)
 
-    check_frozen(cfg.frozen)
+
+def _checked(cfg: TrainConfig) -> TrainConfig:
+    """The config, once its scenario (with its overrides) loads, its own agent kinds are
+    registered, ``frozen`` names known kinds and controllers and ``eval_grid`` fits: fail
+    now, not in a worker."""
+    from marl_ems.agents import load_scenario_kinds
     from marl_ems.config import ConfigError
     from marl_ems.episodes import parse_grid
+    from marl_ems.trainers.frozen import check_frozen
 
+    scfg = load_scenario(cfg.scenario, cfg.scenario_overrides or None)
+    load_scenario_kinds(scfg)
+    check_frozen(cfg.frozen)
     try:
-        parse_grid(load_scenario(cfg.scenario, cfg.scenario_overrides or None), cfg.eval_grid)
+        parse_grid(scfg, cfg.eval_grid)
     except (ValueError, ConfigError) as e:
         raise ConfigError(f"eval_grid: {e}") from None
     return cfg
-
-
-def _with_scenario_overrides(tcfg: TrainConfig, scenario_keys: dict[str, Any]) -> TrainConfig:
-
-    tcfg = replace(tcfg, scenario_overrides={**tcfg.scenario_overrides, **scenario_keys})
-    load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
-    return tcfg
 
 
 def default_train_config_path(scenario: str) -> Path | None:
