@@ -34,6 +34,18 @@ def test_the_registry_holds_the_built_in_kinds():
         agents.spec("bus")
 
 
+def test_the_built_in_kinds_bundles_say_their_action():
+    from marl_ems.trainers.frozen import bundle_layout
+
+    signals = load_scenario("paper_1x2_signals")
+    assert bundle_layout(signals, "tls")[1] == (
+        "argmax of a categorical over Discrete(2) (signals: 0 keep, 1 advance)"
+    )
+    assert bundle_layout(signals, "cav") == (None, None)
+    hold_go = load_scenario("paper_1x1", {"agents.action": "hold_go"})
+    assert "agents.action hold_go" in bundle_layout(hold_go, "cav")[1]
+
+
 def test_a_kind_whose_prefix_overlaps_another_is_refused():
     with pytest.raises(ValueError, match="overlaps kind 'cav'"):
         agents.register(agents.KindSpec("cavalry", "cav"))

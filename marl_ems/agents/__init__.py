@@ -47,7 +47,6 @@ class KindSpec:
     # whether a bundle of this kind records its own observation (features and bounds); the
     # CAVs' is the scenario's CAV observation (rebuilt from its config when loaded)
     own_observation: bool = True
-    source: str = "built in"  # where the kind was registered from (messages)
 
 
 KINDS: dict[str, KindSpec] = {}
@@ -120,8 +119,9 @@ class Episode:
     rng: np.random.Generator  # the env's generator (draws repeat from the reset seed)
     plan: Any  # the StartPlan of the episode
     info: dict[str, Any]  # d, sumo_seed: in every agent's infos
-    snapshot: Any = None  # the latest snapshot
-    previous: Any = None  # the snapshot before the step (what the agents acted on)
+    # the latest snapshot: during ``apply`` the one the agents acted on, after SUMO's step the
+    # new one
+    snapshot: Any = None
     tls_start: Any = ()  # each signal's (phase, s into it) at t0
     # vehicles (EMS, CAVs) not yet past the last intersection; a kind may append the vehicles
     # it adds (a CAV taken from the inflow), the env removes those that pass
@@ -179,6 +179,8 @@ def load_kind_class(name: str) -> type:
     from marl_ems.plugins import load_object
 
     cls = load_object(name, "agent kind")
+    if not isinstance(cls, type):
+        raise ValueError(f"agent kind '{name}': names no class")
     kind_spec = getattr(cls, "SPEC", None)
     if not isinstance(kind_spec, KindSpec):
         raise ValueError(f"agent kind '{name}': {cls!r} has no SPEC (a marl_ems.agents.KindSpec)")
@@ -202,5 +204,6 @@ def _cav_action_text(cfg: Any) -> str | None:
 
 
 register(KindSpec("cav", "cav_", action_text=_cav_action_text, own_observation=False))
-register(KindSpec("tls", "tls_",
-                  lambda cfg: "argmax of a categorical over Discrete(2) (signals: 0 keep, 1 advance)"))  # fmt: skip
+# policy.json's action text of a signal policy
+SIGNAL_ACTION = "argmax of a categorical over Discrete(2) (signals: 0 keep, 1 advance)"
+register(KindSpec("tls", "tls_", action_text=lambda cfg: SIGNAL_ACTION))
