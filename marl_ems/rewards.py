@@ -187,7 +187,7 @@ def paper_components(snapshot: Snapshot, agent: str, nu: RewardConfig, free_spee
 # each episode's start, then per step ``(episode, assigned, rewards)`` fills ``rewards[slot]``
 # for every (slot, SUMO id) in ``assigned`` (the slots holding a vehicle; the others keep 0).
 # ``counts_humans`` asks the adapter for the corridor's human count, ``needs_pending_before``
-# for the vehicles not yet past the last signal at the step's start. ``reward.kind:
+# for the vehicles not yet past the last signal at the step's start (both False if absent). ``reward.kind:
 # py:MODULE:CLASS`` (or ``py:FILE.py:CLASS``) names one's own (marl_ems.plugins.load_object).
 
 

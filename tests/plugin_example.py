@@ -20,10 +20,8 @@ def speed_only(cfg):
 
 
 class MinusOne:
-    """-1 per step for every CAV slot holding a vehicle."""
-
-    counts_humans = False
-    needs_pending_before = False
+    """-1 per step for every CAV slot holding a vehicle (it asks for nothing more: no
+    counts_humans, no needs_pending_before)."""
 
     def __init__(self, cfg) -> None:
         self.steps = 0

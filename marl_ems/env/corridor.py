@@ -338,7 +338,11 @@ class EmsCorridorEnv(ParallelEnv):
         self.kind_observation_features = {k.name: k.observation_features for k in self._kinds}
         self.observation_spaces = {a: k.observation_space for k in self._kinds for a in k.agents}
         self.action_spaces = {a: k.action_space for k in self._kinds for a in k.agents}
-        self._reward = self._cavs.reward
+        # what the CAV reward asks of the adapter and the env (a reward of one's own may say
+        # neither: marl_ems.rewards)
+        reward = self._cavs.reward
+        self._counts_humans = bool(getattr(reward, "counts_humans", False))
+        self._needs_pending_before = bool(getattr(reward, "needs_pending_before", False))
 
     # --- PettingZoo API ---------------------------------------------------------------------
     def observation_space(self, agent: str) -> gymnasium.spaces.Space:
@@ -425,7 +429,7 @@ class EmsCorridorEnv(ParallelEnv):
                 extra_args=self._sumo_args,
             )
         self._sim.record_corridor = self.record_corridor
-        self._sim.count_humans = getattr(self._reward, "counts_humans", False)
+        self._sim.count_humans = self._counts_humans
         self._sim.read_events = self.record or self._penetration
 
     def _new_episode(self) -> Episode:
@@ -472,7 +476,7 @@ class EmsCorridorEnv(ParallelEnv):
         self._log_step(snap)
         for kind in self._kinds:
             kind.after_step(ep)
-        ep.pending_before = ep.pending[:] if self._reward.needs_pending_before else None
+        ep.pending_before = ep.pending[:] if self._needs_pending_before else None
         if ep.pending:
             self._mark_passed(ep)
         agents = self.agents
