@@ -67,8 +67,8 @@ def test_a_hold_go_bundle_acts_the_same_in_either_env(tmp_path):
     continuous env its controller brakes (-1) for the same steps, so the episodes agree."""
     import torch
 
+    from marl_ems.agents import HOLD_GO_ACTION
     from marl_ems.policy import BundleError, LearnedController, check_bundle_fits, export_bundle
-    from marl_ems.trainers.frozen import HOLD_GO_ACTION
 
     cfg = load_scenario("paper_1x1", {"agents.action": "hold_go"})
     torch.manual_seed(0)

@@ -13,12 +13,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from marl_ems.agents import HOLD_GO_ACTION, KINDS, load_scenario_kinds
+from marl_ems.agents import KINDS, load_scenario_kinds
 from marl_ems.agents import spec as kind_spec
 from marl_ems.config import ConfigError
 from marl_ems.resources import resolve_policy
-
-__all__ = ["HOLD_GO_ACTION", "FrozenKinds", "bundle_layout", "check_frozen", "make_training_env"]
 
 
 def check_frozen(frozen: dict[str, str], source: str = "frozen") -> dict[str, str]:
