@@ -26,7 +26,7 @@ from marl_ems.analysis.seeds import seed_bundles, seed_row
 from marl_ems.analysis.signals import LATE_GRID, SCENARIO
 from marl_ems.config import load_scenario
 from marl_ems.evaluate import evaluate
-from marl_ems.policy import load_bundle
+from marl_ems.policy import continuous_action, load_bundle
 
 
 def write_model_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2,
@@ -69,9 +69,11 @@ def card_sweep(policy: Path, scen: str, tr: dict[str, Any], seeds: int, workers:
                    if k.startswith("agents.")}  # fmt: skip
     several = agents_over.get("agents.placement") == "penetration"
     others = ["shockwave", "idle", "platoon_split"] if several else ["shockwave", "idle", "oracle"]
+    # the baselines give accelerations: the continuous action, where a hold/go bundle acts too
+    scfg = continuous_action(load_scenario(scen, agents_over or None))
     t = time.perf_counter()
-    csv_path = evaluate(scen, [rl, *others], seeds=seeds, workers=workers, out=out_dir,
-                        overrides=agents_over or None, progress=False)  # fmt: skip
+    csv_path = evaluate(scfg, [rl, *others], seeds=seeds, workers=workers, out=out_dir,
+                        progress=False)  # fmt: skip
     took = _took(csv_path, time.perf_counter() - t)
     return {"csv": csv_path, "rl": rl, "others": others, "agents_over": agents_over,
             "took": took}  # fmt: skip

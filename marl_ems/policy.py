@@ -111,7 +111,6 @@ class NumpyActorCritic:
 # --- bundles -------------------------------------------------------------------------------
 
 
-
 def export_bundle(
     state_dict: dict[str, Any],
     folder: str | os.PathLike,
@@ -249,8 +248,7 @@ def check_bundle_fits(
     if kind != "cav":  # a signal (or another kind's) policy takes its own agents' observation
         features, low, high = _kind_observation(cfg, kind, folder)
     where = Path(folder) / "policy.json"
-    hold_go = "hold_go" in str((meta.get("architecture") or {}).get("action", ""))
-    if kind == "cav" and cfg.agents.action == "hold_go" and not hold_go:
+    if kind == "cav" and cfg.agents.action == "hold_go" and not is_hold_go(meta):
         raise BundleError(f"{where}: a continuous-acceleration policy; scenario '{cfg.name}' "
                           "gives its CAVs the hold/go action (agents.action hold_go)")  # fmt: skip
     obs = meta.get("observation", {})
@@ -315,6 +313,21 @@ def _kind_observation(cfg: ScenarioConfig, kind: str, folder: Any) -> tuple[tupl
     return tuple(env.kind_observation_features[kind]), space.low, space.high
 
 
+def is_hold_go(meta: dict[str, Any]) -> bool:
+    """A CAV policy trained with agents.action hold_go (a categorical over go, hold)."""
+    action = str((meta.get("architecture") or {}).get("action", ""))
+    return (meta.get("kind") or "cav") == "cav" and "hold_go" in action
+
+
+def continuous_action(cfg: ScenarioConfig) -> ScenarioConfig:
+    """The scenario with the CAVs' continuous action (agents.action accel): where the scripted
+    controllers (which give accelerations) and so the references and baselines run. A hold/go
+    bundle acts there as in its own env (LearnedController: hold is -1, go is SUMO's IDM)."""
+    if cfg.agents.action == "accel":
+        return cfg
+    return dataclasses.replace(cfg, agents=dataclasses.replace(cfg.agents, action="accel"))
+
+
 def brings_clock(meta: dict[str, Any], cfg: ScenarioConfig) -> bool:
     """Whether a CAV bundle takes t_elapsed (agents.elapsed) that the scenario's env does not
     give: its controller then counts the time since t0 itself, exactly as the env would."""
@@ -345,6 +358,7 @@ class LearnedController(Controller):
         self._clock_at = feats.index(ELAPSED_FEATURES[0]) if ELAPSED_FEATURES[0] in feats else -1
         self._dt, self._t = 0.5, 0.0
         self._hold_as_accel = True
+        self._hold_go = is_hold_go(self.meta)
 
     def reset(self, context: EpisodeContext) -> None:
         self._dt, self._t = context.cfg.sim.step_length, 0.0
@@ -373,9 +387,9 @@ class LearnedController(Controller):
                 "with (agents.slot_indicator, agents.num_cavs)"
             )
         mean = self.net.mean(x)
-        if self.net.log_std is None:  # a categorical policy (a signal's): its likeliest action
+        if self.net.log_std is None:  # a categorical policy: its likeliest action
             best = mean.argmax(axis=1)
-            if self.meta.get("kind") != "tls" and self._hold_as_accel:  # a hold/go CAV's
+            if self._hold_go and self._hold_as_accel:  # a hold/go CAV's, as accelerations
                 return {a: (_HOLD if best[i] == 1 else None) for i, a in enumerate(agents)}
             return {a: int(best[i]) for i, a in enumerate(agents)}
         mean = np.clip(mean, -1.0, 1.0).astype(np.float32)

@@ -20,6 +20,7 @@ from marl_ems.analysis.objectives import shipped_objectives
 from marl_ems.analysis.report import named_indices, search_path, write_report
 from marl_ems.config import load_scenario
 from marl_ems.evaluate import evaluate
+from marl_ems.policy import continuous_action
 from marl_ems.resources import data_root
 from marl_ems.versions import command_line
 
@@ -90,7 +91,8 @@ def run_search_holds(scen: str, results: Path, quick: bool, workers: int,
 
     cfg = search_from_dict(json.loads(meta_path.read_text())["search"])  # shipped configs
     tcfg = trial_train_config(cfg, {}, 0)
-    scfg = load_scenario(tcfg.scenario, tcfg.scenario_overrides or None)
+    # hold:T gives accelerations: the continuous action, whatever the search trained with
+    scfg = continuous_action(load_scenario(tcfg.scenario, tcfg.scenario_overrides or None))
     holds = QUICK_SEARCH_HOLDS if quick else SEARCH_HOLDS
     return evaluate(scfg, ["shockwave", *(f"hold:{t}" for t in holds)], grid="held_out",
                     seeds=tcfg.eval_seeds, workers=workers, out=results / "search_holds",

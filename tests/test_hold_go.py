@@ -93,6 +93,19 @@ def test_a_hold_go_bundle_acts_the_same_in_either_env(tmp_path):
 
     with pytest.raises(BundleError, match="hold_go"):
         check_bundle_fits(load_bundle(plain)[1], cfg, plain)
+    # its model card's sweep runs the scripted baselines (accelerations) beside it: in the
+    # continuous env, where it acts the same
+    from marl_ems.cards import card_sweep
+
+    tr = {"train_config": {"scenario_overrides": {"agents.action": "hold_go"}}}
+    sweep = card_sweep(folder, "paper_1x1", tr, seeds=1, workers=1, results=tmp_path / "card")
+    from marl_ems.results import read_rows
+
+    rows = [r for r in read_rows(sweep["csv"]) if r["setting"] == 0]
+    assert {r["controller"] for r in rows} == {f"rl:{folder}", "shockwave", "idle", "oracle"}
+    rl = next(r for r in rows if r["controller"] == f"rl:{folder}")
+    # it holds all window: its CAV's censored time is the window's end, far above idle's
+    assert rl["T_cav_c"] > next(r for r in rows if r["controller"] == "idle")["T_cav_c"] + 30
 
 
 def test_a_short_training_with_the_hold_go_action(tmp_path):

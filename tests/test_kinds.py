@@ -106,6 +106,13 @@ def test_a_third_kind_trains_beside_the_cav_and_gets_its_bundle(clock_kind, tmp_
                       tmp_path / "run" / "policy_clk")  # fmt: skip
     run = json.loads((tmp_path / "run" / "run.json").read_text())
     assert run["status"] == "complete" and run["steps"] >= 2048
+    # held fixed under its bundle, the kind plays its own Discrete(2) actions (not a CAV's hold)
+    from marl_ems.policy import LearnedController
+
+    acts = LearnedController(tmp_path / "run" / "policy_clk").act(
+        {"clk_0": np.array([0.5], np.float32)}
+    )
+    assert acts["clk_0"] in (0, 1) and isinstance(acts["clk_0"], int)
     header = (tmp_path / "run" / "progress.csv").read_text().splitlines()[0].split(",")
     assert "ep_reward_clk" in header
 

@@ -6,7 +6,6 @@ means of an evaluation's rows, and the scores and verdicts of each selection rul
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -157,9 +156,9 @@ def references(scfg, tcfg: TrainConfig, run: Path) -> dict[str, dict[str, float]
     with their own continuous action where the CAVs train with agents.action hold_go (the same
     settings, seeds and traffic)."""
     from marl_ems.evaluate import evaluate
+    from marl_ems.policy import continuous_action
 
-    if scfg.agents.action != "accel":
-        scfg = replace(scfg, agents=replace(scfg.agents, action="accel"))
+    scfg = continuous_action(scfg)
     if scfg.signals.agents:
         # the CAV reference under the plan (key shockwave) and under preemption (preempt);
         # a frozen signal kind: under its controller
