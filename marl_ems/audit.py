@@ -260,12 +260,11 @@ def run_audit(
 
     tty = sys.stdout.isatty()
     if todo:
-        from marl_ems.pool import PoolWork, run_pool
-
         # evaluate's pool: a dead worker's episode reruns once in a fresh worker, errors are
         # one line naming the episode, Ctrl-C stops the workers (multiprocessing.Pool hangs on
         # a killed worker)
-        from marl_ems.rollout import ControllerError
+        from marl_ems.errors import ControllerError
+        from marl_ems.pool import PoolWork, run_pool
 
         work = PoolWork(init=partial(_worker_init, gammas=tuple(gammas)), run=_run_task,
                         describe=describe_task, name="audit",

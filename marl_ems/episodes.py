@@ -15,10 +15,10 @@ from typing import Any
 import numpy as np
 
 from marl_ems.config import ScenarioConfig
+from marl_ems.errors import ControllerError
 from marl_ems.pool import PoolWork, SweepError
 from marl_ems.resources import resolve_policy
 from marl_ems.results import key_columns
-from marl_ems.rollout import ControllerError
 
 ANALYTIC = ("oracle",)
 
@@ -230,7 +230,7 @@ def episode_row(
     (SUMO's) a SweepError naming the task, with the message (libsumo's do not pickle)."""
     from marl_ems.metrics import episode_metrics
     from marl_ems.records import corridor_trajectories
-    from marl_ems.rollout import ControllerError, run_episode
+    from marl_ems.rollout import run_episode
 
     env.record_corridor = task.record  # read at the next reset
     try:

@@ -1,7 +1,8 @@
-"""Warnings every part of the toolkit gives the same way.
+"""Warnings every part of the toolkit gives the same way, and ``ControllerError``.
 
-Errors stay with their modules (``ConfigError``, ``BundleError``, ``CheckpointError``, ...);
-the command line turns every exception class defined in ``marl_ems`` (and ``ValueError`` and
+Errors stay with their modules (``ConfigError``, ``BundleError``, ``CheckpointError``, ...),
+but for ``ControllerError``, which the sweep's episode and pool must know without importing
+the env (users import it from ``marl_ems.rollout``, as before). The command line turns every exception class defined in ``marl_ems`` (and ``ValueError`` and
 ``OSError``) into one line ``marl-ems: error: ...`` and exit code 2.
 """
 
@@ -17,3 +18,10 @@ class MarlEmsWarning(UserWarning):
 def warn(message: str) -> None:
     """Warn once per message and call site (Python's default filter)."""
     warnings.warn(message, MarlEmsWarning, stacklevel=3)
+
+
+class ControllerError(RuntimeError):
+    """A controller's ``reset()`` or ``act()`` raised (``sys.exit`` included), or it returned
+    actions the env refuses (``ActionError``: NaN, unknown agent, ...). The message names the
+    controller, the episode (scenario, setting, seed) and the step: one line, not a traceback
+    from inside the user's class."""

@@ -7,15 +7,9 @@ from dataclasses import dataclass
 
 from marl_ems.controllers import Controller, EpisodeContext
 from marl_ems.env.corridor import ActionError, EmsCorridorEnv
+from marl_ems.errors import ControllerError  # noqa: F401 - its users' home
 from marl_ems.records import EpisodeRecord, record_from_snapshots
 from marl_ems.start_state import EMS_ID
-
-
-class ControllerError(RuntimeError):
-    """A controller's ``reset()`` or ``act()`` raised (``sys.exit`` included), or it returned
-    actions the env refuses (``ActionError``: NaN, unknown agent, ...). The message names the
-    controller, the episode (scenario, setting, seed) and the step: one line, not a traceback
-    from inside the user's class."""
 
 
 def controller_label(controller: Controller) -> str:

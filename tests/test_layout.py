@@ -180,8 +180,24 @@ if __name__ == "__main__":  # the counts of a tree: python tests/test_layout.py 
         PKG = Path(sys.argv[1]).resolve()
     g = graph()
     lines = sum(len(p.read_text().splitlines()) for p in modules().values())
-    print(f"{len(g)} modules, {lines} lines, {layers(g)} layers, {len(cycles(g))} import cycles "
-          f"({sum(len(c) for c in cycles(g))} modules in them), "
-          f"{len(long_functions())} functions over 80 lines, {len(long_functions(60))} over 60")
+    print(
+        f"{len(g)} modules, {lines} lines, {layers(g)} layers, {len(cycles(g))} import cycles "
+        f"({sum(len(c) for c in cycles(g))} modules in them), "
+        f"{len(long_functions())} functions over 80 lines, {len(long_functions(60))} over 60"
+    )
     for n, f in long_functions():
         print(f"  {n:4d} {f}")
+
+
+def test_import_marl_ems_stays_light():
+    # the package's top imports the sweep module (marl_ems.evaluate, callable): none of the
+    # env, SUMO, torch or Ray may come with it (every CLI start and analysis pays for them)
+    import subprocess
+    import sys
+
+    heavy = ("gymnasium", "pettingzoo", "torch", "ray", "libsumo", "traci", "marl_ems.env.corridor",
+             "marl_ems.rollout", "stable_baselines3")  # fmt: skip
+    code = f"import sys, marl_ems; print([m for m in {heavy!r} if m in sys.modules])"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=PKG.parent, check=True).stdout.strip()  # fmt: skip
+    assert out == "[]", f"import marl_ems loads {out}"
