@@ -89,7 +89,7 @@ def run_search_holds(scen: str, results: Path, quick: bool, workers: int,
         return None
     from marl_ems.trainers.tune import search_from_dict, trial_train_config
 
-    cfg = search_from_dict(json.loads(meta_path.read_text())["search"])  # shipped configs
+    cfg = search_from_dict(json.loads(meta_path.read_text())["search"], shipped_config=True)
     tcfg = trial_train_config(cfg, {}, 0)
     # hold:T gives accelerations: the continuous action, whatever the search trained with
     scfg = continuous_action(load_scenario(tcfg.scenario, tcfg.scenario_overrides or None))

@@ -210,6 +210,9 @@ def test_a_search_json_from_another_machine_finds_the_shipped_training_config():
 
     meta = json.loads((REPO / "train" / "search" / "paper_1x2" / "search.json").read_text())
     d = {**meta["search"], "train_config": "/nowhere/train/configs/paper_1x2.yaml"}
-    assert search_from_dict(d).train_config == str(REPO / "train" / "configs" / "paper_1x2.yaml")
+    shipped = str(REPO / "train" / "configs" / "paper_1x2.yaml")
+    assert search_from_dict(d, shipped_config=True).train_config == shipped
+    # a search's own resume, collect and trials never swap in the shipped config
+    assert search_from_dict(d).train_config == "/nowhere/train/configs/paper_1x2.yaml"
     d["train_config"] = "/nowhere/no_such_config.yaml"  # none shipped: kept, and refused later
-    assert search_from_dict(d).train_config == "/nowhere/no_such_config.yaml"
+    assert search_from_dict(d, shipped_config=True).train_config == "/nowhere/no_such_config.yaml"

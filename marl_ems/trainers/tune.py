@@ -161,13 +161,15 @@ def load_search(path: str | os.PathLike, overrides: dict[str, Any] | None = None
     return cfg
 
 
-def search_from_dict(d: dict[str, Any]) -> SearchConfig:
-    """The resolved search config back from search.json (or a trial's setup). A recorded
-    train_config path that is not on this machine (search.json holds the absolute path where
-    the search ran) is taken from the shipped configs by its file name, where one is there."""
+def search_from_dict(d: dict[str, Any], shipped_config: bool = False) -> SearchConfig:
+    """The resolved search config back from search.json (or a trial's setup). With
+    ``shipped_config`` (reproduce and --rerank of a shipped search, which ran elsewhere: its
+    search.json holds the absolute path there), a recorded train_config path that is not on
+    this machine is taken from the shipped configs by its file name, where one is there; a
+    search's own resume, collect and trials use the path it recorded."""
     train_config = str(d.get("train_config", ""))
     shipped = REPO / "train" / "configs" / Path(train_config).name
-    if train_config and not Path(train_config).exists() and shipped.exists():
+    if shipped_config and train_config and not Path(train_config).exists() and shipped.exists():
         train_config = str(shipped)
     return SearchConfig(**{
         **d, "trial": TrialSettings(**d["trial"]), "scheduler": SchedulerSettings(**d["scheduler"]),
@@ -727,7 +729,7 @@ def rerank(out: str | os.PathLike, workers: int = 2) -> Path:
 
     out = Path(out).resolve()
     meta = json.loads((out / "search.json").read_text())
-    cfg = search_from_dict(meta["search"])
+    cfg = search_from_dict(meta["search"], shipped_config=True)
     base = trial_train_config(cfg, {}, 0)
     held = load_scenario(base.scenario).evaluation.held_out  # the file's, not the pinned ones
     cfg_now = dataclasses.replace(cfg, held_out=tuple(tuple(p) for p in held))
