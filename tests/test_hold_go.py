@@ -126,3 +126,20 @@ def test_a_short_training_with_the_hold_go_action(tmp_path):
             "total_steps": 512, "ppo.n_steps": 256, "eval_every": 0,
             "ppo.init_action_mean": -1.0, "scenario_overrides.agents.action": "hold_go"}),
             tmp_path / "bad", progress=False)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("over", "says"),
+    [
+        ({"ppo.init_hold_logit": 2.0}, "ppo.init_hold_logit is for agents.action hold_go"),
+        ({"ppo.init_action_mean": -1.0, "scenario_overrides.agents.action": "hold_go"},
+         "ppo.init_action_mean sets a continuous CAV action's mean"),
+    ],
+)  # fmt: skip
+def test_an_init_that_does_not_fit_the_cav_action_is_refused_when_the_config_loads(over, says):
+    # before a run folder or a worker exists (it used to be found in the first model's set-up)
+    from marl_ems.config import ConfigError
+    from marl_ems.trainers.config import default_train_config_path, load_train_config
+
+    with pytest.raises(ConfigError, match=says):
+        load_train_config(default_train_config_path("paper_1x1"), over)

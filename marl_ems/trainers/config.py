@@ -240,6 +240,13 @@ def _checked(cfg: TrainConfig) -> TrainConfig:
     scfg = load_scenario(cfg.scenario, cfg.scenario_overrides or None)
     load_scenario_kinds(scfg)
     check_frozen(cfg.frozen)
+    hold_go = scfg.agents.action == "hold_go"
+    if hold_go and cfg.ppo.init_action_mean:
+        raise ConfigError("ppo.init_action_mean sets a continuous CAV action's mean; with "
+                          "agents.action hold_go use ppo.init_hold_logit")  # fmt: skip
+    if not hold_go and cfg.ppo.init_hold_logit:
+        raise ConfigError("ppo.init_hold_logit is for agents.action hold_go; a continuous CAV "
+                          "action starts from ppo.init_action_mean")  # fmt: skip
     try:
         parse_grid(scfg, cfg.eval_grid)
     except (ValueError, ConfigError) as e:

@@ -168,13 +168,7 @@ def make_model(tcfg: TrainConfig, workers, kind: str = "cav"):
         verbose=0,
         seed=None,  # PPO(seed=...) would seed the env through a path SuperSuit lacks: seeded below
     )
-    discrete = hasattr(model.action_space, "n")
-    if kind == "cav" and discrete and p.init_action_mean:
-        raise ValueError("ppo.init_action_mean sets a continuous CAV action's mean; with "
-                         "agents.action hold_go use ppo.init_hold_logit")  # fmt: skip
-    if kind == "cav" and not discrete and p.init_hold_logit:
-        raise ValueError("ppo.init_hold_logit is for agents.action hold_go; a continuous CAV "
-                         "action starts from ppo.init_action_mean")  # fmt: skip
+    # (ppo.init_action_mean / init_hold_logit fit the CAV action: trainers.config._checked)
     if kind == "cav" and p.init_action_mean:
         with torch.no_grad():
             model.policy.action_net.bias.fill_(p.init_action_mean)
