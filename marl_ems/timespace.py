@@ -28,6 +28,9 @@ def timespace(scenario: str, x_a: float, d: float, controllers: list[str], out: 
             f"recorded episodes under OUT/results/X_A_D), not one file; give a folder, e.g. --out "
             f"{out.with_suffix('') if out.suffix else 'report/timespace'}"
         )
+    if not [c for c in controllers if c != "oracle"]:  # the oracle is analytic: no trajectory
+        raise ValueError("timespace draws simulated controllers' trajectories; the oracle has "
+                         "none: name at least one other, e.g. --controllers shockwave,oracle")  # fmt: skip
     cfg = load_scenario(scenario)
     # a results folder per setting: rows are keyed by the setting's index (0 in each)
     csv_path = evaluate(scenario, controllers, grid=[(x_a, d)], seeds=1, workers=workers,

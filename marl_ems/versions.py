@@ -30,7 +30,13 @@ def package_versions() -> dict[str, str]:
 
 
 def git_commit() -> str:
-    root = Path(__file__).resolve().parent.parent
+    """The commit (``-dirty`` with uncommitted changes) of the checkout the package runs from;
+    "installed" for an installed package (a wheel in a venv that lies inside some other git
+    tree must not record that tree's commit)."""
+    here = Path(__file__).resolve().parent
+    root = checkout_root(here)
+    if root is None or root != here.parent:
+        return "installed"
     try:
         sha = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5
@@ -91,6 +97,6 @@ def command_line() -> str:
         return _RECORDED[-1]
 
     prog = os.path.basename(sys.argv[0]) if sys.argv else "python"
-    if prog in ("cli.py", "__main__.py"):
+    if prog == "__main__.py":  # python -m marl_ems.cli
         prog = "marl-ems"
     return " ".join([prog, *map(shlex.quote, sys.argv[1:])])

@@ -83,3 +83,30 @@ def test_rollout_names_a_failing_controller_as_given(tmp_path):
 def test_timespace_out_help_names_the_results_folders():
     r = _cli("timespace", "--help")
     assert "OUT/results/X_A_D" in " ".join(r.stdout.split())
+
+
+def test_timespace_of_the_oracle_alone_is_one_line_before_any_sweep(tmp_path):
+    p = _cli("timespace", "--scenario", "paper_1x1", "--x-a", "1", "--d", "16",
+             "--controllers", "oracle", "--out", str(tmp_path / "ts"))  # fmt: skip
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.strip().splitlines() == [
+        "marl-ems: error: timespace draws simulated controllers' trajectories; the oracle has "
+        "none: name at least one other, e.g. --controllers shockwave,oracle"
+    ]
+    assert not (tmp_path / "ts").exists()  # nothing ran, nothing written
+
+
+def test_an_installed_package_inside_another_git_tree_records_no_commit(tmp_path):
+    # a venv under some project's git tree (the usual .venv/) must not write that project's
+    # commit into bundles, manifests and cards
+    import shutil
+
+    proj = tmp_path / "proj"
+    site = proj / ".venv" / "site-packages"
+    shutil.copytree(ROOT / "marl_ems", site / "marl_ems",
+                    ignore=shutil.ignore_patterns("__pycache__", "_data"))  # fmt: skip
+    subprocess.run(["git", "init", "-q", str(proj)], check=True)
+    code = "from marl_ems.versions import git_commit; print(git_commit())"
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                         text=True, env={"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin"})  # fmt: skip
+    assert out.stdout.strip() == "installed", out.stderr

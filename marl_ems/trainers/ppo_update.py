@@ -28,7 +28,6 @@ from typing import Any
 
 import numpy as np
 
-UPDATES = ("fast", "sb3")
 _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
 
