@@ -176,7 +176,8 @@ def config_keys(cls: type, prefix: str = "") -> Iterator[Key]:
         default = _default(f)
         yield Key(
             key=dotted,
-            type=type_name(tp),
+            # a name a user may also give as py:MODULE:NAME (marl_ems.plugins)
+            type=type_name(tp) + (" or py:MODULE:NAME" if f.metadata.get("plugin") else ""),
             default="(required)" if default is dataclasses.MISSING else yaml_value(default),
             bounds=bounds(f.metadata),
             unit=unit,

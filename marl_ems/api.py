@@ -8,7 +8,7 @@ callable, and calling it calls :func:`evaluate` below, so::
     rows = evaluate("paper_1x1", ["idle", "shockwave"], grid="1,16", seeds=2)
 
     import marl_ems.evaluate as ev                  # the same module, as before
-    from marl_ems.results import read_rows  # its functions, as before
+    from marl_ems.results import read_rows          # reading a sweep's files
 """
 
 from __future__ import annotations

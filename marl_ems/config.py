@@ -733,6 +733,8 @@ def type_name(tp: Any, *, message: bool = False) -> str:
             return "list of integers"
         if get_origin(inner) is tuple and len(get_args(inner)) == 2:
             return "list of pairs"
+        if inner is str:
+            return "list of strings"
         return f"list of {type_name(inner)}"
     if origin is tuple and len(args) == 2:
         return "pair of " + type_name(args[0])

@@ -7,7 +7,6 @@ tasks; marl_ems.evaluate orchestrates a sweep over them.
 
 from __future__ import annotations
 
-import signal
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -181,9 +180,7 @@ def eval_env(cfg: ScenarioConfig):
 
 
 def _worker_init(cfg: ScenarioConfig, policies: dict[str, tuple[dict, dict]] | None = None) -> None:
-    # Ctrl-C is the parent's to handle (it writes the rows and stops the pool); a worker
-    # that took it too would print a KeyboardInterrupt traceback from multiprocessing.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # (Ctrl-C is the parent's: the pool's workers ignore it, marl_ems.pool)
     _WORKER["env"] = eval_env(cfg)
     _WORKER["cfg"] = cfg
     _WORKER["controllers"] = {}

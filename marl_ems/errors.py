@@ -25,3 +25,13 @@ class ControllerError(RuntimeError):
     actions the env refuses (``ActionError``: NaN, unknown agent, ...). The message names the
     controller, the episode (scenario, setting, seed) and the step: one line, not a traceback
     from inside the user's class."""
+
+
+def is_user_error(e: BaseException) -> bool:
+    """An error to report as one line (its cause is one a user can act on): any exception
+    class defined in marl_ems (ConfigError, BundleError, CheckpointError, WorkerError,
+    SimulationError, ...), a ValueError (bad input) or an OSError (a file that cannot be read
+    or written). Others are bugs, which keep their traceback."""
+    return isinstance(e, ValueError | OSError) or any(
+        c.__module__.split(".")[0] == "marl_ems" for c in type(e).__mro__
+    )

@@ -222,7 +222,9 @@ def build_scenario(
 # --- the build itself ---------------------------------------------------------------------
 
 
-def _sumo_bin(name: str) -> str:
+def sumo_bin(name: str) -> str:
+    """A SUMO tool of the eclipse-sumo wheel (``netgenerate``, ``sumo``, ``sumo-gui``); the
+    bare name (PATH's) if the wheel lacks it."""
     import sumo  # the eclipse-sumo wheel; no system SUMO needed
 
     path = Path(sumo.SUMO_HOME) / "bin" / name
@@ -235,7 +237,7 @@ def netgenerate_args(cfg: ScenarioConfig, out: Path) -> list[str]:
     # netgenerate's lengths are node to node; junction shapes cut each lane by half a junction
     # at each end, so add them back to get lanes of exactly approach_length.
     return [
-        _sumo_bin("netgenerate"),
+        sumo_bin("netgenerate"),
         "--grid",
         "--grid.x-number", str(n.intersections),
         "--grid.y-number", "1",

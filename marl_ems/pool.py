@@ -1,8 +1,9 @@
 """The local process pool of a sweep: one SUMO per worker process, a dead worker seen at once.
 
 A worker that dies (SIGKILL, out of memory, ``os._exit``) has its task run again once in a
-fresh worker; a task that loses two workers, a failing controller (``ControllerError``) or a
-failing simulation (``SweepError``) ends the pool with one message naming it. The work a pool
+fresh worker; a task that loses two workers, the work's own one-line error
+(``PoolWork.user_error``: a failing controller's ``ControllerError``) or a failing simulation
+(``SweepError``) ends the pool with one message naming it. The work a pool
 runs (``PoolWork``: worker set-up, one task, its description) is the caller's: evaluation
 sweeps, the reward audit and the benchmarks use it.
 """
@@ -114,8 +115,9 @@ def run_pool(
     them. A worker that dies (a SIGKILL, the out-of-memory killer, ``os._exit`` in a
     controller) is seen at once (its process's sentinel): its task runs again once, in a
     fresh worker (with a warning); a task that loses a second worker is a SweepError naming
-    both workers, how they ended, and the task. A controller's error is a ControllerError,
-    any other failure in a worker a SweepError (with the worker's traceback)."""
+    both workers, how they ended, and the task. An error of ``work.user_error``'s class (a
+    controller's ControllerError) is raised again as such, any other failure in a worker is a
+    SweepError (with the worker's traceback)."""
     from multiprocessing.connection import wait
 
     ctx = mp.get_context("spawn")

@@ -21,7 +21,7 @@ from marl_ems.analysis.report import named_indices, search_path, write_report
 from marl_ems.config import load_scenario
 from marl_ems.evaluate import evaluate
 from marl_ems.policy import continuous_action
-from marl_ems.resources import data_root
+from marl_ems.resources import policies_dir
 from marl_ems.versions import command_line
 
 SCENARIOS = ("paper_1x1", "paper_1x2")
@@ -36,7 +36,7 @@ PENETRATION_RATES = (0.0, 0.1, 0.25, 0.5, 1.0)
 
 
 def policy_path(scenario: str) -> Path:
-    return data_root() / "train" / "policies" / scenario
+    return policies_dir() / scenario
 
 
 def quick_grid(grid: list[tuple[float, float]]) -> list[tuple[float, float]]:
@@ -57,7 +57,7 @@ def run_sweeps(results: Path, quick: bool, workers: int, backend: str = "local",
         if quick:
             grid = quick_grid(grid)
         # every shipped objective's policy, the headline first (travel time where shipped)
-        objectives = shipped_objectives(scen, data_root() / "train" / "policies")
+        objectives = shipped_objectives(scen, policies_dir())
         objectives.sort(key=lambda o: o["key"] != HEADLINE.get(scen, "travel_time"))
         learned = [f"rl:{o['path']}" for o in objectives]
         controllers = [*learned, "shockwave", "idle", "oracle"]

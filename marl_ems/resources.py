@@ -60,3 +60,12 @@ def resolve_policy(spec: str | os.PathLike) -> Path:
         if cand.exists():
             return cand
     return p
+
+
+def shown_path(path: str | os.PathLike) -> str:
+    """A path as reports and cards print it: relative to the data root (the checkout) when
+    inside it, else as given."""
+    try:
+        return str(Path(path).resolve().relative_to(data_root()))
+    except ValueError:
+        return str(path)

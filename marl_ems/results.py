@@ -3,7 +3,8 @@ manifests and checksums, written whole or not at all with the modes the umask gi
 lock that lets one sweep at a time write a results folder.
 
 The lowest layer of evaluation: the local pool, the Ray backend, training and analysis read and
-write results through this module; it imports nothing of the project but the scenario config.
+write results through this module; it imports nothing of the project but the scenario config
+and the warnings (marl_ems.errors).
 """
 
 from __future__ import annotations
@@ -76,7 +77,6 @@ def atomic_write_text(path: Path, text: str) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-
 
 
 # --- checksums: SHA256SUMS (bundles, RLlib checkpoints) and .sha256 (SB3 checkpoints) -----

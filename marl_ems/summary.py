@@ -41,6 +41,11 @@ def t975(dof: int) -> float:
     return 1.96
 
 
+def nanmean(values: Iterable[float]) -> float:
+    """The mean ignoring nan (nan if none is left)."""
+    return mean_ci(values)[0]
+
+
 def mean_ci(values: Iterable[float]) -> tuple[float, float, int]:
     """(mean, half-width of the 95 % interval, n) ignoring nan."""
     v = np.array([x for x in values if x is not None and not math.isnan(x)], dtype=float)
@@ -127,19 +132,16 @@ def evaluation_means(
     rows = [r for r in rows if r["controller"] == controller
             and (not signal_controller or r.get("signal_controller") == signal_controller)]  # fmt: skip
 
-    def mean(vals: list[float]) -> float:
-        return mean_ci(vals)[0]
-
     return {
-        "T_ev": mean([r["T_ev_c"] for r in rows]),
-        "T_cav": mean([r["T_cav_c"] for r in rows]),
-        "q": mean([r.get("q", math.nan) for r in rows]),
+        "T_ev": nanmean([r["T_ev_c"] for r in rows]),
+        "T_cav": nanmean([r["T_cav_c"] for r in rows]),
+        "q": nanmean([r.get("q", math.nan) for r in rows]),
         # mean travel time of the humans that entered and left within the window
-        "human_tt": mean([r.get("human_tt", math.nan) for r in rows]),
+        "human_tt": nanmean([r.get("human_tt", math.nan) for r in rows]),
         "collisions": float(sum(r.get("collisions", 0) for r in rows)),
         "ems_failed": float(sum(1 for r in rows if not r["ems_passed"])),
         # scenarios with signal agents: the cross street's stopped delay (veh s per episode)
-        "cross_delay": mean([r.get("cross_delay", math.nan) for r in rows]),
+        "cross_delay": nanmean([r.get("cross_delay", math.nan) for r in rows]),
     }
 
 

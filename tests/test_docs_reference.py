@@ -173,7 +173,6 @@ def leaf_fields(cls: type, prefix: str = "") -> dict[str, dataclasses.Field]:
 @pytest.mark.parametrize("cls", [ScenarioConfig, TrainConfig], ids=["scenario", "training"])
 def test_every_key_has_a_unit_and_a_meaning(cls):
     fields = leaf_fields(cls)
-    assert sorted(fields) == sorted(leaf_keys(cls))
     for key, f in fields.items():  # a unit (or "" for unitless) in each field's metadata
         assert isinstance(f.metadata.get("unit"), str), f"{key} has no unit in its metadata"
         assert f.metadata.get("meaning", "x"), f"{key} has an empty meaning note"

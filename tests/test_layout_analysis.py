@@ -10,20 +10,24 @@ import ast
 from pathlib import Path
 
 ANALYSIS = Path(__file__).resolve().parent.parent / "marl_ems" / "analysis"
-# What runs episodes (or trainings, or audits): never imported by marl_ems.analysis.
-FORBIDDEN = (
-    "marl_ems.evaluate",
-    "marl_ems.evaluate_ray",
-    "marl_ems.episodes",
-    "marl_ems.pool",
-    "marl_ems.rollout",
-    "marl_ems.env",
-    "marl_ems.ems_corridor_v0",
-    "marl_ems.sim",
-    "marl_ems.trainers",
-    "marl_ems.controllers",
-    "marl_ems.audit",
+# What marl_ems.analysis may import of the project: itself and the modules that read result
+# files (an allowlist: a new module that runs episodes, or imports one that does, is refused
+# until it is judged to read files only and added here).
+ALLOWED = (
+    "marl_ems.analysis",
+    "marl_ems.results",
+    "marl_ems.summary",
+    "marl_ems.resources",
+    "marl_ems.versions",
 )
+
+
+def _forbidden(name: str) -> bool:
+    """A project module outside ALLOWED (``from marl_ems import x`` counts as marl_ems.x; the
+    bare package, which every submodule's import runs, does not)."""
+    if not name.startswith("marl_ems."):
+        return False
+    return not any(name == a or name.startswith(a + ".") for a in ALLOWED)
 
 
 def _package(path: Path) -> str:
@@ -54,19 +58,19 @@ def imported_modules(path: Path, package: str | None = None) -> list[tuple[int, 
 
 
 def forbidden_imports(path: Path) -> list[str]:
-    """``FILE:LINE imports MODULE`` for each import statement of a FORBIDDEN module (or of a
-    submodule, or a name from one)."""
+    """``FILE:LINE imports MODULE`` for each import statement of a project module outside
+    ALLOWED (or of a submodule, or a name from one)."""
     bad: dict[int, str] = {}
     for line, name in imported_modules(path):
-        if any(name == f or name.startswith(f + ".") for f in FORBIDDEN):
+        if _forbidden(name):
             bad.setdefault(line, name)  # the statement's module, not each name it imports
     return [f"{path.name}:{line} imports {name}" for line, name in sorted(bad.items())]
 
 
 def test_the_walk_finds_imports_wherever_they_are(tmp_path: Path):
     """The checker itself: imports inside functions and branches, ``from marl_ems import
-    evaluate`` and relative imports count; a name that only starts like a forbidden module
-    does not."""
+    evaluate`` and relative imports count; any project module outside ALLOWED is refused, one
+    that merely starts like an allowed name too (marl_ems.resultsx is not marl_ems.results)."""
     probe = tmp_path / "probe.py"
     probe.write_text(
         "import os\n"
@@ -78,13 +82,15 @@ def test_the_walk_finds_imports_wherever_they_are(tmp_path: Path):
         "    from ..env import corridor\n"
         "    from marl_ems.evaluated_elsewhere import x\n"
         "    from marl_ems.results import read_rows\n"
+        "    import marl_ems.resultsx\n"
     )
     names = {n for _, n in imported_modules(probe, package="marl_ems.analysis")}
     assert {"os", "marl_ems.results", "marl_ems.env.corridor"} <= names
-    bad = {n for n in names if any(n == f or n.startswith(f + ".") for f in FORBIDDEN)}
+    bad = {n for n in names if _forbidden(n)}
     assert bad == {"marl_ems.evaluate", "marl_ems.trainers.tune",
                    "marl_ems.trainers.tune.search_from_dict", "marl_ems.controllers.hold",
-                   "marl_ems.env", "marl_ems.env.corridor"}  # fmt: skip
+                   "marl_ems.env", "marl_ems.env.corridor", "marl_ems.evaluated_elsewhere",
+                   "marl_ems.evaluated_elsewhere.x", "marl_ems.resultsx"}  # fmt: skip
 
 
 def test_relative_imports_resolve_against_the_analysis_package():

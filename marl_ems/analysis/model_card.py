@@ -106,7 +106,7 @@ def seed_sections(seed_search: str | os.PathLike, tables: dict[str, list[dict[st
                   ) -> list[str]:  # fmt: skip
     """Every training seed of the config against shockwave: on the default grid
     (``tables["default"]``), and on the scenario's test set where it has one
-    (``tables["test"]``); the tables of ``marl_ems.cards.seed_table``."""
+    (``tables["test"]``); the tables of ``marl_ems.cards.seed_tables``."""
     from marl_ems.analysis.seeds import seed_lines
 
     lines: list[str] = []
@@ -283,7 +283,7 @@ def _run_command(tr: dict[str, Any], policy: Path) -> str:
 def _trained_lines(meta: dict[str, Any], kind: str, partner: Path | None,
                    policy: Path = Path(".")) -> list[str]:  # fmt: skip
     """What the bundle is and how it was trained (either backend's bundle)."""
-    from marl_ems.analysis.signals import _shown
+    from marl_ems.resources import shown_path
 
     tr = meta["training"]
     tc = tr.get("train_config", {})
@@ -316,7 +316,7 @@ def _trained_lines(meta: dict[str, Any], kind: str, partner: Path | None,
         f"- held-out selection: `{tc.get('selection', 'paper')}`; this bundle: "
         f"{tr.get('selected_by', 'the final policy')}; first held-out evaluation that met the "
         "selection's bar: " + (f"{beat / 60:.1f} min" if beat else "not reached during training"),
-        f"- trained together with: `{_shown(partner)}`" if partner else "- trained together with: "
+        f"- trained together with: `{shown_path(partner)}`" if partner else "- trained together with: "
         "no partner bundle shipped next to it",
         f"- PPO settings: {_settings(tc.get('ppo', {}))}",
         "",

@@ -49,7 +49,7 @@ def _read(path: Path, required: tuple[str, ...]) -> list[dict[str, str]]:
 def read_trials(path: str | Path) -> list[dict[str, Any]]:
     """trials.csv rows: trial and status as text, times, q and score as floats (nan where a
     trial never evaluated), collisions and steps as ints, ``param:KEY`` values as numbers or
-    text. (``evaluate.read_rows`` would read a trial id or a status as a number or fail.)"""
+    text. (``results.read_rows`` would read a trial id or a status as a number or fail.)"""
     out = []
     for n, raw in enumerate(_read(Path(path), TRIAL_COLUMNS), start=2):
         r: dict[str, Any] = dict(raw)

@@ -47,6 +47,7 @@ from marl_ems.analysis.pareto import (
     read_references,
     read_trials,
 )
+from marl_ems.resources import shown_path, train_dir
 from marl_ems.results import atomic_write_text, read_rows, trajectory_path
 from marl_ems.summary import (
     TIME_METRICS,
@@ -71,30 +72,15 @@ CLAIMS_NOTE = (
 )
 
 
-def _root() -> Path:
-    """The shipped files' root: the checkout, or the installed wheel's copy."""
-    from marl_ems.resources import data_root
-
-    return data_root()
-
-
 def _safe(name: str) -> str:
     """A figure's file name: letters, digits, '-', '_' and '.' (a policy's label has spaces
     and parentheses, which Markdown image links and shells take apart)."""
     return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name).strip("_")
 
 
-def _shown(path: Path) -> str:
-    """A path as the report prints it: relative to the repository when inside it."""
-    try:
-        return str(Path(path).resolve().relative_to(_root()))
-    except ValueError:
-        return str(path)
-
-
 def search_path(scenario: str) -> Path:
     """Where a scenario's shipped search (``marl-ems tune``: trials.csv, references.csv) lives."""
-    return _root() / "train" / "search" / scenario
+    return train_dir() / "search" / scenario
 
 
 def named_indices(grid: list[tuple[float, float]]) -> list[int]:
@@ -133,12 +119,12 @@ def search_holds(holds_csv: Path | None, refs: list[dict[str, Any]]) -> tuple[li
     if ref is None or not all(math.isclose(sw[k], ref[k], rel_tol=1e-9, abs_tol=1e-9)
                               for k in ("T_ev", "T_cav")):  # fmt: skip
         return [], (f"The hold:T points are left out: the held-out settings or seeds of "
-                    f"`{_shown(holds_csv)}` are not the search's (its shockwave means differ "
+                    f"`{shown_path(holds_csv)}` are not the search's (its shockwave means differ "
                     "from references.csv's).")  # fmt: skip
     points = [{"controller": n, **evaluation_means(rows, n)} for n in names]
     return points, (f"hold:T (T = {', '.join(f'{_hold_s(n):g}' for n in names)} s: full "
                     "braking while the EMS vehicle is in range and upstream, for at most T s) on "
-                    f"the same held-out settings and seeds (`{_shown(holds_csv)}`).")  # fmt: skip
+                    f"the same held-out settings and seeds (`{shown_path(holds_csv)}`).")  # fmt: skip
 
 
 def search_section(scen: str, search_dir: Path, fig_dir: Path, y: str = "T_cav",
@@ -150,7 +136,7 @@ def search_section(scen: str, search_dir: Path, fig_dir: Path, y: str = "T_cav",
     lines = ["### Search", ""]
     trials_csv, refs_csv = search_dir / "trials.csv", search_dir / "references.csv"
     if not trials_csv.exists():
-        return lines + [f"No search shipped (no `{_shown(trials_csv)}`).", ""], []
+        return lines + [f"No search shipped (no `{shown_path(trials_csv)}`).", ""], []
     trials = read_trials(trials_csv)
     refs = read_references(refs_csv) if refs_csv.exists() else []
     holds, holds_note = search_holds(holds_csv, refs)
@@ -163,7 +149,7 @@ def search_section(scen: str, search_dir: Path, fig_dir: Path, y: str = "T_cav",
               f"evaluation, {len(data['front'])} on the non-dominated front (lower EMS and CAV "
               "times). Times: mean over the held-out settings and evaluation seeds, censored.", ""]  # fmt: skip
     if not refs:
-        lines += [f"No `{_shown(refs_csv)}`: the figure has no references.", ""]
+        lines += [f"No `{shown_path(refs_csv)}`: the figure has no references.", ""]
     best = data["best"]
     if best is not None:
         params = ", ".join(f"`{k}` = {v}" for k, v in sorted(params_of(best).items())) or "none"
@@ -177,7 +163,7 @@ def search_section(scen: str, search_dir: Path, fig_dir: Path, y: str = "T_cav",
             first = next(csv.DictReader(fh), None)
         if first:
             lines += [f"Re-ranked on the scenario's present held-out settings (`marl-ems tune "
-                      f"--rerank`, `{_shown(reranked)}`): best trial `{first['trial']}` (score "
+                      f"--rerank`, `{shown_path(reranked)}`): best trial `{first['trial']}` (score "
                       f"{float(first['score']):.3g}, T_ev {float(first['T_ev']):.1f} s, T_cav "
                       f"{float(first['T_cav']):.1f} s).", ""]  # fmt: skip
     lines += [f"![{title}](figures/{paths[0].name})", "",
@@ -186,7 +172,7 @@ def search_section(scen: str, search_dir: Path, fig_dir: Path, y: str = "T_cav",
               "non-dominated front, the best-scored trial and the references"
               f"{' and the scripted hold:T family' if holds else ''} on the same "
               "settings and seeds. Drawn by `marl-ems reproduce` from the trials file.*", "",
-              f"Trials: `{_shown(trials_csv)}`.", ""]  # fmt: skip
+              f"Trials: `{shown_path(trials_csv)}`.", ""]  # fmt: skip
     if holds_note:
         lines += [holds_note, ""]
     return lines, paths
@@ -298,7 +284,7 @@ def heatmap_figures(scen: str, info: dict[str, Any], rows: list[dict[str, Any]],
                   f"{len(info['grid'])} settings swept, mean over "
                   f"{(n_seeds := len({r['seed'] for r in rows}))} seed{'' if n_seeds == 1 else 's'} "
                   f"(positive: {short_name(c)} better; n.s.: within the seed-to-seed 95 % "
-                  f"interval). Drawn by `marl-ems reproduce` from `{_shown(info['csv'])}`.*",
+                  f"interval). Drawn by `marl-ems reproduce` from `{shown_path(info['csv'])}`.*",
                   ""]  # fmt: skip
     return lines, figs
 
@@ -375,7 +361,7 @@ def audit_section(fig_dir: Path, root: Path | None = None) -> tuple[list[str], l
     """The shipped reward audits (train/audit/NAME): what each config's reward optimizes."""
     import shutil
 
-    root = root or (_root() / "train" / "audit")
+    root = root or (train_dir() / "audit")
     lines = ["## Reward audits: where each training reward's optimum lies", "",
              "`marl-ems audit` runs the hold:T family (brake for the EMS vehicle at most T s, on "
              "the paper's observation plus a clock) with idle and shockwave under a training "

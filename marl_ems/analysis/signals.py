@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from marl_ems.resources import policies_dir, shown_path
 from marl_ems.results import read_rows
 from marl_ems.summary import fmt, mean_ci
 
@@ -312,39 +313,25 @@ def signals_paragraph(rows: list[dict[str, Any]]) -> list[str]:
 # --- the shipped bundles and the report's section ------------------------------------------
 
 
-def _root() -> Path:
-    """The shipped files' root: the checkout, or the installed wheel's copy."""
-    from marl_ems.resources import data_root
-
-    return data_root()
-
-
 def shipped_bundles(policies: Path | None = None) -> tuple[list[str], list[str], list[str]]:
     """(CAV bundles, signal bundles, notes) shipped for the study: ``paper_1x2_signals_tls/``
     (a signal policy trained alone) and ``paper_1x2_signals_joint/{cav,tls}/`` (the pair trained
     together); a note for each one that is not there, or not of its kind."""
-    root = Path(policies) if policies is not None else _root() / "train" / "policies"
+    root = Path(policies) if policies is not None else policies_dir()
     want = ((root / f"{SCENARIO}_joint" / "cav", "cav"), (root / f"{SCENARIO}_tls", "tls"),
             (root / f"{SCENARIO}_joint" / "tls", "tls"))  # fmt: skip
     cav, tls, notes = [], [], []
     for path, kind in want:
-        shown = _shown(path)
+        where = shown_path(path)
         if not (path / "SHA256SUMS").exists():
-            notes.append(f"No `{shown}` shipped yet: its rows are absent.")
+            notes.append(f"No `{where}` shipped yet: its rows are absent.")
             continue
         got = json.loads((path / "policy.json").read_text()).get("kind", "cav")
         if got != kind:
-            notes.append(f"`{shown}` is a {got} policy, not a {kind} one: skipped.")
+            notes.append(f"`{where}` is a {got} policy, not a {kind} one: skipped.")
             continue
         (cav if kind == "cav" else tls).append(f"rl:{path}")
     return cav, tls, notes
-
-
-def _shown(path: Path) -> str:
-    try:
-        return str(Path(path).resolve().relative_to(_root()))
-    except ValueError:
-        return str(path)
 
 
 def study_rows(csv_path: Path, cavs: list[str], signals: list[str]) -> list[dict[str, Any]]:

@@ -28,7 +28,7 @@ from marl_ems.cli import (
 )
 from marl_ems.cli.common import ArgumentParser, finite_float
 from marl_ems.cli.sigterm import interrupted_by, interrupted_status, sigterm_as_interrupt
-from marl_ems.errors import MarlEmsWarning
+from marl_ems.errors import MarlEmsWarning, is_user_error
 
 __all__ = ["EXIT_BROKEN_PIPE", "build_parser", "finite_float", "is_user_error", "main"]
 
@@ -85,15 +85,6 @@ def build_parser() -> argparse.ArgumentParser:
     timespace.add_parser(sub).set_defaults(func=cmd_timespace)
     bench.add_parser(sub).set_defaults(func=cmd_bench)
     return p
-
-
-def is_user_error(e: BaseException) -> bool:
-    """An error to report as one line: any exception class defined in marl_ems (ConfigError,
-    BundleError, CheckpointError, WorkerError, SimulationError, ...), a ValueError (bad input)
-    or an OSError (a file that cannot be read or written). Others are bugs: traceback."""
-    return isinstance(e, ValueError | OSError) or any(
-        c.__module__.split(".")[0] == "marl_ems" for c in type(e).__mro__
-    )
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:

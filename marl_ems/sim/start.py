@@ -14,7 +14,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from marl_ems.network import CorridorGeometry, ScenarioFiles
+from marl_ems.network import CorridorGeometry, ScenarioFiles, sumo_bin
 from marl_ems.sim.errlog import ErrorLog, stderr_to
 from marl_ems.sim.errors import SimulationError
 from marl_ems.sim.protocol import CAV_VARS, E2_VARS, OTHER_VARS, VAR_FOLLOWER, VAR_LEADER
@@ -31,19 +31,11 @@ HOLD_S = 1e6
 GUI_ARGS = ("--start", "--quit-on-end")
 
 
-def sumo_binary(gui: bool) -> str:
-    import sumo
-
-    name = "sumo-gui" if gui else "sumo"
-    path = Path(sumo.SUMO_HOME) / "bin" / name
-    return str(path) if path.exists() else name
-
-
 def sumo_args(files: ScenarioFiles, dt: float, seed: int, log: Path, gui: bool,
               extra_args: tuple[str, ...]) -> list[str]:  # fmt: skip
     """SUMO's command line for the scenario's files, step ``dt`` and ``--seed seed``."""
     return [
-        sumo_binary(gui),
+        sumo_bin("sumo-gui" if gui else "sumo"),
         "-n", str(files.net),
         "-r", str(files.routes),
         "-a", str(files.additional),

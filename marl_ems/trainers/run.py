@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from marl_ems.errors import is_user_error
 from marl_ems.results import atomic_write_text
 from marl_ems.trainers.config import TrainConfig, load_train_config_from_dict
 from marl_ems.trainers.selection import held_out_evaluation, references, score_evaluation
@@ -330,7 +331,7 @@ def drive(r: RunState, on_eval: OnEval) -> Path:
     except BaseException as e:
         reason = f"{type(e).__name__}: {e}"
         r.finish("failed", reason)
-        if not _is_user_error(e) and not r.run_error(e):
+        if not is_user_error(e) and not r.run_error(e):
             raise  # a bug keeps its traceback (run.json says failed all the same)
         raise TrainingFailed(
             f"training {run} failed at {r.steps()} steps ({r.phase}): {reason}; "
@@ -339,14 +340,6 @@ def drive(r: RunState, on_eval: OnEval) -> Path:
     bundle = r.finish("complete")
     assert bundle is not None
     return bundle
-
-
-def _is_user_error(e: BaseException) -> bool:
-    """An error with a cause a user can act on (a worker that died, bad input, a file): the
-    project's own exception classes, ValueError and OSError; anything else is a bug."""
-    return isinstance(e, ValueError | OSError) or any(
-        c.__module__.split(".")[0] == "marl_ems" for c in type(e).__mro__
-    )
 
 
 class RunComplete(Exception):

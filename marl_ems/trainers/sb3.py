@@ -36,6 +36,7 @@ from marl_ems.agents import kind_folder
 from marl_ems.config import load_scenario
 from marl_ems.interrupts import deferred_interrupts
 from marl_ems.results import atomic_write_text, file_sha256, umask_mode
+from marl_ems.summary import nanmean
 from marl_ems.trainers.config import TrainConfig
 from marl_ems.trainers.run import (
     RESUME_NOTE,
@@ -53,7 +54,6 @@ from marl_ems.trainers.run import (
     start_meta,
     write_run_json,
 )
-from marl_ems.trainers.selection import _nanmean
 from marl_ems.versions import provenance
 
 CHECKPOINT_FORMAT = 1
@@ -634,12 +634,12 @@ def collect_and_update(r: Sb3Run) -> None:
         "worker_sumo_s": round(timing["sumo_s"], 4),
         "worker_reset_s": round(timing["reset_s"], 4),
         "episodes": len(episodes),
-        "ep_reward": _nanmean([e["r"] for e in episodes]),
-        **{f"ep_reward_{k}": _nanmean([e[f"r_{k}"] for e in episodes]) for k in r.others},
-        "ep_length": _nanmean([e["l"] for e in episodes]),
-        "T_ev": _nanmean([e["T_ev"] for e in episodes]),
-        "T_cav": _nanmean([e["T_cav"] for e in episodes]),
-        "q": _nanmean([e["q"] for e in episodes]),
+        "ep_reward": nanmean([e["r"] for e in episodes]),
+        **{f"ep_reward_{k}": nanmean([e[f"r_{k}"] for e in episodes]) for k in r.others},
+        "ep_length": nanmean([e["l"] for e in episodes]),
+        "T_ev": nanmean([e["T_ev"] for e in episodes]),
+        "T_cav": nanmean([e["T_cav"] for e in episodes]),
+        "q": nanmean([e["q"] for e in episodes]),
         "collisions": int(sum(e["collisions"] for e in episodes)),
         "reward_scale": r.norm.scale() if r.norm is not None else 1.0,
     }

@@ -11,7 +11,7 @@ from typing import Any
 
 from marl_ems.agents import kind_folder
 from marl_ems.results import read_rows
-from marl_ems.summary import evaluation_means, mean_ci
+from marl_ems.summary import evaluation_means
 from marl_ems.trainers.config import TrainConfig
 
 # --- evaluation during training ----------------------------------------------------------
@@ -23,10 +23,6 @@ def held_out_means(
     """The means a held-out evaluation's episodes.csv gives ``controller`` (summary's
     evaluation_means: censored times, so stuck CAVs count)."""
     return evaluation_means(read_rows(csv_path), controller, signal_controller)
-
-
-def _nanmean(vals: list[float]) -> float:
-    return mean_ci(vals)[0]
 
 
 def held_out_evaluation(r: Any) -> dict[str, float]:
