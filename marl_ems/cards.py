@@ -117,7 +117,7 @@ def card_grids(scen: str) -> dict[str, Any]:
     return grids
 
 
-def _late_selection(meta: dict[str, Any], scen: str) -> str:
+def _late_selection(meta: dict[str, Any]) -> str:
     """Whether the training's selection (its ``eval_grid``) saw the late settings."""
     from marl_ems.signal_study import selection_settings
 
@@ -154,7 +154,7 @@ def signal_card(policy: str | os.PathLike, seeds: int = 5, workers: int = 2,
                             out=out_dir / name, progress=False, signal_controllers=signals)  # fmt: skip
         evaluations.append({"name": name, "csv": csv_path,
                             "took": _took(csv_path, time.perf_counter() - t)})  # fmt: skip
-    late_note = _late_selection(meta, scen) if "late" in grids else ""
+    late_note = _late_selection(meta) if "late" in grids else ""
     return write_signal_card(policy, meta, evaluations, seeds, cavs, signals, partner,
                              notes=notes, late_note=late_note)  # fmt: skip
 

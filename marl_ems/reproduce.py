@@ -117,7 +117,7 @@ def run_penetration(results: Path, quick: bool, workers: int, backend: str = "lo
     evaluate_penetration(scen, controllers, rates, out=sub, grid=quick_grid(grid) if quick else grid,
                          seeds=1 if quick else 5, workers=workers, backend=backend,
                          address=address)  # fmt: skip
-    return {"results": sub, "scenario": scen, "rates": rates}
+    return {"results": sub, "scenario": scen}
 
 
 def reproduce(quick: bool = False, out: str | os.PathLike = "report",

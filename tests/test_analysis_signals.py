@@ -275,10 +275,8 @@ def test_card_says_whether_the_selection_saw_the_late_settings():
     def meta(grid: str) -> dict:
         return {"training": {"train_config": {"eval_grid": grid, "eval_seeds": 3}}}
 
-    assert _late_selection(meta("held_out"), "paper_1x2_signals") == (
-        "outside the training's selection settings"
-    )
-    assert _late_selection(meta("held_out;1,61;40,53.5"), "paper_1x2_signals") == (
+    assert _late_selection(meta("held_out")) == ("outside the training's selection settings")
+    assert _late_selection(meta("held_out;1,61;40,53.5")) == (
         "the training selected on 2 of these 6 settings, with its first 3 seeds: not "
         "independent of the selection"
     )

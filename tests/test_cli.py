@@ -56,5 +56,6 @@ def test_a_grid_that_starts_with_a_negative_x_a_needs_no_equals_sign():
     assert build_parser().parse_args(joined).grid == "-191,8.5;1,16"
     assert _join_negative_values(["--grid", "default", "--x-a", "-5"]) == [
         "--grid", "default", "--x-a=-5"]  # fmt: skip
+    assert _join_negative_values(["--grid", "-.5,8.5"]) == ["--grid=-.5,8.5"]
     assert _join_negative_values(["--grid"]) == ["--grid"]  # argparse then says what is missing
     assert _join_negative_values(["--grid", "--seeds", "2"]) == ["--grid", "--seeds", "2"]

@@ -144,7 +144,8 @@ def _join_negative_values(argv: Sequence[str]) -> list[str]:
     for a in it:
         if a in NEGATIVE_VALUE_OPTIONS:
             nxt = next(it, None)
-            if nxt is not None and nxt[:1] == "-" and nxt[1:2].isdigit():
+            # a negative number: -5, -191,8.5, -.5 (never an option: those start with --)
+            if nxt is not None and len(nxt) > 1 and nxt[0] == "-" and nxt[1] in "0123456789.":
                 out.append(f"{a}={nxt}")
                 continue
             out.append(a)
