@@ -65,3 +65,19 @@ def die_with_parent() -> None:
     parent = mp.parent_process()
     if parent is not None and os.getppid() != parent.pid:
         os._exit(1)  # the parent died before the prctl: nobody is left to work for
+
+
+def exit_how(proc: mp.process.BaseProcess) -> str:
+    """How a worker process ended: killed by SIGNAME (a SIGKILL, e.g. from the kernel's
+    out-of-memory killer, leaves no output of its own) or exited with code N."""
+    proc.join(timeout=5)  # its exit code is known only once it is reaped
+    code = proc.exitcode
+    if code is None:
+        return "closed its pipe but is still running"
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        return f"was killed by {name}" + (" (out of memory?)" if -code == signal.SIGKILL else "")
+    return f"exited with code {code}"

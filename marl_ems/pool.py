@@ -19,7 +19,7 @@ from typing import Any
 
 from marl_ems.config import ScenarioConfig
 from marl_ems.errors import warn
-from marl_ems.interrupts import die_with_parent, sigint_ignored
+from marl_ems.interrupts import die_with_parent, exit_how, sigint_ignored
 
 
 class SweepError(RuntimeError):
@@ -80,21 +80,6 @@ def _pool_worker(conn, cfg: ScenarioConfig, policies: dict[str, tuple[dict, dict
                 work.close()
 
 
-def _exit_how(proc: mp.process.BaseProcess) -> str:
-    """How a worker ended: killed by SIGNAME or exited with code N."""
-    proc.join(timeout=5)  # its exit code is known only once it is reaped
-    code = proc.exitcode
-    if code is None:
-        return "closed its pipe but is still running"
-    if code < 0:
-        try:
-            name = signal.Signals(-code).name
-        except ValueError:
-            name = f"signal {-code}"
-        return f"was killed by {name}" + (" (out of memory?)" if -code == signal.SIGKILL else "")
-    return f"exited with code {code}"
-
-
 @dataclass
 class _Slot:
     proc: Any
@@ -144,7 +129,7 @@ def run_pool(
     def died(slot: _Slot) -> None:
         task = slot.task
         assert task is not None
-        how = f"{work.name} worker (pid {slot.proc.pid}) {_exit_how(slot.proc)}"
+        how = f"{work.name} worker (pid {slot.proc.pid}) {exit_how(slot.proc)}"
         slot.conn.close()
         slots.remove(slot)
         if task in lost:

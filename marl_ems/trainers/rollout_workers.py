@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
-from marl_ems.interrupts import deferred_interrupts
+from marl_ems.interrupts import deferred_interrupts, exit_how
 from marl_ems.trainers.worker_loop import Rollout, WorkerError, _worker
 
 __all__ = ["Rollout", "RolloutWorkers", "SpacesVecEnv", "WorkerError", "death_message"]
@@ -48,18 +48,9 @@ CLOSE_WAIT_S = 60.0
 def death_message(i: int, proc: mp.process.BaseProcess) -> str:
     """What is known of a worker whose pipe closed: index, pid, exit code or signal (a
     SIGKILL, e.g. from the kernel's out-of-memory killer, leaves no output of its own)."""
-    proc.join(timeout=5)  # its exit code is known only once it is reaped
-    code = proc.exitcode
-    if code is None:
-        how = "closed its pipe but is still running"
-    elif code < 0:
-        try:
-            name = signal.Signals(-code).name
-        except ValueError:
-            name = f"signal {-code}"
-        how = f"was killed by {name}" + (" (out of memory?)" if -code == signal.SIGKILL else "")
-    else:
-        how = f"exited with code {code}" + (" (its traceback, if any, is above)" if code else "")
+    how = exit_how(proc)
+    if proc.exitcode is not None and proc.exitcode > 0:  # (a signal's is < 0)
+        how += " (its traceback, if any, is above)"
     return f"rollout worker {i} (pid {proc.pid}) {how}"
 
 
